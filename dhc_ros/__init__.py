@@ -1,0 +1,1 @@
+"""DHC policy, checkpoints, runners, ROS agent node, scripts, tools and trainer."""

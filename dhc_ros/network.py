@@ -1,0 +1,170 @@
+"""The DHC network, with the parameter names and shapes of the authors' checkpoints.
+
+State (the GRU hidden state) and the communication graph are passed in and
+returned, never kept in the module, so the same weights serve the batched
+runner, the trainer (batches of sequences) and one ROS node per agent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+NUM_ACTIONS = 5
+MASKED_SCORE = -1e9  # the reference's mask value: exp() of it is exactly 0 in float32
+
+
+@dataclasses.dataclass(frozen=True)
+class NetConfig:
+    """Architecture of a DHC network. Defaults are the paper's and the reference checkpoints'."""
+
+    obs_channels: int = dataclasses.field(default=6, metadata={"help": "observation channels"})
+    fov_radius: int = dataclasses.field(default=4, metadata={"help": "field-of-view radius r (window 2r+1)"})
+    cnn_channels: int = dataclasses.field(default=128, metadata={"help": "channels of the conv encoder"})
+    res_blocks: int = dataclasses.field(default=3, metadata={"help": "residual blocks in the encoder"})
+    latent_channels: int = dataclasses.field(default=16, metadata={"help": "channels of the 1x1 conv before flatten"})
+    hidden_dim: int = dataclasses.field(default=256, metadata={"help": "GRU hidden size = message size"})
+    num_heads: int = dataclasses.field(default=2, metadata={"help": "attention heads"})
+    head_dim: int = dataclasses.field(default=64, metadata={"help": "size of each head and of the attention output"})
+    comm_rounds: int = dataclasses.field(default=2, metadata={"help": "communication rounds per tick"})
+    max_neighbours: int = dataclasses.field(default=2, metadata={"help": "nearest agents considered as neighbours"})
+    offmap_obstacle: int = dataclasses.field(
+        default=0, metadata={"help": "value of off-map cells in the obstacle channel (reference: 0)"}
+    )
+
+    @property
+    def window(self) -> int:
+        return 2 * self.fov_radius + 1
+
+    @property
+    def latent_dim(self) -> int:
+        side = self.window - 2  # the first conv has no padding
+        return self.latent_channels * side * side
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> NetConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown architecture field(s) {unknown}; known: {sorted(known)}")
+        return cls(**values)
+
+
+class ResBlock(nn.Module):
+    def __init__(self, channels: int):
+        super().__init__()
+        self.block1 = nn.Conv2d(channels, channels, 3, 1, 1)
+        self.block2 = nn.Conv2d(channels, channels, 3, 1, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(self.block2(F.relu(self.block1(x))) + x)
+
+
+class MultiHeadAttention(nn.Module):
+    """Attention of each query over a set of keys; which keys count is given by a mask."""
+
+    def __init__(self, input_dim: int, head_dim: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.head_dim = head_dim
+        self.W_Q = nn.Linear(input_dim, head_dim * num_heads)
+        self.W_K = nn.Linear(input_dim, head_dim * num_heads)
+        self.W_V = nn.Linear(input_dim, head_dim * num_heads)
+        self.W_O = nn.Linear(head_dim * num_heads, head_dim, bias=False)
+
+    def forward(self, query: torch.Tensor, keys: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+        """`query (..., Q, D)`, `keys (..., K, D)`, `allowed (..., Q, K)` bool -> `(..., Q, head_dim)`."""
+        q = self._heads(self.W_Q(query))
+        k = self._heads(self.W_K(keys))
+        v = self._heads(self.W_V(keys))
+        scores = q @ k.transpose(-1, -2) / (self.head_dim**0.5)
+        scores = scores.masked_fill(~allowed.unsqueeze(-3), MASKED_SCORE)
+        context = torch.softmax(scores, dim=-1) @ v  # (..., heads, Q, head_dim)
+        context = context.transpose(-3, -2).flatten(-2)  # heads concatenated, head h at 64h..64h+63
+        return self.W_O(context)
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        return x.unflatten(-1, (self.num_heads, self.head_dim)).transpose(-3, -2)
+
+
+class CommBlock(nn.Module):
+    def __init__(self, hidden_dim: int, head_dim: int, num_heads: int):
+        super().__init__()
+        self.hidden_dim = hidden_dim
+        self.self_attn = MultiHeadAttention(hidden_dim, head_dim, num_heads)
+        self.update_cell = nn.GRUCell(head_dim, hidden_dim)
+
+    def round(self, messages: torch.Tensor, comm_mask: torch.Tensor) -> torch.Tensor:
+        """One round over a group: `messages (..., n, D)`, `comm_mask (..., n, n)` with True on
+        the diagonal. Agents without a neighbour keep their message."""
+        info = self.self_attn(messages, messages, comm_mask)
+        updated = self.update_cell(info.reshape(-1, info.shape[-1]), messages.reshape(-1, self.hidden_dim))
+        has_neighbour = comm_mask.sum(-1, keepdim=True) > 1
+        return torch.where(has_neighbour, updated.view_as(messages), messages)
+
+    def round_one(self, own: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+        """One round for one agent: `own (D,)`, `neighbours (k, D)` messages; k = 0 keeps `own`."""
+        if neighbours.shape[0] == 0:
+            return own
+        keys = torch.cat([own[None], neighbours], 0)
+        allowed = torch.ones(1, keys.shape[0], dtype=torch.bool)
+        info = self.self_attn(own[None], keys, allowed)
+        return self.update_cell(info, own[None])[0]
+
+
+class DHCNet(nn.Module):
+    """Encoder -> GRU -> communication rounds -> dueling Q head."""
+
+    def __init__(self, config: NetConfig | None = None):
+        super().__init__()
+        self.config = config = config or NetConfig()
+        c = config.cnn_channels
+        self.obs_encoder = nn.Sequential(
+            nn.Conv2d(config.obs_channels, c, 3, 1),
+            nn.ReLU(True),
+            *[ResBlock(c) for _ in range(config.res_blocks)],
+            nn.Conv2d(c, config.latent_channels, 1, 1),
+            nn.ReLU(True),
+            nn.Flatten(),
+        )
+        self.recurrent = nn.GRUCell(config.latent_dim, config.hidden_dim)
+        self.comm = CommBlock(config.hidden_dim, config.head_dim, config.num_heads)
+        self.adv = nn.Linear(config.hidden_dim, NUM_ACTIONS)
+        self.state = nn.Linear(config.hidden_dim, 1)
+
+    def encode(self, obs: torch.Tensor, hidden: torch.Tensor) -> torch.Tensor:
+        """`obs (..., C, k, k)`, previous `hidden (..., D)` -> this tick's message `e (..., D)`."""
+        lead = obs.shape[:-3]
+        latent = self.obs_encoder(obs.reshape(-1, *obs.shape[-3:]))
+        e = self.recurrent(latent, hidden.reshape(-1, self.config.hidden_dim))
+        return e.view(*lead, self.config.hidden_dim)
+
+    def communicate(self, e: torch.Tensor, comm_mask: torch.Tensor) -> torch.Tensor:
+        """All rounds for a group: `e (..., n, D)`, `comm_mask (..., n, n)` incl. the diagonal."""
+        for _ in range(self.config.comm_rounds):
+            e = self.comm.round(e, comm_mask)
+        return e
+
+    def q_values(self, e: torch.Tensor) -> torch.Tensor:
+        """Dueling head: `Q = V + A - mean(A)`."""
+        adv = self.adv(e)
+        return self.state(e) + adv - adv.mean(-1, keepdim=True)
+
+    def forward(self, obs: torch.Tensor, hidden: torch.Tensor, comm_mask: torch.Tensor):
+        """One tick for a group: `obs (..., n, C, k, k)`, `hidden (..., n, D)`, `comm_mask (..., n, n)`
+        -> `(q (..., n, 5), next hidden (..., n, D))`."""
+        e = self.communicate(self.encode(obs, hidden), comm_mask)
+        return self.q_values(e), e
+
+    def initial_hidden(self, num_agents: int) -> torch.Tensor:
+        return torch.zeros(num_agents, self.config.hidden_dim)
+
+
+def count_parameters(net: nn.Module) -> int:
+    return sum(p.numel() for p in net.parameters())

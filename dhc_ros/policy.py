@@ -1,0 +1,86 @@
+"""DHC inference two ways over the same weights.
+
+- `DHCPolicy.step`: all agents of a world at once (the reference's batched step).
+- `encode` / `comm_round` / `q_values`: one agent at a time, as a ROS agent node runs
+  it with its neighbours' messages. The test suite checks both give the same actions
+  and Q-values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from dhc_ros.checkpoint import Checkpoint, load_checkpoint
+from dhc_ros.neighbours import neighbour_mask
+from dhc_ros.network import DHCNet, NetConfig
+
+
+@dataclasses.dataclass
+class StepOutput:
+    actions: np.ndarray  # (n,) int64
+    q_values: np.ndarray  # (n, 5) float32
+    hidden: np.ndarray  # (n, D) float32, e'' = next tick's GRU state
+    neighbours: np.ndarray  # (n, n) bool, [i, j] j talked to i
+
+
+def greedy(q: np.ndarray) -> np.ndarray:
+    """argmax over the last axis; numpy returns the lowest index on ties, as the spec asks."""
+    return np.argmax(q, axis=-1)
+
+
+class DHCPolicy:
+    """A network plus the spec's neighbour rule, in inference mode."""
+
+    def __init__(self, net: DHCNet, metadata: dict | None = None):
+        self.net = net.eval()
+        self.config: NetConfig = net.config
+        self.metadata = metadata or {}
+
+    @classmethod
+    def from_checkpoint(cls, path: str) -> DHCPolicy:
+        ckpt: Checkpoint = load_checkpoint(path)
+        return cls(ckpt.net, ckpt.metadata)
+
+    @classmethod
+    def untrained(cls, seed: int = 0, config: NetConfig | None = None) -> DHCPolicy:
+        torch.manual_seed(seed)
+        return cls(DHCNet(config), {"source": f"untrained, seed {seed}"})
+
+    def initial_hidden(self, num_agents: int) -> np.ndarray:
+        return np.zeros((num_agents, self.config.hidden_dim), dtype=np.float32)
+
+    # ------------------------------------------------------------------ batched
+
+    @torch.inference_mode()
+    def step(self, obs: np.ndarray, positions: np.ndarray, hidden: np.ndarray) -> StepOutput:
+        """One tick for every agent: `obs (n, 6, k, k)`, `positions (n, 2)`, `hidden (n, D)`."""
+        nbr = neighbour_mask(positions, self.config.max_neighbours, self.config.fov_radius)
+        comm = torch.from_numpy(nbr | np.eye(len(nbr), dtype=bool))
+        q, e = self.net(torch.from_numpy(np.asarray(obs, dtype=np.float32)), torch.from_numpy(hidden), comm)
+        q = q.numpy()
+        return StepOutput(greedy(q), q, e.numpy(), nbr)
+
+    # ------------------------------------------------------------------ per agent
+
+    @torch.inference_mode()
+    def encode(self, obs: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+        """This tick's message `e (D,)` from the agent's `obs (6, k, k)` and previous `hidden (D,)`."""
+        e = self.net.encode(torch.from_numpy(np.asarray(obs, dtype=np.float32))[None], torch.from_numpy(hidden)[None])
+        return e[0].numpy()
+
+    @torch.inference_mode()
+    def comm_round(self, own: np.ndarray, neighbour_messages: np.ndarray) -> np.ndarray:
+        """One round: the agent's message and its neighbours' `(k, D)` -> updated message.
+        With no neighbour (k = 0) the message is returned unchanged."""
+        msgs = np.asarray(neighbour_messages, dtype=np.float32).reshape(-1, self.config.hidden_dim)
+        if len(msgs) == 0:
+            return np.asarray(own, dtype=np.float32)
+        return self.net.comm.round_one(torch.from_numpy(own), torch.from_numpy(msgs)).numpy()
+
+    @torch.inference_mode()
+    def q_values(self, message: np.ndarray) -> np.ndarray:
+        """Q `(5,)` from the final message `e''`."""
+        return self.net.q_values(torch.from_numpy(np.asarray(message, dtype=np.float32))).numpy()

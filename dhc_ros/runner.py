@@ -1,0 +1,71 @@
+"""Centralized runner: one process steps the world and the batched policy together.
+
+It is the reference for every other runtime: the ROS runtime must reproduce its
+traces tick for tick.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from dhc_ros.policy import DHCPolicy
+from sim_world.instances import Instance
+from sim_world.world import World
+
+
+@dataclasses.dataclass
+class EpisodeResult:
+    """`positions (T+1, n, 2)` from the start, `actions (T, n)`; `steps` = T (the limit on failure)."""
+
+    success: bool
+    steps: int
+    positions: np.ndarray
+    actions: np.ndarray
+
+    def summary(self, index: int) -> dict:
+        return {"index": index, "success": self.success, "steps": self.steps}
+
+
+def _run(world: World, choose) -> EpisodeResult:
+    positions = [world.positions.copy()]
+    actions = []
+    while not world.finished:
+        act = np.asarray(choose(world), dtype=np.int64)
+        world.step(act)
+        actions.append(act)
+        positions.append(world.positions.copy())
+    n = world.num_agents
+    return EpisodeResult(
+        success=world.solved,
+        steps=world.tick,
+        positions=np.stack(positions).astype(np.int64),
+        actions=np.stack(actions).astype(np.int64) if actions else np.zeros((0, n), dtype=np.int64),
+    )
+
+
+def run_episode(policy: DHCPolicy, instance: Instance, max_steps: int = 256) -> EpisodeResult:
+    """Greedy DHC from a fresh (zero) hidden state until solved or `max_steps`."""
+    world = World(instance, max_steps)
+    hidden = policy.initial_hidden(world.num_agents)
+
+    def choose(w: World):
+        nonlocal hidden
+        out = policy.step(w.observe(policy.config.fov_radius), w.positions, hidden)
+        hidden = out.hidden
+        return out.actions
+
+    return _run(world, choose)
+
+
+def replay_episode(instance: Instance, actions: np.ndarray, max_steps: int = 256) -> EpisodeResult:
+    """Feed recorded `actions (T, n)` through the world; stops early when solved.
+
+    After the recording runs out the agents stay, so a short recording still yields a
+    full-length result to compare."""
+    actions = np.asarray(actions)
+    if actions.ndim != 2 or actions.shape[1] != instance.num_agents:
+        raise ValueError(f"{instance.name}: recorded actions must be (T, {instance.num_agents}), got {actions.shape}")
+    world = World(instance, max_steps)
+    return _run(world, lambda w: actions[w.tick] if w.tick < len(actions) else np.zeros(w.num_agents, np.int64))
