@@ -11,7 +11,9 @@ PACKAGE = "dhc_ros"
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=["dhc_ros", "dhc_ros.*", "sim_world", "sim_world.*", "dhc_msgs_py", "dhc_msgs_py.*"]),
+    packages=find_packages(
+        include=["dhc_ros", "dhc_ros.*", "sim_world", "sim_world.*", "dhc_msgs_py", "dhc_msgs_py.*"]
+    ),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -26,6 +28,14 @@ setup(
     entry_points={
         "console_scripts": [
             "dhc-eval = dhc_ros.eval_cli:main",
+            "dhc-world = sim_world.world_node:main",
+            "dhc-agent = dhc_ros.agent_node:main",
+            "dhc-launch = dhc_ros.launch:main",
+            "dhc-echo = dhc_ros.echo:main",
+            "dhc-train = dhc_ros.training.cli:main",
+            "dhc-plot-training = dhc_ros.training.plot:main",
+            "dhc-record = dhc_ros.record:main",
+            "dhc-render = dhc_ros.render:main",
         ],
     },
 )

@@ -43,7 +43,7 @@ class Checkpoint:
 def save_checkpoint(path: str | os.PathLike, net: DHCNet, metadata: dict[str, Any] | None = None, **extra) -> None:
     """Write `net` in the project format. `extra` entries (optimizer state, counters...)
     are stored beside it for the trainer; they must be tensors or plain data."""
-    meta = {"saved": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+    meta = {"saved": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
     meta.update(metadata or {})
     payload = {
         "format": FORMAT,
@@ -100,7 +100,11 @@ def load_checkpoint(path: str | os.PathLike, expect: NetConfig | None = None) ->
     else:
         config, state, metadata, upstream = NetConfig(), obj, {"source": "upstream state_dict"}, True
     if expect is not None and config != expect:
-        diff = {f: (getattr(expect, f), getattr(config, f)) for f in config.to_dict() if getattr(expect, f) != getattr(config, f)}
+        diff = {
+            f: (getattr(expect, f), getattr(config, f))
+            for f in config.to_dict()
+            if getattr(expect, f) != getattr(config, f)
+        }
         raise CheckpointError(f"{path}: architecture differs from the running one (field: (running, file)) {diff}")
     net = DHCNet(config)
     check_state_dict(net, state, path)
@@ -114,10 +118,15 @@ def check_state_dict(net: DHCNet, state: dict, path: str) -> None:
     expected = net.state_dict()
     missing = [k for k in expected if k not in state]
     if missing:
-        raise CheckpointError(f"{path}: missing key '{missing[0]}'" + (f" (+{len(missing) - 1} more)" if len(missing) > 1 else ""))
+        raise CheckpointError(
+            f"{path}: missing key '{missing[0]}'" + (f" (+{len(missing) - 1} more)" if len(missing) > 1 else "")
+        )
     unexpected = [k for k in state if k not in expected]
     if unexpected:
-        raise CheckpointError(f"{path}: unexpected key '{unexpected[0]}'" + (f" (+{len(unexpected) - 1} more)" if len(unexpected) > 1 else ""))
+        raise CheckpointError(
+            f"{path}: unexpected key '{unexpected[0]}'"
+            + (f" (+{len(unexpected) - 1} more)" if len(unexpected) > 1 else "")
+        )
     for key, ref in expected.items():
         value = state[key]
         if not isinstance(value, torch.Tensor):

@@ -32,9 +32,7 @@ def neighbour_mask(positions: np.ndarray, k: int = 2, radius: int = 4) -> np.nda
     return mask
 
 
-def select_neighbours(
-    others: Iterable[tuple[int, int, int]], k: int = 2, radius: int = 4
-) -> list[int]:
+def select_neighbours(others: Iterable[tuple[int, int, int]], k: int = 2, radius: int = 4) -> list[int]:
     """Neighbour ids of one agent from what it senses: `(id, d_row, d_col)` of other agents
     within Chebyshev `radius + 1`, positions relative to the agent. Sorted by rank."""
     ranked = sorted((dr * dr + dc * dc, aid, dr, dc) for aid, dr, dc in others)

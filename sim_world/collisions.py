@@ -92,7 +92,9 @@ def resolve(grid: np.ndarray, positions: np.ndarray, actions: np.ndarray) -> tup
     return new_pos, collided
 
 
-def rewards(actions: np.ndarray, collided: np.ndarray, new_positions: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, bool]:
+def rewards(
+    actions: np.ndarray, collided: np.ndarray, new_positions: np.ndarray, goals: np.ndarray
+) -> tuple[np.ndarray, bool]:
     """Per-agent rewards of a resolved tick and whether every agent now stands on its goal.
 
     On the finishing tick every agent gets the finish reward instead, as the reference does.

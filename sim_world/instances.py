@@ -77,9 +77,7 @@ def validate_instance(grid, starts, goals, name: str = "instance") -> None:
         seen: dict[tuple[int, int], int] = {}
         for i, cell in enumerate(map(tuple, arr.tolist())):
             if cell in seen:
-                raise InstanceError(
-                    f"{name}: agents {seen[cell]} and {i} share {label} (row {cell[0]}, col {cell[1]})"
-                )
+                raise InstanceError(f"{name}: agents {seen[cell]} and {i} share {label} (row {cell[0]}, col {cell[1]})")
             seen[cell] = i
     dist = bfs_distances(grid, goals)
     d_start = dist[np.arange(len(starts)), starts[:, 0], starts[:, 1]]
@@ -110,7 +108,7 @@ def _components(free: np.ndarray) -> np.ndarray:
     h, w = free.shape
     labels = np.full((h, w), -1, dtype=np.int64)
     current = 0
-    for r, c in zip(*np.nonzero(free)):
+    for r, c in zip(*np.nonzero(free), strict=True):
         if labels[r, c] >= 0:
             continue
         stack = [(r, c)]
@@ -242,9 +240,7 @@ def load_movingai_map(path: str | os.PathLike) -> np.ndarray:
     return np.array([[0 if ch in _PASSABLE else 1 for ch in r[:w]] for r in rows], dtype=np.uint8)
 
 
-def load_movingai(
-    map_path: str | os.PathLike, scen_path: str | os.PathLike, num_agents: int | None = None
-) -> Instance:
+def load_movingai(map_path: str | os.PathLike, scen_path: str | os.PathLike, num_agents: int | None = None) -> Instance:
     """Instance from a MovingAI map and the first `num_agents` lines of its `.scen` file.
 
     Scenario columns: bucket, map, width, height, start x, start y, goal x, goal y, length;

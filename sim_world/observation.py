@@ -48,9 +48,7 @@ def local_sensing(grid: np.ndarray, positions: np.ndarray, radius: int = FOV_RAD
     return sensed
 
 
-def observe(
-    grid: np.ndarray, positions: np.ndarray, heuristic: np.ndarray, radius: int = FOV_RADIUS
-) -> np.ndarray:
+def observe(grid: np.ndarray, positions: np.ndarray, heuristic: np.ndarray, radius: int = FOV_RADIUS) -> np.ndarray:
     """`(n, 6, k, k)` float32 observations of all agents (`heuristic` is `(n, 4, H, W)`)."""
     return assemble(local_sensing(grid, positions, radius), windows(heuristic, positions, radius))
 
