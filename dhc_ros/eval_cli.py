@@ -1,0 +1,249 @@
+"""`dhc-eval`: success rate and average step of a checkpoint on MAPF test sets.
+
+    dhc-eval --checkpoint models/dhc_default.pt --instances SET.npz [SET2.npz ...]
+             [--limit K] [--max-steps 256] [--workers W] [--json OUT] [--trace OUT.npz]
+             [--actions IN.npz] [--runtime centralized|ros]
+
+Each instance starts from a fresh (zero) hidden state. Failures count as the step limit,
+as in the paper. `--actions` replays recorded `actions_{i}` through the world instead of a
+policy (no checkpoint needed), to debug a recorded run or cross-check the world.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import json
+import multiprocessing
+import os
+import sys
+import time
+
+import numpy as np
+
+from sim_world.instances import Instance, InstanceError, load_npz
+
+DEFAULT_CHECKPOINT = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "models", "dhc_default.pt"
+)
+
+# One policy per worker process, loaded once by the initializer.
+_worker_policy = None
+
+
+def _init_worker(checkpoint: str | None, untrained_seed: int) -> None:
+    global _worker_policy
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker; parallelism comes from processes
+    from dhc_ros.policy import DHCPolicy
+
+    _worker_policy = DHCPolicy.from_checkpoint(checkpoint) if checkpoint else DHCPolicy.untrained(untrained_seed)
+
+
+def _run_one(args: tuple[Instance, int]):
+    from dhc_ros.runner import run_episode
+
+    instance, max_steps = args
+    return run_episode(_worker_policy, instance, max_steps)
+
+
+def _replay_one(args: tuple[Instance, np.ndarray, int]):
+    from dhc_ros.runner import replay_episode
+
+    instance, actions, max_steps = args
+    return replay_episode(instance, actions, max_steps)
+
+
+def _progress(total: int, label: str):
+    try:
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc=label, unit="inst", file=sys.stderr, leave=False, disable=None)
+    except ImportError:  # tqdm is optional: evaluation works without a bar
+        return None
+
+
+def run_centralized(instances, max_steps, workers, checkpoint, untrained_seed, label, recorded=None):
+    """Results in instance order, run in `workers` processes (1 = in this process)."""
+    if recorded is not None:
+        fn, jobs, init = (
+            _replay_one,
+            [(inst, acts, max_steps) for inst, acts in zip(instances, recorded, strict=True)],
+            None,
+        )
+    else:
+        fn, jobs, init = _run_one, [(inst, max_steps) for inst in instances], (checkpoint, untrained_seed)
+    bar = _progress(len(jobs), label)
+    results = []
+    try:
+        if workers <= 1:
+            if init is not None:
+                _init_worker(*init)
+            for job in jobs:
+                results.append(fn(job))
+                if bar:
+                    bar.update()
+        else:
+            # spawn, not fork: a forked child of a process that already ran torch can deadlock in OpenMP.
+            ctx = multiprocessing.get_context("spawn")
+            kwargs = {"initializer": _init_worker, "initargs": init} if init is not None else {}
+            with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx, **kwargs) as pool:
+                for res in pool.map(fn, jobs, chunksize=1):
+                    results.append(res)
+                    if bar:
+                        bar.update()
+    finally:
+        if bar:
+            bar.close()
+    return results
+
+
+def load_recorded_actions(path: str, instances: list[Instance]) -> list[np.ndarray]:
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"dhc-eval: --actions {path}: not a readable .npz ({exc})") from None
+    out = []
+    with data:
+        for i, inst in enumerate(instances):
+            key = f"actions_{i}"
+            if key not in data.files:
+                raise SystemExit(f"dhc-eval: --actions {path}: missing key '{key}' for instance {inst.name}")
+            acts = data[key]
+            if acts.ndim != 2 or acts.shape[1] != inst.num_agents:
+                raise SystemExit(
+                    f"dhc-eval: --actions {path}: '{key}' has shape {acts.shape}, expected (T, {inst.num_agents})"
+                )
+            if acts.size and (acts.min() < 0 or acts.max() > 4):
+                raise SystemExit(f"dhc-eval: --actions {path}: '{key}' holds actions outside 0..4")
+            out.append(acts.astype(np.int64))
+    return out
+
+
+def summarize(path: str, instances: list[Instance], results, max_steps: int, extra: dict) -> dict:
+    from dhc_ros.paper import paper_dhc
+
+    steps = np.array([r.steps if r.success else max_steps for r in results], dtype=np.float64)
+    side = instances[0].grid.shape[0] if instances[0].grid.shape[0] == instances[0].grid.shape[1] else None
+    agents = instances[0].num_agents
+    return {
+        "set": os.path.basename(path),
+        "agents": agents,
+        "map_size": list(instances[0].grid.shape),
+        "max_steps": max_steps,
+        "instances": [{"index": i, "success": bool(r.success), "steps": int(r.steps)} for i, r in enumerate(results)],
+        "success_rate": float(np.mean([r.success for r in results])),
+        "avg_steps": float(steps.mean()),
+        "lower_bound": float(np.mean([inst.lower_bound() for inst in instances])),
+        "paper_dhc_avg_steps": paper_dhc(side, agents) if side else None,
+        **extra,
+    }
+
+
+def format_table(summaries: list[dict]) -> str:
+    head = "| set | agents | instances | success rate | avg step | paper DHC | lower bound |"
+    rows = [head, "|---|---:|---:|---:|---:|---:|---:|"]
+    for s in summaries:
+        paper = f"{s['paper_dhc_avg_steps']:.2f}" if s["paper_dhc_avg_steps"] is not None else "-"
+        rows.append(
+            f"| {s['set']} | {s['agents']} | {len(s['instances'])} | {s['success_rate']:.3f} | "
+            f"{s['avg_steps']:.2f} | {paper} | {s['lower_bound']:.2f} |"
+        )
+    return "\n".join(rows)
+
+
+def write_trace(path: str, results, offset: int = 0) -> None:
+    arrays = {}
+    for i, r in enumerate(results):
+        arrays[f"positions_{offset + i}"] = r.positions.astype(np.int32)
+        arrays[f"actions_{offset + i}"] = r.actions.astype(np.int8)
+    np.savez_compressed(path, **arrays)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="dhc-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--checkpoint", help=f"checkpoint (project format or bare upstream state_dict); default {DEFAULT_CHECKPOINT}"
+    )
+    p.add_argument("--untrained", type=int, metavar="SEED", help="evaluate a randomly initialised network instead")
+    p.add_argument("--instances", nargs="+", required=True, metavar="FILE.npz", help="test set(s) in the .npz layout")
+    p.add_argument("--limit", type=int, metavar="K", help="only the first K instances of each set")
+    p.add_argument("--max-steps", type=int, default=256, help="step limit per instance (default 256)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel processes (default: cores)")
+    p.add_argument("--json", metavar="OUT", help="write per-instance results and the summary as JSON")
+    p.add_argument(
+        "--trace", metavar="OUT.npz", help="write positions_{i} (T+1,n,2) and actions_{i} (T,n) per instance"
+    )
+    p.add_argument("--actions", metavar="IN.npz", help="replay recorded actions_{i} instead of running a policy")
+    p.add_argument(
+        "--runtime",
+        choices=("centralized", "ros"),
+        default="centralized",
+        help="centralized: one process runs world and batched policy; ros: world and agent nodes over ROS 2",
+    )
+    p.add_argument(
+        "--single-process", action="store_true", help="with --runtime ros: host all agent nodes in one process"
+    )
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.max_steps < 1:
+        raise SystemExit("dhc-eval: --max-steps must be >= 1")
+    checkpoint = None
+    if args.actions is None and args.untrained is None:
+        checkpoint = args.checkpoint or DEFAULT_CHECKPOINT
+        from dhc_ros.checkpoint import CheckpointError, load_checkpoint
+
+        try:  # refuse a bad file here, before any worker starts
+            load_checkpoint(checkpoint)
+        except CheckpointError as exc:
+            raise SystemExit(f"dhc-eval: {exc}") from None
+    if args.actions and len(args.instances) > 1:
+        raise SystemExit("dhc-eval: --actions replays one set at a time")
+    if args.runtime == "ros" and args.actions:
+        raise SystemExit("dhc-eval: --actions replays through the world alone; use --runtime centralized")
+
+    summaries, all_results = [], []
+    for path in args.instances:
+        try:
+            instances = load_npz(path, args.limit)
+        except InstanceError as exc:
+            raise SystemExit(f"dhc-eval: {exc}") from None
+        recorded = load_recorded_actions(args.actions, instances) if args.actions else None
+        label = os.path.basename(path)
+        t0 = time.perf_counter()
+        if args.runtime == "ros":
+            from dhc_ros.ros_runtime import evaluate
+
+            results = evaluate(checkpoint, instances, args.max_steps, single_process=args.single_process)
+        else:
+            results = run_centralized(
+                instances, args.max_steps, args.workers, checkpoint, args.untrained or 0, label, recorded
+            )
+        source = args.actions or checkpoint or f"untrained seed {args.untrained}"
+        extra = {"runtime": args.runtime, "policy": source, "wall_s": round(time.perf_counter() - t0, 3)}
+        summaries.append(summarize(path, instances, results, args.max_steps, extra))
+        all_results.append(results)
+
+    print(format_table(summaries))
+    if args.json:
+        payload = summaries[0] if len(summaries) == 1 else {"sets": summaries}
+        with open(args.json, "w") as f:
+            json.dump(payload, f, indent=1)
+    if args.trace:
+        if len(all_results) > 1:
+            base, ext = os.path.splitext(args.trace)
+            for path, results in zip(args.instances, all_results, strict=True):
+                write_trace(f"{base}_{os.path.splitext(os.path.basename(path))[0]}{ext}", results)
+        else:
+            write_trace(args.trace, all_results[0])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

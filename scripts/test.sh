@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# The whole test suite: lint, format check, then pytest (ROS tests pick their own domain ids).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST  # never let DDS discovery leave loopback
+.venv/bin/ruff check .
+.venv/bin/ruff format --check .
+.venv/bin/python -m pytest "$@"
