@@ -1,0 +1,82 @@
+"""Shared helpers for the core tests: ASCII worlds, a plain BFS, hypothesis strategies."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+from hypothesis import strategies as st
+
+from dhc_ros.network import NetConfig
+
+# A network small enough for fast tests but with every part of the paper's one (2 heads, 2 rounds).
+SMALL_CONFIG = NetConfig(cnn_channels=8, res_blocks=1, latent_channels=2, hidden_dim=16, head_dim=8)
+
+ACTION_LETTERS = {"S": 0, "U": 1, "D": 2, "L": 3, "R": 4}
+
+
+def parse_world(rows: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Grid and positions from ASCII rows: `#` obstacle, `.` free, a digit is agent <digit> on a free cell."""
+    grid = np.array([[1 if ch == "#" else 0 for ch in row] for row in rows], dtype=np.uint8)
+    found = {int(ch): (r, c) for r, row in enumerate(rows) for c, ch in enumerate(row) if ch.isdigit()}
+    assert sorted(found) == list(range(len(found))), "agents must be numbered 0..n-1"
+    return grid, np.array([found[i] for i in range(len(found))], dtype=np.int64).reshape(-1, 2)
+
+
+def parse_actions(letters: str) -> np.ndarray:
+    """`"SURL"` -> `[0, 1, 4, 3]` (stay, up, down, left, right)."""
+    return np.array([ACTION_LETTERS[ch] for ch in letters], dtype=np.int64)
+
+
+def plain_bfs(grid: np.ndarray, goal: tuple[int, int]) -> dict[tuple[int, int], int]:
+    """Distance of every free cell that can reach `goal` (4-connected), one cell at a time."""
+    h, w = grid.shape
+    if grid[goal]:
+        return {}
+    dist = {tuple(goal): 0}
+    queue = deque([tuple(goal)])
+    while queue:
+        r, c = queue.popleft()
+        for nr, nc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
+            if 0 <= nr < h and 0 <= nc < w and not grid[nr, nc] and (nr, nc) not in dist:
+                dist[(nr, nc)] = dist[(r, c)] + 1
+                queue.append((nr, nc))
+    return dist
+
+
+def plain_heuristic(grid: np.ndarray, goal: tuple[int, int]) -> np.ndarray:
+    """`(4, H, W)` uint8 heuristic channels written straight from the spec, cell by cell."""
+    h, w = grid.shape
+    dist = plain_bfs(grid, goal)
+    out = np.zeros((4, h, w), dtype=np.uint8)
+    for (r, c), d in dist.items():
+        for k, (dr, dc) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1))):
+            if dist.get((r + dr, c + dc)) == d - 1:
+                out[k, r, c] = 1
+    return out
+
+
+@st.composite
+def worlds(draw, max_side: int = 7, max_agents: int = 12, obstacle_weight: int = 1):
+    """`(grid, positions)`: a small random map with agents on distinct free cells."""
+    h = draw(st.integers(1, max_side))
+    w = draw(st.integers(1, max_side))
+    cells = draw(st.lists(st.sampled_from([0] * 3 + [1] * obstacle_weight), min_size=h * w, max_size=h * w))
+    grid = np.array(cells, dtype=np.uint8).reshape(h, w)
+    free = [tuple(map(int, rc)) for rc in np.argwhere(grid == 0)]
+    if not free:
+        grid[0, 0] = 0
+        free = [(0, 0)]
+    n = draw(st.integers(1, min(max_agents, len(free))))
+    chosen = draw(st.permutations(free))[:n]
+    return grid, np.array(chosen, dtype=np.int64).reshape(-1, 2)
+
+
+@st.composite
+def worlds_and_actions(draw, **kwargs):
+    """`(grid, positions, actions)`; actions lean towards moves so conflicts are frequent."""
+    grid, positions = draw(worlds(**kwargs))
+    actions = draw(
+        st.lists(st.sampled_from([0, 1, 1, 2, 2, 3, 3, 4, 4]), min_size=len(positions), max_size=len(positions))
+    )
+    return grid, positions, np.array(actions, dtype=np.int64)
