@@ -1,0 +1,86 @@
+"""One config dataclass per component, read from ROS parameters or from a command line.
+
+Each field has a default and `metadata={"help": ...}`; `declare` turns the fields into
+ROS parameters with that text as their description, `add_arguments` into argparse
+flags, and `to_ros_args` writes a config back as `-p name:=value` for a child process.
+Only bool, int, float and str fields are used, so ROS types map one to one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+def _fields(cls) -> list[dataclasses.Field]:
+    return [f for f in dataclasses.fields(cls) if f.init]
+
+
+def _kind(f: dataclasses.Field):
+    kind = {"bool": bool, "int": int, "float": float, "str": str}.get(
+        f.type if isinstance(f.type, str) else f.type.__name__
+    )
+    if kind is None:
+        raise TypeError(f"config field {f.name}: type {f.type} is not bool/int/float/str")
+    return kind
+
+
+def declare(node, cls: type[T]) -> T:
+    """Declare every field of `cls` as a parameter of `node` and return the values read."""
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    values: dict[str, Any] = {}
+    for f in _fields(cls):
+        kind = _kind(f)
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        desc = ParameterDescriptor(description=f.metadata.get("help", ""))
+        value = node.declare_parameter(f.name, default, desc).value
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)  # `-p x:=1` arrives as an integer
+        if not isinstance(value, kind):
+            raise ValueError(f"parameter '{f.name}' must be {kind.__name__}, got {value!r}")
+        values[f.name] = value
+    return cls(**values)
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls, prefix: str = "", skip: tuple[str, ...] = ()) -> None:
+    """Add `--<field-name>` flags (underscores become dashes) with the fields' help text."""
+    for f in _fields(cls):
+        if f.name in skip:
+            continue
+        kind = _kind(f)
+        flag = "--" + prefix + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else None
+        help_text = f"{f.metadata.get('help', '')} (default: {default!r})"
+        if kind is bool:
+            parser.add_argument(
+                flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_text
+            )
+        else:
+            parser.add_argument(flag, dest=f.name, type=kind, default=default, help=help_text)
+
+
+def from_namespace(cls: type[T], ns: argparse.Namespace, **overrides) -> T:
+    values = {f.name: getattr(ns, f.name) for f in _fields(cls) if hasattr(ns, f.name)}
+    values.update(overrides)
+    return cls(**values)
+
+
+def to_ros_args(config) -> list[str]:
+    """`["-p", "name:=value", ...]` for every field (strings quoted so YAML keeps them strings)."""
+    out: list[str] = []
+    for f in _fields(type(config)):
+        value = getattr(config, f.name)
+        if isinstance(value, bool):
+            text = "true" if value else "false"
+        elif isinstance(value, str):
+            text = "'" + value.replace("'", "''") + "'"
+        elif isinstance(value, float):
+            text = repr(value)
+        else:
+            text = str(value)
+        out += ["-p", f"{f.name}:={text}"]
+    return out

@@ -1,0 +1,52 @@
+"""QoS profiles, one per kind of traffic.
+
+- Latched (map, episode announcement, readiness, result): reliable + transient local,
+  depth 1, so a node that joins late (a restarted agent, `dhc-echo`) still gets the
+  current value, and the world never has to re-send it.
+- Tick traffic (sensing, comm, action): reliable, volatile. Reliable because a lost
+  sample would stall a tick until a timeout; the lossy-link test hook lives in the relay,
+  where drops are deliberate and counted. Volatile because a late joiner must not be fed
+  old ticks.
+- Inbox: like tick traffic but deeper. The relay writes one sample per in-range sender
+  and round into one receiver's inbox in a burst; KEEP_LAST must hold the whole burst
+  or the oldest would be overwritten before the reader took it.
+"""
+
+from __future__ import annotations
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+LATCHED = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
+TICK = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=16,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+INBOX = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=128,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+STATUS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+
+def describe(profile: QoSProfile) -> str:
+    """Short text such as `reliable, transient local, keep last 1`."""
+    rel = "reliable" if profile.reliability == ReliabilityPolicy.RELIABLE else "best effort"
+    dur = "transient local" if profile.durability == DurabilityPolicy.TRANSIENT_LOCAL else "volatile"
+    return f"{rel}, {dur}, keep last {profile.depth}"

@@ -1,0 +1,62 @@
+"""ROS environment for every script and test: discovery stays on this host, in a domain of our own.
+
+DDS discovery must never leave loopback (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST), and
+runs must not see each other (ROS_DOMAIN_ID). Scripts keep what the user set; otherwise
+standalone tools (dhc-world, dhc-agent, dhc-echo) meet in DEFAULT_DOMAIN_ID so they find
+each other from separate shells, while self-contained runs (dhc-launch without a user
+domain, dhc-eval --runtime ros, tests) claim a free domain of their own.
+
+A claim is an exclusive `flock` on /tmp/dhc_ros_domains/<id>.lock held for the life of
+the process (children inherit the variable, not the lock; the parent outlives them).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import random
+
+DOMAIN_ENV = "ROS_DOMAIN_ID"
+RANGE_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
+DEFAULT_DOMAIN_ID = 42
+# Ids above 101 collide with Linux's ephemeral port range under the default DDS port mapping.
+CLAIMABLE = range(1, 102)
+LOCK_DIR = "/tmp/dhc_ros_domains"
+
+_held_locks: dict[int, int] = {}
+
+
+def claim_free_domain(rng: random.Random | None = None) -> int:
+    """Lock and return a domain id no other dhc_ros process on this host holds."""
+    os.makedirs(LOCK_DIR, exist_ok=True)
+    ids = [d for d in CLAIMABLE if d != DEFAULT_DOMAIN_ID]
+    (rng or random.Random(os.getpid() ^ int.from_bytes(os.urandom(4), "little"))).shuffle(ids)
+    for domain in ids:
+        if domain in _held_locks:
+            continue
+        fd = os.open(os.path.join(LOCK_DIR, f"{domain}.lock"), os.O_CREAT | os.O_RDWR, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue
+        _held_locks[domain] = fd
+        return domain
+    raise RuntimeError(f"no free ROS domain id in {CLAIMABLE.start}..{CLAIMABLE.stop - 1} (locks in {LOCK_DIR})")
+
+
+def setup_ros_env(fresh_domain: bool = False, env: dict | None = None) -> dict:
+    """Set the two variables in `env` (default `os.environ`) unless already set; return it.
+
+    `fresh_domain`: a domain claimed for this process instead of DEFAULT_DOMAIN_ID.
+    """
+    env = os.environ if env is None else env
+    env.setdefault(RANGE_ENV, "LOCALHOST")
+    if not env.get(DOMAIN_ENV):
+        env[DOMAIN_ENV] = str(claim_free_domain() if fresh_domain else DEFAULT_DOMAIN_ID)
+    return env
+
+
+def describe_env(env: dict | None = None) -> str:
+    env = os.environ if env is None else env
+    return f"{DOMAIN_ENV}={env.get(DOMAIN_ENV)} {RANGE_ENV}={env.get(RANGE_ENV)}"

@@ -1,0 +1,210 @@
+"""Codecs: round trips from hand-made values and every validation error, no ROS graph needed."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from std_msgs.msg import Float32MultiArray, Int32MultiArray, MultiArrayDimension
+
+from dhc_msgs_py import codecs, topics
+from dhc_msgs_py.codecs import MessageError
+
+
+def _comm(**kw) -> codecs.CommMessage:
+    values = {"episode": 3, "tick": 17, "round": 2, "sender": 5, "vector": np.arange(8, dtype=np.float32) / 7}
+    values.update(kw)
+    return codecs.CommMessage(**values)
+
+
+def _sensing(**kw) -> codecs.Sensing:
+    window = np.zeros((2, 9, 9), dtype=np.uint8)
+    window[1, 0, :] = 1
+    window[0, 4, 6] = 1
+    values = {
+        "episode": 1,
+        "tick": 4,
+        "agent": 2,
+        "position": np.array([7, 3]),
+        "window": window,
+        "others": [(0, 0, 2), (6, -5, 5)],
+    }
+    values.update(kw)
+    return codecs.Sensing(**values)
+
+
+# ------------------------------------------------------------------ round trips
+
+
+def test_comm_round_trip():
+    m = _comm()
+    out = codecs.decode_comm(codecs.encode_comm(m), dim=8, num_agents=6, rounds=2, sender=5)
+    assert (out.episode, out.tick, out.round, out.sender) == (3, 17, 2, 5)
+    np.testing.assert_array_equal(out.vector, m.vector)
+    assert out.vector.dtype == np.float32
+
+
+def test_sensing_round_trip():
+    s = _sensing()
+    out = codecs.decode_sensing(codecs.encode_sensing(s), agent=2, num_agents=8, window=9, radius=5, map_shape=(10, 10))
+    assert (out.episode, out.tick, out.agent) == (1, 4, 2)
+    np.testing.assert_array_equal(out.position, [7, 3])
+    np.testing.assert_array_equal(out.window, s.window)
+    assert out.others == [(0, 0, 2), (6, -5, 5)]
+
+
+def test_sensing_without_others():
+    out = codecs.decode_sensing(codecs.encode_sensing(_sensing(others=[])))
+    assert out.others == []
+
+
+def test_action_round_trip():
+    a = codecs.ActionMessage(episode=2, tick=9, agent=4, action=3, skipped=1, received=7, malformed=2)
+    assert codecs.decode_action(codecs.encode_action(a), agent=4) == a
+
+
+def test_episode_round_trip():
+    goals = np.array([[0, 1], [5, 6], [39, 0]])
+    info = codecs.EpisodeInfo(7, 256, codecs.map_crc32(np.zeros((40, 40))), (40, 40), goals)
+    out = codecs.decode_episode(codecs.encode_episode(info))
+    assert (out.episode, out.max_steps, out.map_crc32, out.map_shape, out.num_agents) == (
+        7,
+        256,
+        info.map_crc32,
+        (40, 40),
+        3,
+    )
+    np.testing.assert_array_equal(out.goals, goals)
+
+
+def test_ready_round_trip():
+    for r in (codecs.Ready(3, -1, False, 1234), codecs.Ready(0, 12, True, 1)):
+        assert codecs.decode_ready(codecs.encode_ready(r), num_agents=4) == r
+
+
+def test_status_round_trip():
+    s = codecs.Status(1, 5, 64, 2, codecs.STATE_RUNNING, np.array([[1, 2], [3, 4]]))
+    out = codecs.decode_status(codecs.encode_status(s))
+    assert (out.episode, out.tick, out.max_steps, out.on_goal, out.state_name) == (1, 5, 64, 2, "running")
+    np.testing.assert_array_equal(out.positions, s.positions)
+
+
+def test_map_round_trip_and_frame():
+    grid = (np.random.default_rng(0).random((5, 7)) < 0.3).astype(np.uint8)
+    msg = codecs.encode_map(grid)
+    assert msg.header.frame_id == "map"
+    assert (msg.info.width, msg.info.height, msg.info.resolution) == (7, 5, 1.0)
+    # Row-major from the origin: cell (row, col) is data[row * width + col].
+    assert msg.data[1 * 7 + 2] == (100 if grid[1, 2] else 0)
+    np.testing.assert_array_equal(codecs.decode_map(msg), grid)
+    assert codecs.map_crc32(grid) == codecs.map_crc32(grid.astype(np.int64))
+
+
+def test_result_round_trip():
+    assert codecs.decode_result(codecs.encode_result({"a": [1, 2]})) == {"a": [1, 2]}
+
+
+def test_topics():
+    assert topics.comm(3) == "/dhc/agent_3/comm"
+    assert topics.parse_agent_topic("/dhc/agent_12/inbox") == (12, "inbox")
+    assert topics.parse_agent_topic("/dhc/agent_x/inbox") is None
+    assert topics.parse_agent_topic("/other/agent_1/comm") is None
+    with pytest.raises(ValueError, match="unknown agent topic kind"):
+        topics.agent_topic(1, "radio")
+
+
+# ------------------------------------------------------------------ validation: each error names its field
+
+
+def _err(fn, *args, **kw) -> MessageError:
+    with pytest.raises(MessageError) as info:
+        fn(*args, **kw)
+    return info.value
+
+
+def test_comm_errors():
+    msg = codecs.encode_comm(_comm())
+    e = _err(codecs.decode_comm, msg, sender=4)
+    assert e.field == "sender" and "expected 4" in str(e)
+    assert _err(codecs.decode_comm, msg, num_agents=5).field == "sender"
+    assert _err(codecs.decode_comm, codecs.encode_comm(_comm(round=3)), rounds=2).field == "round"
+    e = _err(codecs.decode_comm, msg, dim=256)
+    assert e.field == "message" and e.sender == 5
+    nan = codecs.encode_comm(_comm(vector=np.array([0.0, math.nan], dtype=np.float32)))
+    assert "non-finite" in str(_err(codecs.decode_comm, nan))
+    inf = codecs.encode_comm(_comm(vector=np.array([math.inf], dtype=np.float32)))
+    assert _err(codecs.decode_comm, inf).field == "data"
+    short = codecs.encode_comm(_comm())
+    short.data = [1.0, 2.0]
+    assert "layout says 8" in str(_err(codecs.decode_comm, short))
+
+
+def test_comm_layout_errors():
+    garbage = Float32MultiArray(data=[1.0, 2.0, 3.0])
+    e = _err(codecs.decode_comm, garbage)
+    assert e.field == "layout.dim" and e.sender is None
+    msg = codecs.encode_comm(_comm())
+    msg.layout.dim[1].label = "tock"
+    assert "expected label 'tick'" in str(_err(codecs.decode_comm, msg))
+    assert codecs.peek_sender(msg) == 5
+    assert codecs.peek_sender(garbage) is None
+
+
+def test_sensing_errors():
+    msg = codecs.encode_sensing(_sensing())
+    assert _err(codecs.decode_sensing, msg, agent=3).field == "agent"
+    assert _err(codecs.decode_sensing, msg, num_agents=2).field == "agent"
+    assert _err(codecs.decode_sensing, msg, window=7).field == "window"
+    assert _err(codecs.decode_sensing, msg, radius=4).field == "others"
+    assert _err(codecs.decode_sensing, msg, num_agents=5).field == "others"  # agent 6 listed
+    assert _err(codecs.decode_sensing, msg, map_shape=(5, 5)).field == "row/col"
+    self_listed = codecs.encode_sensing(_sensing(others=[(2, 0, 1)]))
+    assert "receiver itself" in str(_err(codecs.decode_sensing, self_listed))
+    bad_cell = codecs.encode_sensing(_sensing())
+    data = list(bad_cell.data)
+    data[0] = 7
+    bad_cell.data = data
+    assert _err(codecs.decode_sensing, bad_cell).field == "window"
+    truncated = codecs.encode_sensing(_sensing())
+    truncated.data = list(truncated.data)[:-1]
+    assert _err(codecs.decode_sensing, truncated).field == "data"
+
+
+def test_action_errors():
+    good = codecs.ActionMessage(1, 2, 3, 4)
+    assert _err(codecs.decode_action, codecs.encode_action(good), agent=2).field == "agent"
+    bad = codecs.encode_action(codecs.ActionMessage(1, 2, 3, 0))
+    bad.data = [5, 0, 0, 0]
+    assert _err(codecs.decode_action, bad).field == "action"
+    bad.data = [1, -1, 0, 0]
+    assert _err(codecs.decode_action, bad).field == "report"
+    bad.data = [1]
+    assert _err(codecs.decode_action, bad).field == "report"
+    assert _err(codecs.decode_action, Int32MultiArray(data=[1, 2])).field == "layout.dim"
+
+
+def test_episode_ready_status_map_result_errors():
+    info = codecs.EpisodeInfo(0, 10, 1, (4, 4), np.array([[3, 3]]))
+    off = codecs.encode_episode(info)
+    off.data = [4, 0]
+    assert _err(codecs.decode_episode, off).field == "goals"
+    ready = codecs.encode_ready(codecs.Ready(1, 0, True))
+    ready.data = [0, 2, 0]
+    assert _err(codecs.decode_ready, ready).field == "fields"
+    assert _err(codecs.decode_ready, codecs.encode_ready(codecs.Ready(9, 0, True)), num_agents=4).field == "agent"
+    status = codecs.encode_status(codecs.Status(0, 0, 1, 0, 9, np.zeros((1, 2))))
+    assert _err(codecs.decode_status, status).field == "state"
+    grid = codecs.encode_map(np.zeros((2, 2)))
+    grid.data = [0, 50, 0, 0]
+    assert _err(codecs.decode_map, grid).field == "data"
+    from std_msgs.msg import String
+
+    assert _err(codecs.decode_result, String(data="{nope")).field == "data"
+
+
+def test_header_values_must_fit():
+    with pytest.raises(ValueError, match="uint32"):
+        codecs.encode_comm(_comm(tick=-1))
+    dim = MultiArrayDimension(label="episode", size=1, stride=0)
+    assert dim.size == 1
