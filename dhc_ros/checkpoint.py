@@ -17,7 +17,6 @@ import datetime
 import io
 import os
 import pickle
-import zipfile
 from typing import Any
 
 import torch
@@ -67,12 +66,16 @@ def read_checkpoint_file(path: str | os.PathLike) -> Any:
     try:
         return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        # weights_only refuses globals it does not know; say which one.
-        first = str(exc).strip().splitlines()
-        detail = next((ln for ln in first if "GLOBAL" in ln or "global" in ln), first[0] if first else "")
-        raise CheckpointError(f"{path}: refused, the file needs code to load ({detail.strip()})") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as exc:
-        raise CheckpointError(f"{path}: not a readable torch file (truncated or corrupt: {exc})") from None
+        # weights_only refuses globals and opcodes it does not know; say which one, and never pass
+        # on torch's generic advice to retry with weights_only=False.
+        lines = [ln.strip() for ln in str(exc).splitlines()]
+        keys = ("GLOBAL", "global", "Unsupported")
+        detail = next((ln for ln in lines if any(k in ln for k in keys)), "not a weights-only file")
+        raise CheckpointError(f"{path}: refused, the file needs code to load ({detail})") from None
+    except Exception as exc:
+        # A truncated or corrupt file fails deep inside torch with whatever error the damaged
+        # bytes provoke (ValueError "negative seek", KeyError, UnicodeDecodeError, RuntimeError...).
+        raise CheckpointError(f"{path}: not a readable torch file (truncated or corrupt: {exc!r})") from None
 
 
 def load_checkpoint(path: str | os.PathLike, expect: NetConfig | None = None) -> Checkpoint:
