@@ -89,7 +89,8 @@ def run_centralized(instances, max_steps, workers, checkpoint, untrained_seed, l
             ctx = multiprocessing.get_context("spawn")
             kwargs = {"initializer": _init_worker, "initargs": init} if init is not None else {}
             with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx, **kwargs) as pool:
-                for res in pool.map(fn, jobs, chunksize=1):
+                # Small chunks keep the bar moving; not 1, which pays a round trip per instance.
+                for res in pool.map(fn, jobs, chunksize=max(1, len(jobs) // (workers * 8))):
                     results.append(res)
                     if bar:
                         bar.update()
