@@ -1,0 +1,228 @@
+"""One agent's tick logic, without ROS: sensing -> encode -> rounds of messages -> Q -> action.
+
+`AgentCore` is driven by three events (a sensing, a neighbour's message, a timer) and
+answers with what to publish, so the ROS node only adapts topics to it and a test can
+run many cores against each other in memory. Per tick:
+
+1. sensing(e, t) arrives: observation = own sensing + own heuristic window, message
+   e = encode(obs, hidden); publish round 1 with e.
+2. for each round r: wait for the round-r messages of the neighbours chosen by the
+   spec's rule from the sensed agents; a neighbour whose message has not come within
+   `msg_timeout` is skipped (counted); update the message with the ones present;
+   publish round r + 1 (every agent publishes every round, neighbours or not).
+3. Q from the final message; publish the action (argmax, lowest index on ties). The
+   final message is the hidden state of the next tick.
+
+Hidden state resets to zero with each new episode (and on a restart, since a fresh
+process starts at zero). A newer sensing abandons a tick still waiting (counted): the
+world has moved on. A neighbour that timed out is "suspect": later ticks wait for it
+only `suspect_grace`, so a dead agent costs its neighbours one timeout, not one per tick.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import OrderedDict
+
+import numpy as np
+
+from dhc_msgs_py.codecs import ActionMessage, CommMessage, EpisodeInfo, Sensing
+from dhc_ros.neighbours import select_neighbours
+from dhc_ros.policy import DHCPolicy
+from sim_world.heuristic import heuristic_maps
+from sim_world.observation import assemble, windows
+
+
+@dataclasses.dataclass
+class AgentConfig:
+    """Timing of one agent node (the checkpoint and id are node parameters of their own)."""
+
+    msg_timeout: float = dataclasses.field(
+        default=2.0, metadata={"help": "seconds to wait for a neighbour's message of a round before skipping it"}
+    )
+    suspect_grace: float = dataclasses.field(
+        default=0.05, metadata={"help": "seconds to wait for a neighbour that timed out before (until it speaks again)"}
+    )
+
+
+IDLE = 0
+
+
+class AgentCore:
+    """State of one agent across ticks and episodes. Times are caller-supplied seconds."""
+
+    def __init__(self, agent_id: int, policy: DHCPolicy, config: AgentConfig | None = None):
+        self.agent_id = agent_id
+        self.policy = policy
+        self.config = config or AgentConfig()
+        self.pending_policy: DHCPolicy | None = None  # swapped in at the next episode
+        self.episode: EpisodeInfo | None = None
+        self._heuristic: np.ndarray | None = None  # (4, H, W) for this agent's goal
+        self._waiting_sensing: Sensing | None = None  # a sensing that came before its announcement
+        self.hidden = policy.initial_hidden(1)[0]
+        self.tick: int | None = None  # tick being processed or last done
+        self.phase = IDLE  # 0 idle, r = waiting for round-r messages
+        self.message: np.ndarray | None = None
+        self.neighbours: list[int] = []
+        self._round_start = 0.0
+        self._buffer: OrderedDict[tuple[int, int, int], dict[int, np.ndarray]] = OrderedDict()
+        self.suspects: set[int] = set()
+        self._tick_counts = {"skipped": 0, "received": 0}
+        self._early: dict[int, int] = {}  # tick -> messages that came before its sensing
+        self.malformed_unreported = 0
+        self.counters = {"ticks": 0, "skipped": 0, "abandoned": 0, "stale": 0, "episodes": 0, "malformed": 0}
+
+    # ------------------------------------------------------------------ episode set-up
+
+    @property
+    def ready_episode(self) -> int:
+        """Episode this agent has its map, goal and heuristic for (-1: none)."""
+        return self.episode.episode if self.episode is not None and self._heuristic is not None else -1
+
+    def set_episode(self, info: EpisodeInfo, grid: np.ndarray, now: float) -> list:
+        """The world announced an episode and its map arrived: compute the own heuristic.
+
+        A different episode id always wins (a restarted world numbers from 0 again)."""
+        if info.num_agents <= self.agent_id:
+            raise ValueError(f"episode {info.episode} has {info.num_agents} agents; this is agent {self.agent_id}")
+        if self.episode is not None and info.episode == self.episode.episode and self._heuristic is not None:
+            return []
+        self.episode = info
+        self._heuristic = heuristic_maps(grid, info.goals[self.agent_id][None])[0]
+        self._start_episode()
+        pending, self._waiting_sensing = self._waiting_sensing, None
+        if pending is not None and pending.episode == info.episode:
+            return self.on_sensing(pending, now)
+        return []
+
+    def _start_episode(self) -> None:
+        if self.pending_policy is not None:
+            self.policy, self.pending_policy = self.pending_policy, None
+        self.hidden = self.policy.initial_hidden(1)[0]
+        self.tick = None
+        self.phase = IDLE
+        self.message = None
+        self.suspects.clear()
+        self._buffer.clear()
+        self._early.clear()
+        self.counters["episodes"] += 1
+
+    # ------------------------------------------------------------------ events
+
+    def on_sensing(self, s: Sensing, now: float) -> list:
+        """Start tick `s.tick`. Returns the messages to publish (CommMessage / ActionMessage)."""
+        if self.ready_episode != s.episode:
+            self._waiting_sensing = s  # its announcement or map is still on its way
+            return []
+        if self.tick is not None and s.tick <= self.tick:
+            self.counters["stale"] += 1
+            return []
+        if self.phase != IDLE:
+            self.counters["abandoned"] += 1  # the world resolved that tick without us
+            if self.message is not None:
+                self.hidden = self.message
+        self.tick = s.tick
+        self._tick_counts = {"skipped": 0, "received": 1 + self._early.pop(s.tick, 0)}
+        self._early = {t: c for t, c in self._early.items() if t > s.tick}
+        self._drop_old_buffers()
+        assert self._heuristic is not None
+        heuristic = windows(self._heuristic, s.position[None], self.policy.config.fov_radius)[0]
+        obs = assemble(s.window, heuristic)
+        self.message = self.policy.encode(obs, self.hidden)
+        self.neighbours = select_neighbours(s.others, self.policy.config.max_neighbours, self.policy.config.fov_radius)
+        return [self._open_round(1, now), *self._advance(now)]
+
+    def on_comm(self, m: CommMessage, now: float) -> list:
+        """A neighbour's message from the inbox (validated by the caller)."""
+        if self.episode is None or m.episode != self.episode.episode:
+            self.counters["stale"] += 1
+            return []
+        if self.tick is not None and (m.tick < self.tick or (m.tick == self.tick and self.phase == IDLE)):
+            self.counters["stale"] += 1
+            return []
+        slot = self._buffer.setdefault((m.episode, m.tick, m.round), {})
+        slot.setdefault(m.sender, m.vector)  # first copy wins
+        self.suspects.discard(m.sender)
+        if m.tick == self.tick:
+            self._tick_counts["received"] += 1
+        else:
+            self._early[m.tick] = self._early.get(m.tick, 0) + 1
+        while len(self._buffer) > 16:  # messages for ticks we will never run
+            self._buffer.popitem(last=False)
+        return self._advance(now) if self.phase != IDLE else []
+
+    def on_timer(self, now: float) -> list:
+        return self._advance(now) if self.phase != IDLE else []
+
+    def count_malformed(self) -> None:
+        self.counters["malformed"] += 1
+        self.malformed_unreported += 1
+
+    @property
+    def waiting(self) -> bool:
+        return self.phase != IDLE
+
+    def next_deadline(self) -> float | None:
+        """When a wait would give up on the missing neighbours (None: not waiting)."""
+        if self.phase == IDLE:
+            return None
+        missing = self._missing()
+        if not missing:
+            return None
+        return self._round_start + max(self._patience(j) for j in missing)
+
+    # ------------------------------------------------------------------ internals
+
+    def _patience(self, j: int) -> float:
+        return self.config.suspect_grace if j in self.suspects else self.config.msg_timeout
+
+    def _missing(self) -> list[int]:
+        got = self._buffer.get((self.episode.episode, self.tick, self.phase), {})  # type: ignore[union-attr]
+        return [j for j in self.neighbours if j not in got]
+
+    def _open_round(self, rnd: int, now: float) -> CommMessage:
+        self.phase = rnd
+        self._round_start = now
+        assert self.episode is not None and self.tick is not None and self.message is not None
+        return CommMessage(self.episode.episode, self.tick, rnd, self.agent_id, self.message)
+
+    def _advance(self, now: float) -> list:
+        out: list = []
+        assert self.episode is not None and self.tick is not None
+        while self.phase != IDLE:
+            missing = self._missing()
+            if missing and any(now < self._round_start + self._patience(j) for j in missing):
+                return out
+            got = self._buffer.get((self.episode.episode, self.tick, self.phase), {})
+            present = sorted(j for j in self.neighbours if j in got)
+            if missing:
+                self._tick_counts["skipped"] += len(missing)
+                self.counters["skipped"] += len(missing)
+                self.suspects.update(missing)
+            msgs = np.stack([got[j] for j in present]) if present else np.zeros((0, self.message.shape[0]), np.float32)
+            self.message = self.policy.comm_round(self.message, msgs)
+            if self.phase < self.policy.config.comm_rounds:
+                out.append(self._open_round(self.phase + 1, now))
+                continue
+            q = self.policy.q_values(self.message)
+            action = int(np.argmax(q))
+            self.hidden = self.message
+            self.phase = IDLE
+            self.counters["ticks"] += 1
+            out.append(
+                ActionMessage(
+                    self.episode.episode,
+                    self.tick,
+                    self.agent_id,
+                    action,
+                    skipped=self._tick_counts["skipped"],
+                    received=self._tick_counts["received"],
+                    malformed=self.malformed_unreported,
+                )
+            )
+            self.malformed_unreported = 0
+        return out
+
+    def _drop_old_buffers(self) -> None:
+        for key in [k for k in self._buffer if k[1] < (self.tick or 0)]:
+            del self._buffer[key]

@@ -1,0 +1,395 @@
+"""The world's episode loop, without ROS: announce, wait for the agents, tick, count, report.
+
+`WorldCore` is driven by events (an agent's readiness, an action, a comm message, a
+timer) and answers with what to publish, so `world_node` only adapts it to topics and a
+test can run it against in-memory agents. Per episode:
+
+1. announce: the map and the episode (id, step limit, map checksum, goals);
+2. join: wait until every agent that is not lost says it is ready for this episode and
+   linked (and the node sees it on its topics), or `join_timeout`;
+3. tick t: send each agent its own sensing, collect the actions of tick t; a missing
+   action after `action_timeout` is `stay` (counted) and its agent is marked lost: the
+   world stops waiting for it until it speaks again (a late action, or a restarted agent
+   answering a later sensing), so one dead agent costs one timeout, not one per tick;
+   resolve with the core's collision rules (`World.step`), repeat until solved or the
+   step limit;
+4. report: success, steps, every counter, and the trace (positions and actions).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from dhc_msgs_py.codecs import (
+    STATE_ALL_DONE,
+    STATE_EPISODE_DONE,
+    STATE_JOINING,
+    STATE_RUNNING,
+    ActionMessage,
+    CommMessage,
+    EpisodeInfo,
+    Ready,
+    Sensing,
+    Status,
+    map_crc32,
+)
+from dhc_ros.neighbours import SENSING_RADIUS, sensed_agents
+from sim_world.comm_relay import CommRelay
+from sim_world.instances import Instance, InstanceError, load_movingai, load_npz, random_instance
+from sim_world.observation import FOV_RADIUS
+from sim_world.world import World
+
+
+@dataclasses.dataclass
+class WorldConfig:
+    """The world node's settings (ROS parameters of `dhc-world`, flags of `dhc-launch`)."""
+
+    instances: str = dataclasses.field(default="", metadata={"help": "test-set .npz (maps, starts, goals)"})
+    index: int = dataclasses.field(default=0, metadata={"help": "first instance of the .npz to run"})
+    count: int = dataclasses.field(default=1, metadata={"help": "instances to run in a row (-1: to the end)"})
+    map: str = dataclasses.field(default="", metadata={"help": "MovingAI .map file (with scen)"})
+    scen: str = dataclasses.field(default="", metadata={"help": "MovingAI .scen file (with map)"})
+    random_seed: int = dataclasses.field(default=-1, metadata={"help": "seeded random instances (>= 0 to use)"})
+    agents: int = dataclasses.field(default=8, metadata={"help": "agents of random / MovingAI instances"})
+    size: int = dataclasses.field(default=20, metadata={"help": "side of random maps"})
+    density: float = dataclasses.field(default=0.3, metadata={"help": "obstacle density of random maps"})
+    max_steps: int = dataclasses.field(default=256, metadata={"help": "step limit of an episode"})
+    action_timeout: float = dataclasses.field(
+        default=10.0, metadata={"help": "seconds to wait for an agent's action; then it stays (counted)"}
+    )
+    join_timeout: float = dataclasses.field(
+        default=120.0, metadata={"help": "seconds to wait for every agent to be ready before an episode"}
+    )
+    tick_rate: float = dataclasses.field(default=0.0, metadata={"help": "most ticks per second (0: no cap)"})
+    result_path: str = dataclasses.field(default="", metadata={"help": "write the results as JSON here"})
+    trace: bool = dataclasses.field(default=True, metadata={"help": "include positions and actions in the JSON"})
+    comm_range: int = dataclasses.field(
+        default=FOV_RADIUS, metadata={"help": "radio range (Chebyshev cells) of the comm relay"}
+    )
+    drop_probability: float = dataclasses.field(
+        default=0.0, metadata={"help": "relay drops each delivery with this probability (fault test)"}
+    )
+    drop_seed: int = dataclasses.field(default=0, metadata={"help": "seed of the relay's drops"})
+    progress: bool = dataclasses.field(default=True, metadata={"help": "print progress lines"})
+
+    def validate(self) -> WorldConfig:
+        sources = [bool(self.instances), bool(self.map or self.scen), self.random_seed >= 0]
+        if sum(sources) != 1:
+            raise ValueError("give exactly one instance source: instances (.npz), map + scen, or random_seed >= 0")
+        if bool(self.map) != bool(self.scen):
+            raise ValueError("a MovingAI instance needs both map and scen")
+        for name in ("max_steps",):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("action_timeout", "join_timeout"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.tick_rate < 0:
+            raise ValueError(f"tick_rate must be >= 0, got {self.tick_rate}")
+        return self
+
+
+def load_instances(config: WorldConfig) -> list[Instance]:
+    """The instances a config names; all must have the same number of agents."""
+    config.validate()
+    if config.instances:
+        every = load_npz(config.instances)
+        if not 0 <= config.index < len(every):
+            raise InstanceError(f"{config.instances}: index {config.index} outside 0..{len(every) - 1}")
+        end = len(every) if config.count < 0 else config.index + config.count
+        chosen = every[config.index : end]
+    elif config.map:
+        chosen = [load_movingai(config.map, config.scen, config.agents)]
+    else:
+        rng = np.random.default_rng(config.random_seed)
+        count = max(config.count, 1)
+        chosen = [
+            random_instance(rng, config.size, config.agents, config.density, f"random_s{config.random_seed}[{i}]")
+            for i in range(count)
+        ]
+    if len({inst.num_agents for inst in chosen}) != 1:
+        raise InstanceError("all instances of one run must have the same number of agents")
+    return chosen
+
+
+def sensings(world: World, episode: int) -> list[Sensing]:
+    """Each agent's own sensing: its window, its position, the agents within Chebyshev 5."""
+    windows = world.sensing(FOV_RADIUS)
+    return [
+        Sensing(
+            episode,
+            world.tick,
+            i,
+            world.positions[i].copy(),
+            windows[i],
+            sensed_agents(world.positions, i, SENSING_RADIUS),
+        )
+        for i in range(world.num_agents)
+    ]
+
+
+class EpisodeStats:
+    """Every counter of one episode; `summary()` is its JSON."""
+
+    def __init__(self, n: int):
+        self.action_timeouts = [0] * n  # ticks the world waited the full action_timeout for the agent
+        self.missing_actions = [0] * n  # ticks without the agent's action (it stayed)
+        self.late_actions = [0] * n
+        self.duplicate_actions = [0] * n
+        self.rejoins = [0] * n
+        self.msg_timeouts = [0] * n  # neighbour messages the agent skipped (it reports them)
+        self.agent_malformed = [0] * n  # malformed messages the agent dropped (it reports them)
+        self.received = [0] * n  # messages the agent received (sensing + inbox), summed over ticks
+        self.reports = [0] * n  # actions received in time (ticks the agent reported)
+        self.absent_at_start: list[int] = []
+        self.malformed: dict[str, int] = {}  # topic -> malformed messages the world dropped
+        self.relay_start = {}
+        self.tick_times: list[float] = []
+        self.start = time.monotonic()
+
+
+class WorldCore:
+    """The episode loop. Outputs are tuples: ("map", grid), ("episode", EpisodeInfo),
+    ("sensing", agent, Sensing), ("inbox", receiver, raw message), ("status", Status),
+    ("result", summary dict), ("log", text)."""
+
+    def __init__(self, instances: list[Instance], config: WorldConfig, linked: Callable[[int], bool] | None = None):
+        if not instances:
+            raise ValueError("no instances to run")
+        self.instances = instances
+        self.config = config
+        self.num_agents = instances[0].num_agents
+        self.linked = linked or (lambda _i: True)
+        self.relay = CommRelay(config.comm_range, config.drop_probability, config.drop_seed)
+        self.ready: dict[int, Ready] = {}
+        self.lost = [False] * self.num_agents
+        self.results: list[dict] = []
+        self.episode = -1
+        self.state = STATE_JOINING
+        self.world: World | None = None
+        self.done = False
+        self._stats = EpisodeStats(self.num_agents)
+        self._trace_positions: list[np.ndarray] = []
+        self._trace_actions: list[np.ndarray] = []
+        self._actions: dict[int, int] = {}
+        self._phase_start = 0.0
+        self._next_tick_at: float | None = None
+        self._last_tick_start: float | None = None
+
+    # ------------------------------------------------------------------ events
+
+    def start(self, now: float) -> list:
+        return self._announce(0, now)
+
+    def on_ready(self, r: Ready, now: float) -> list:
+        if r.agent < self.num_agents:
+            self.ready[r.agent] = r
+        return self.poll(now)
+
+    def on_malformed(self, topic: str) -> None:
+        self._stats.malformed[topic] = self._stats.malformed.get(topic, 0) + 1
+
+    def on_comm(self, raw, m: CommMessage) -> list:
+        """Relay one agent's round message to the inboxes of the agents in range."""
+        return [("inbox", j, raw) for j in self.relay.route(m)]
+
+    def on_action(self, a: ActionMessage, now: float) -> list:
+        if self.world is None or a.episode != self.episode or a.agent >= self.num_agents:
+            return []
+        i = a.agent
+        if self.state != STATE_RUNNING or a.tick < self.world.tick:
+            self._stats.late_actions[i] += 1
+            self._mark_alive(i)
+            return []
+        if a.tick > self.world.tick:
+            return []  # cannot happen with an honest agent: it has not been told that tick
+        if i in self._actions:
+            self._stats.duplicate_actions[i] += 1
+            return []
+        self._mark_alive(i)
+        self._actions[i] = a.action
+        self._stats.msg_timeouts[i] += a.skipped
+        self._stats.agent_malformed[i] += a.malformed
+        self._stats.received[i] += a.received
+        self._stats.reports[i] += 1
+        if all(j in self._actions or self.lost[j] for j in range(self.num_agents)):
+            return self._resolve(now)
+        return []
+
+    def poll(self, now: float) -> list:
+        """Timer: readiness, action deadlines, the tick-rate cap."""
+        if self.done:
+            return []
+        if self.state == STATE_JOINING:
+            waiting = [i for i in range(self.num_agents) if not self.lost[i] and not self._is_ready(i)]
+            if not waiting:
+                return self._begin_tick(now)
+            if now - self._phase_start >= self.config.join_timeout:
+                for i in waiting:
+                    self.lost[i] = True
+                self._stats.absent_at_start = waiting
+                note = ("log", f"episode {self.episode}: agents {waiting} not ready, starting without them")
+                return [note, *self._begin_tick(now)]
+            return []
+        if self.state == STATE_RUNNING:
+            if self._next_tick_at is not None:
+                if now >= self._next_tick_at:
+                    return self._begin_tick(now)
+                return []
+            if now - self._phase_start >= self.config.action_timeout:
+                return self._resolve(now)
+        return []
+
+    def waiting_on(self) -> list[int]:
+        """Agents whose action of the current tick is still awaited."""
+        return [i for i in range(self.num_agents) if i not in self._actions and not self.lost[i]]
+
+    # ------------------------------------------------------------------ internals
+
+    def _is_ready(self, i: int) -> bool:
+        r = self.ready.get(i)
+        return r is not None and r.episode == self.episode and r.linked and self.linked(i)
+
+    def _mark_alive(self, i: int) -> None:
+        if self.lost[i]:
+            self.lost[i] = False
+            self._stats.rejoins[i] += 1
+
+    def _announce(self, episode: int, now: float) -> list:
+        self.episode = episode
+        inst = self.instances[episode]
+        self.world = World(inst, self.config.max_steps)
+        self.state = STATE_JOINING
+        self._phase_start = now
+        self._next_tick_at = None
+        self._stats = EpisodeStats(self.num_agents)
+        self._stats.relay_start = dataclasses.asdict(self.relay.counters)
+        self._trace_positions = [self.world.positions.copy()]
+        self._trace_actions = []
+        info = EpisodeInfo(episode, self.config.max_steps, map_crc32(inst.grid), inst.shape, inst.goals)
+        return [("map", inst.grid), ("episode", info), ("status", self._status()), *self.poll(now)]
+
+    def _status(self) -> Status:
+        assert self.world is not None
+        return Status(
+            self.episode,
+            self.world.tick,
+            self.config.max_steps,
+            int(self.world.on_goal().sum()),
+            self.state,
+            self.world.positions,
+        )
+
+    def _begin_tick(self, now: float) -> list:
+        assert self.world is not None
+        self.state = STATE_RUNNING
+        self._next_tick_at = None
+        self._actions = {}
+        self._phase_start = now
+        self._last_tick_start = now
+        self.relay.set_tick(self.episode, self.world.tick, self.world.positions)
+        out: list = [("sensing", s.agent, s) for s in sensings(self.world, self.episode)]
+        out.append(("status", self._status()))
+        return out
+
+    def _resolve(self, now: float) -> list:
+        assert self.world is not None
+        actions = np.zeros(self.num_agents, dtype=np.int64)
+        for i in range(self.num_agents):
+            if i in self._actions:
+                actions[i] = self._actions[i]
+            else:
+                self._stats.missing_actions[i] += 1
+                if not self.lost[i]:
+                    self._stats.action_timeouts[i] += 1
+                    self.lost[i] = True
+        self.world.step(actions)
+        self._stats.tick_times.append(now - self._phase_start)
+        self._trace_actions.append(actions)
+        self._trace_positions.append(self.world.positions.copy())
+        if self.world.finished:
+            return self._finish(now)
+        if self.config.tick_rate > 0 and self._last_tick_start is not None:
+            at = self._last_tick_start + 1.0 / self.config.tick_rate
+            if now < at:
+                self._next_tick_at = at
+                return [("status", self._status())]
+        return self._begin_tick(now)
+
+    def _finish(self, now: float) -> list:
+        assert self.world is not None
+        self.state = STATE_EPISODE_DONE
+        summary = self._summary(now)
+        self.results.append(summary)
+        out: list = [("status", self._status()), ("result", summary)]
+        if self.episode + 1 < len(self.instances):
+            return out + self._announce(self.episode + 1, now)
+        self.done = True
+        self.state = STATE_ALL_DONE
+        out.append(("status", self._status()))
+        return out
+
+    def _summary(self, now: float) -> dict:
+        assert self.world is not None
+        st = self._stats
+        wall = now - st.start
+        relay_now = dataclasses.asdict(self.relay.counters)
+        relay = {k: relay_now[k] - st.relay_start.get(k, 0) for k in relay_now}
+        reports = sum(st.reports)
+        ticks = self.world.tick
+        summary = {
+            "episode": self.episode,
+            "instance": self.instances[self.episode].name,
+            "agents": self.num_agents,
+            "success": bool(self.world.solved),
+            "steps": int(ticks),
+            "max_steps": self.config.max_steps,
+            "wall_s": round(wall, 4),
+            "ticks_per_s": round(ticks / wall, 3) if wall > 0 else None,
+            "tick_s_p50": round(float(np.percentile(st.tick_times, 50)), 5) if st.tick_times else None,
+            "tick_s_p99": round(float(np.percentile(st.tick_times, 99)), 5) if st.tick_times else None,
+            "action_timeouts": st.action_timeouts,
+            "missing_actions": st.missing_actions,
+            "late_actions": st.late_actions,
+            "duplicate_actions": st.duplicate_actions,
+            "rejoins": st.rejoins,
+            "absent_at_start": st.absent_at_start,
+            "msg_timeouts": st.msg_timeouts,
+            "agent_malformed": st.agent_malformed,
+            "malformed": dict(sorted(st.malformed.items())),
+            "relay": relay,
+            "messages_received_per_agent_tick": round(sum(st.received) / reports, 3) if reports else None,
+            "messages_received_max_agent_tick": (
+                round(max(r / max(k, 1) for r, k in zip(st.received, st.reports, strict=True)), 3) if reports else None
+            ),
+        }
+        if self.config.trace:
+            summary["positions"] = np.stack(self._trace_positions).tolist()
+            summary["actions"] = np.stack(self._trace_actions).tolist() if self._trace_actions else []
+        return summary
+
+
+def totals(results: list[dict]) -> dict:
+    """Counters summed over episodes (per-agent lists summed elementwise)."""
+    out: dict = {"episodes": len(results), "solved": sum(r["success"] for r in results)}
+    for key in (
+        "action_timeouts",
+        "missing_actions",
+        "late_actions",
+        "duplicate_actions",
+        "rejoins",
+        "msg_timeouts",
+        "agent_malformed",
+    ):
+        out[key] = int(sum(sum(r[key]) for r in results))
+    malformed: dict[str, int] = {}
+    for r in results:
+        for topic, c in r["malformed"].items():
+            malformed[topic] = malformed.get(topic, 0) + c
+    out["malformed"] = malformed
+    out["relay"] = {k: sum(r["relay"][k] for r in results) for k in results[0]["relay"]} if results else {}
+    return out
