@@ -186,7 +186,13 @@ def load_npz(path: str | os.PathLike, limit: int | None = None) -> list[Instance
         missing = [k for k in NPZ_KEYS if k not in data.files]
         if missing:
             raise InstanceError(f"{path}: missing key(s) {missing}; found {sorted(data.files)}")
-        maps, starts, goals = (data[k] for k in NPZ_KEYS)
+        arrays = []
+        for key in NPZ_KEYS:
+            try:
+                arrays.append(data[key])
+            except Exception as exc:  # object arrays (pickles) are refused; damaged members fail in zlib/zipfile
+                raise InstanceError(f"{path}: key '{key}' cannot be read ({exc})") from None
+        maps, starts, goals = arrays
     if maps.ndim != 3:
         raise InstanceError(f"{path}: 'maps' must be (N, H, W), got {maps.shape}")
     for key, arr in (("starts", starts), ("goals", goals)):
@@ -218,11 +224,20 @@ def save_npz(path: str | os.PathLike, instances: Sequence[Instance]) -> None:
 _PASSABLE = set(".GS")
 
 
+def _read_text(path: str | os.PathLike) -> str:
+    try:
+        with open(path, encoding="ascii") as f:
+            return f.read()
+    except FileNotFoundError:
+        raise InstanceError(f"{os.fspath(path)}: no such file") from None
+    except UnicodeDecodeError as exc:
+        raise InstanceError(f"{os.fspath(path)}: not an ASCII MovingAI file ({exc})") from None
+
+
 def load_movingai_map(path: str | os.PathLike) -> np.ndarray:
     """Obstacle grid of a MovingAI `.map` file."""
     path = os.fspath(path)
-    with open(path, encoding="ascii") as f:
-        lines = f.read().splitlines()
+    lines = _read_text(path).splitlines()
     header: dict[str, str] = {}
     i = 0
     while i < len(lines) and lines[i].strip() != "map":
@@ -248,18 +263,22 @@ def load_movingai(map_path: str | os.PathLike, scen_path: str | os.PathLike, num
     """
     grid = load_movingai_map(map_path)
     starts, goals = [], []
-    with open(scen_path, encoding="ascii") as f:
-        for lineno, line in enumerate(f, 1):
-            parts = line.split()
-            if not parts or parts[0] == "version":
-                continue
-            if len(parts) < 9:
-                raise InstanceError(f"{scen_path}:{lineno}: expected 9 columns, got {len(parts)}")
+    for lineno, line in enumerate(_read_text(scen_path).splitlines(), 1):
+        parts = line.split()
+        if not parts or parts[0] == "version":
+            continue
+        if len(parts) < 9:
+            raise InstanceError(f"{scen_path}:{lineno}: expected 9 columns, got {len(parts)}")
+        try:
             sx, sy, gx, gy = (int(v) for v in parts[4:8])
-            starts.append((sy, sx))
-            goals.append((gy, gx))
-            if num_agents is not None and len(starts) == num_agents:
-                break
+        except ValueError:
+            raise InstanceError(
+                f"{scen_path}:{lineno}: start x, start y, goal x, goal y must be integers, got {parts[4:8]}"
+            ) from None
+        starts.append((sy, sx))
+        goals.append((gy, gx))
+        if num_agents is not None and len(starts) == num_agents:
+            break
     if num_agents is not None and len(starts) < num_agents:
         raise InstanceError(f"{scen_path}: asked for {num_agents} agents, file has {len(starts)}")
     name = f"{os.path.basename(os.fspath(map_path))}+{os.path.basename(os.fspath(scen_path))}"

@@ -115,6 +115,9 @@ def test_npz_errors_name_file_and_key(tmp_path):
     np.savez(path, maps=maps, starts=starts, goals=bad_goal)
     with pytest.raises(InstanceError, match=r"bad\[1\]: agent 0 goal \(row 5, col 5\) is off the 5x5 map"):
         load_npz(path)
+    np.savez(path, maps=maps, starts=np.array([None, 1], dtype=object), goals=goals)
+    with pytest.raises(InstanceError, match=r"bad\.npz: key 'starts' cannot be read \(Object arrays"):
+        load_npz(path)  # a pickled array is refused, not unpickled
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
     with pytest.raises(InstanceError, match=r"junk\.npz: not a readable \.npz"):
         load_npz(tmp_path / "junk.npz")
@@ -180,6 +183,16 @@ def test_movingai_errors(tmp_path):
         tmp_path, rows, ["0\ttiny.map\t3\t2\t0\t0\t1\t1\t1.4"], header=["height 3", "width 3"]
     )
     with pytest.raises(InstanceError, match="expected 3 map rows of 3 characters"):
+        load_movingai(map_path, scen_path)
+    map_path, scen_path = write_movingai(tmp_path, rows, ["version 1", "0\ttiny.map\t3\t2\t0\tone\t1\t1\t1.4"])
+    with pytest.raises(InstanceError, match=r"tiny\.map\.scen:3: start x, start y, goal x, goal y must be integers"):
+        load_movingai(map_path, scen_path)
+    with pytest.raises(InstanceError, match=r"absent\.scen: no such file"):
+        load_movingai(map_path, tmp_path / "absent.scen")
+    with pytest.raises(InstanceError, match=r"absent\.map: no such file"):
+        load_movingai(tmp_path / "absent.map", scen_path)
+    scen_path.write_bytes("version 1\n0\tcarte\u00e9.map\t3\t2\t0\t0\t1\t1\t1.4\n".encode())
+    with pytest.raises(InstanceError, match=r"tiny\.map\.scen: not an ASCII MovingAI file"):
         load_movingai(map_path, scen_path)
     map_path, scen_path = write_movingai(tmp_path, ["..@", "..."], ["0\ttiny.map\t3\t2\t2\t0\t0\t0\t2"])
     with pytest.raises(InstanceError, match=r"agent 0 start \(row 0, col 2\) is on an obstacle"):
