@@ -26,6 +26,11 @@ class StepOutput:
     neighbours: np.ndarray  # (n, n) bool, [i, j] j talked to i
 
 
+def _f32(x) -> np.ndarray:
+    # Messages decoded from ROS or saved traces may be float64; the network is float32.
+    return np.ascontiguousarray(x, dtype=np.float32)
+
+
 def greedy(q: np.ndarray) -> np.ndarray:
     """argmax over the last axis; numpy returns the lowest index on ties, as the spec asks."""
     return np.argmax(q, axis=-1)
@@ -59,7 +64,7 @@ class DHCPolicy:
         """One tick for every agent: `obs (n, 6, k, k)`, `positions (n, 2)`, `hidden (n, D)`."""
         nbr = neighbour_mask(positions, self.config.max_neighbours, self.config.fov_radius)
         comm = torch.from_numpy(nbr | np.eye(len(nbr), dtype=bool))
-        q, e = self.net(torch.from_numpy(np.asarray(obs, dtype=np.float32)), torch.from_numpy(hidden), comm)
+        q, e = self.net(torch.from_numpy(np.asarray(obs, dtype=np.float32)), torch.from_numpy(_f32(hidden)), comm)
         q = q.numpy()
         return StepOutput(greedy(q), q, e.numpy(), nbr)
 
@@ -68,7 +73,9 @@ class DHCPolicy:
     @torch.inference_mode()
     def encode(self, obs: np.ndarray, hidden: np.ndarray) -> np.ndarray:
         """This tick's message `e (D,)` from the agent's `obs (6, k, k)` and previous `hidden (D,)`."""
-        e = self.net.encode(torch.from_numpy(np.asarray(obs, dtype=np.float32))[None], torch.from_numpy(hidden)[None])
+        e = self.net.encode(
+            torch.from_numpy(np.asarray(obs, dtype=np.float32))[None], torch.from_numpy(_f32(hidden))[None]
+        )
         return e[0].numpy()
 
     @torch.inference_mode()
@@ -78,7 +85,7 @@ class DHCPolicy:
         msgs = np.asarray(neighbour_messages, dtype=np.float32).reshape(-1, self.config.hidden_dim)
         if len(msgs) == 0:
             return np.asarray(own, dtype=np.float32)
-        return self.net.comm.round_one(torch.from_numpy(own), torch.from_numpy(msgs)).numpy()
+        return self.net.comm.round_one(torch.from_numpy(_f32(own)), torch.from_numpy(msgs)).numpy()
 
     @torch.inference_mode()
     def q_values(self, message: np.ndarray) -> np.ndarray:

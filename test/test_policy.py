@@ -118,3 +118,21 @@ def test_attention_masks_out_non_neighbours():
 def test_greedy_breaks_ties_to_the_lowest_action():
     assert greedy(np.array([[0.5, 1.0, 1.0, 0.2, 1.0]])).tolist() == [1]
     assert greedy(np.zeros((2, 5))).tolist() == [0, 0]
+
+
+def test_float64_and_list_inputs_are_accepted(paper_policy):
+    # Messages decoded from ROS or read from traces may arrive as float64 or lists.
+    rng = np.random.default_rng(2)
+    obs = (rng.random((2, 6, 9, 9)) < 0.3).astype(np.float32)
+    hidden = rng.standard_normal((2, 256)).astype(np.float32)
+    positions = np.array([[3, 3], [3, 4]])
+    ref = paper_policy.step(obs, positions, hidden)
+    out = paper_policy.step(obs.astype(np.float64), positions, hidden.astype(np.float64))
+    np.testing.assert_array_equal(out.q_values, ref.q_values)
+    e = paper_policy.encode(obs[0], hidden[0])
+    np.testing.assert_array_equal(paper_policy.encode(obs[0].astype(np.float64), hidden[0].tolist()), e)
+    nbr = hidden[1:]
+    np.testing.assert_array_equal(
+        paper_policy.comm_round(e.astype(np.float64), nbr.astype(np.float64)), paper_policy.comm_round(e, nbr)
+    )
+    np.testing.assert_array_equal(paper_policy.q_values(e.tolist()), paper_policy.q_values(e))
