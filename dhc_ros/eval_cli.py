@@ -2,7 +2,7 @@
 
     dhc-eval --checkpoint models/dhc_default.pt --instances SET.npz [SET2.npz ...]
              [--limit K] [--max-steps 256] [--workers W] [--json OUT] [--trace OUT.npz]
-             [--actions IN.npz] [--runtime centralized|ros]
+             [--actions IN.npz] [--runtime centralized|ros] [--plot OUT.png]
 
 Each instance starts from a fresh (zero) hidden state. Failures count as the step limit,
 as in the paper. `--actions` replays recorded `actions_{i}` through the world instead of a
@@ -178,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--trace", metavar="OUT.npz", help="write positions_{i} (T+1,n,2) and actions_{i} (T,n) per instance"
     )
+    p.add_argument(
+        "--plot", metavar="OUT.png", help="plot success rate and average step vs agents, with paper DHC and lower bound"
+    )
     p.add_argument("--actions", metavar="IN.npz", help="replay recorded actions_{i} instead of running a policy")
     p.add_argument(
         "--runtime",
@@ -232,6 +235,10 @@ def main(argv: list[str] | None = None) -> int:
         all_results.append(results)
 
     print(format_table(summaries))
+    if args.plot:
+        from dhc_ros.eval_plot import plot_summaries
+
+        plot_summaries(summaries, args.plot)
     if args.json:
         payload = summaries[0] if len(summaries) == 1 else {"sets": summaries}
         with open(args.json, "w") as f:
