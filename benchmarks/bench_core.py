@@ -8,7 +8,7 @@ Measures, on random maps of density 0.3 with 4, 16 and 64 agents:
   against the per-agent API (encode, 2 communication rounds, Q) run for every agent.
 Every pair is checked to agree before it is timed. Prints markdown tables.
 
-    .venv/bin/python benchmarks/bench_core.py [--repeats 5] [--quick]
+    .venv/bin/python benchmarks/bench_core.py [--repeats 5] [--quick] [--clock cpu|wall]
 """
 
 from __future__ import annotations
@@ -133,15 +133,29 @@ def per_agent_step(policy: DHCPolicy, obs, positions, hidden):
 # --------------------------------------------------------------------------- timing
 
 
+# CPU time of this process by default: on a shared machine other processes' load would
+# otherwise inflate both columns by different amounts. Everything timed runs on one thread.
+CLOCKS = {"cpu": time.process_time, "wall": time.perf_counter}
+clock = CLOCKS["cpu"]
+
+
 def timed(fn, repeats: int, inner: int = 1) -> float:
     """Median seconds of one call over `repeats` rounds of `inner` calls."""
     samples = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = clock()
         for _ in range(inner):
             fn()
-        samples.append((time.perf_counter() - start) / inner)
+        samples.append((clock() - start) / inner)
     return statistics.median(samples)
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
 
 
 def ms(seconds: float) -> str:
@@ -245,13 +259,19 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5, help="timing rounds per measurement (median reported)")
     parser.add_argument("--quick", action="store_true", help="40x40 only, 2 repeats: a smoke run")
+    parser.add_argument(
+        "--clock", choices=sorted(CLOCKS), default="cpu", help="cpu: this process's CPU time; wall: elapsed time"
+    )
     args = parser.parse_args(argv)
+    global clock
+    clock = CLOCKS[args.clock]
     sizes = (40,) if args.quick else (40, 80)
     repeats = 2 if args.quick else args.repeats
     counts = (4, 16, 64)
     print(
         f"Python {platform.python_version()}, numpy {np.__version__}, torch {torch.__version__}, "
-        f"{platform.processor() or platform.machine()}; medians of {repeats} rounds; all pairs checked equal.\n"
+        f"{cpu_name()}; {args.clock} time, medians of {repeats} rounds; "
+        "every fast/baseline pair checked equal before timing.\n"
     )
     print("### Heuristic channels (density 0.3)\n")
     print(bench_heuristic(sizes, counts, repeats) + "\n")
