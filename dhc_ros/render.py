@@ -294,8 +294,8 @@ class Renderer:
 
 
 def mp4_available() -> bool:
-    """Whether imageio can write MP4 here (its ffmpeg plugin, or PyAV)."""
-    return any(importlib.util.find_spec(m) is not None for m in ("imageio_ffmpeg", "av"))
+    """Whether imageio's ffmpeg plugin (the `imageio-ffmpeg` package, which bundles ffmpeg) is installed."""
+    return importlib.util.find_spec("imageio_ffmpeg") is not None
 
 
 def check_animation_path(path: str) -> str:

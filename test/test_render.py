@@ -126,6 +126,18 @@ def test_mp4_without_ffmpeg_says_use_gif(small_run, tmp_path):
     assert not (tmp_path / "x.mp4").exists()
 
 
+@pytest.mark.skipif(not mp4_available(), reason="imageio-ffmpeg is not installed")
+def test_mp4_when_ffmpeg_is_installed(small_run, tmp_path):
+    import imageio.v2 as imageio
+
+    set_path, trace_path, _, results = small_run
+    mp4 = tmp_path / "run.mp4"
+    main([str(trace_path), "--instances", str(set_path), "--out", str(mp4), "--cell", "12"])
+    with imageio.get_reader(mp4) as reader:
+        assert reader.count_frames() == results[0].steps + 1
+        assert reader.get_meta_data()["size"][0] == 12 * 12
+
+
 def test_80x80_with_64_agents(tmp_path):
     inst = random_instance(5, 80, 64, 0.3)
     rng = np.random.default_rng(0)
