@@ -98,7 +98,6 @@ def test_no_neighbour_keeps_its_message(paper_policy):
 
 def test_attention_masks_out_non_neighbours():
     # Batched over a group, an agent's result depends only on itself and its neighbours.
-    torch.manual_seed(0)
     policy = DHCPolicy.untrained(seed=1, config=SMALL_CONFIG)
     rng = np.random.default_rng(1)
     obs = (rng.random((3, 6, 9, 9)) < 0.3).astype(np.float32)
