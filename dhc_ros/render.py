@@ -178,7 +178,7 @@ class Renderer:
 
     def __init__(self, run: Run, cell: int | None = None, tail: int | None = None):
         self.run = run.validate()
-        self.cell = c = int(cell) if cell else auto_cell(run.grid.shape)
+        self.cell = c = int(cell) if cell is not None else auto_cell(run.grid.shape)
         if c < 2:
             raise RenderError(f"--cell must be >= 2 pixels, got {c}")
         self.tail = tail
