@@ -1,0 +1,177 @@
+"""Demonstrations for imitation: what agents saw, whom they talked to, and what the planner did.
+
+A `Demo` is one episode from every agent's perspective at once: per tick the `(n, 6, 9, 9)`
+observations, the spec's communication mask (neighbours plus the diagonal) and each
+agent's label, the planner's action from that state. Two sources:
+
+- `expert_demo`: the planner's own plan, executed from the start (behaviour cloning);
+- `dagger_demo`: the learner's greedy policy drives the world and every visited state is
+  labelled with the planner's next action from there (DAgger), so the data covers the
+  states a decentralised policy actually reaches, such as near-deadlocks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from dhc_ros.neighbours import neighbour_mask
+from dhc_ros.network import DHCNet
+from dhc_ros.policy import greedy
+from dhc_ros.training.planner import Plan, PlannerConfig, plan
+from sim_world.collisions import tick
+from sim_world.heuristic import bfs_distances, heuristic_channels
+from sim_world.instances import Instance, InstanceError, random_instance
+from sim_world.observation import observe
+
+NO_LABEL = -1
+GAMMA = 0.99
+
+
+@dataclasses.dataclass
+class Demo:
+    """One episode, all agents: `obs (T, n, 6, k, k)` uint8, `comm (T, n, n)` bool incl. diagonal,
+    `labels (T, n)` int64 (`NO_LABEL` where the planner had no answer), `returns (T, n)` float32
+    discounted return of the labelled action under the spec's rewards (NaN where unknown)."""
+
+    obs: np.ndarray
+    comm: np.ndarray
+    labels: np.ndarray
+    returns: np.ndarray
+    source: str
+
+    @property
+    def length(self) -> int:
+        return int(self.labels.shape[0])
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.labels.shape[1])
+
+
+@dataclasses.dataclass
+class InstanceSampler:
+    """Random training instances: sizes, the spec's triangular density, agent counts ramping up."""
+
+    sizes: tuple[int, ...] = (10, 15, 20, 25, 30, 35, 40)
+    size_weights: tuple[float, ...] = (1, 1, 1, 1, 1, 1, 6)
+    density_mode: float = 0.33
+    density_max: float = 0.5
+    agents_per_cell: float = 1 / 12  # at most one agent per this many cells of the map
+
+    def sample(self, rng: np.random.Generator, max_agents: int) -> Instance:
+        w = np.asarray(self.size_weights, dtype=float)
+        for _ in range(20):
+            size = int(rng.choice(self.sizes, p=w / w.sum()))
+            density = float(rng.triangular(0.0, self.density_mode, self.density_max))
+            cap = max(1, min(max_agents, int(size * size * self.agents_per_cell)))
+            n = int(rng.integers(1, cap + 1))
+            try:
+                return random_instance(rng, size, n, density, max_tries=5)
+            except InstanceError:
+                continue
+        return random_instance(rng, 10, 1, 0.1)
+
+
+def comm_mask(positions: np.ndarray, k: int = 2, radius: int = 4) -> np.ndarray:
+    """The spec's neighbour relation with the diagonal, as the network's attention mask."""
+    return neighbour_mask(positions, k, radius) | np.eye(len(positions), dtype=bool)
+
+
+def discounted_returns(rewards: np.ndarray, gamma: float = GAMMA) -> np.ndarray:
+    """`(T, n)` returns of `(T, n)` rewards of an episode that ends after the last tick."""
+    out = np.zeros_like(rewards, dtype=np.float32)
+    acc = np.zeros(rewards.shape[1], dtype=np.float32)
+    for t in range(len(rewards) - 1, -1, -1):
+        acc = rewards[t] + gamma * acc
+        out[t] = acc
+    return out
+
+
+def expert_demo(instance: Instance, rng: np.random.Generator, planner: PlannerConfig | None = None) -> Demo | None:
+    """The planner's solution of `instance` as a demonstration (None when it finds none)."""
+    dist = bfs_distances(instance.grid, instance.goals)
+    sol: Plan | None = plan(instance.grid, instance.starts, instance.goals, planner, rng, dist=dist)
+    if sol is None or sol.makespan == 0:
+        return None
+    heur = heuristic_channels(dist)
+    positions = instance.starts.copy()
+    obs, comm, rewards = [], [], []
+    for t in range(sol.makespan):
+        obs.append(observe(instance.grid, positions, heur).astype(np.uint8))
+        comm.append(comm_mask(positions))
+        result = tick(instance.grid, positions, sol.actions[t], instance.goals)
+        if result.collided.any() or not (result.positions == sol.positions[t + 1]).all():
+            raise RuntimeError(f"{instance.name}: plan does not execute as planned at tick {t}")
+        rewards.append(result.rewards)
+        positions = result.positions
+    return Demo(
+        np.stack(obs),
+        np.stack(comm),
+        sol.actions.copy(),
+        discounted_returns(np.stack(rewards)),
+        "expert",
+    )
+
+
+@torch.no_grad()
+def dagger_demo(
+    net: DHCNet,
+    instance: Instance,
+    rng: np.random.Generator,
+    planner: PlannerConfig | None = None,
+    max_steps: int = 256,
+    epsilon: float = 0.0,
+) -> tuple[Demo | None, bool, int]:
+    """Roll out the greedy policy (each agent random with prob. `epsilon`) and label every state
+    with the planner's next action from there. Returns (demo, solved, steps).
+
+    The plan is only recomputed when the agents left it: while they follow it, its rest is
+    still a valid plan from the current state.
+    """
+    planner = planner or PlannerConfig()
+    grid, goals = instance.grid, instance.goals
+    dist = bfs_distances(grid, goals)
+    heur = heuristic_channels(dist)
+    n = instance.num_agents
+    positions = instance.starts.copy()
+    hidden = net.initial_hidden(n)
+    obs_l, comm_l, labels_l = [], [], []
+    current: Plan | None = None
+    offset = 0
+    solved = False
+    steps = 0
+    for t in range(max_steps):
+        if (positions == goals).all():
+            solved = True
+            break
+        if current is None or offset >= current.makespan or not (current.positions[offset] == positions).all():
+            remaining = PlannerConfig(max(1, max_steps - t), planner.restarts, planner.max_expansions)
+            current = plan(grid, positions, goals, remaining, rng, dist=dist)
+            offset = 0
+        label = current.actions[offset] if current is not None and current.makespan > 0 else None
+        obs = observe(grid, positions, heur)
+        comm = comm_mask(positions)
+        q, hidden = net(torch.from_numpy(obs), hidden, torch.from_numpy(comm))
+        act = greedy(q.numpy())
+        if epsilon > 0:
+            explore = rng.random(n) < epsilon
+            act = np.where(explore, rng.integers(0, 5, n), act)
+        obs_l.append(obs.astype(np.uint8))
+        comm_l.append(comm)
+        labels_l.append(label if label is not None else np.full(n, NO_LABEL, dtype=np.int64))
+        positions = tick(grid, positions, act, goals).positions
+        offset += 1
+        steps = t + 1
+    else:
+        solved = bool((positions == goals).all())
+    if not labels_l:
+        return None, solved, steps
+    labels = np.stack(labels_l).astype(np.int64)
+    return (
+        Demo(np.stack(obs_l), np.stack(comm_l), labels, np.full(labels.shape, np.nan, np.float32), "dagger"),
+        solved,
+        steps,
+    )

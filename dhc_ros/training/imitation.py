@@ -1,0 +1,502 @@
+"""Imitation pre-training of the DHC network from planner demonstrations (BC + DAgger).
+
+An update is one optimizer step (one chunk of one batch).
+
+The network runs through whole episodes tick by tick, all agents of an episode together,
+with its GRU hidden state and the spec's communication (neighbours plus the diagonal) as
+at test time. Several episodes form one batch as a single group whose attention mask is
+block-diagonal, so agents of different episodes never talk. Gradients flow back through
+`chunk` ticks (truncated BPTT); the hidden state carries on, detached, across chunks.
+
+Loss: cross-entropy with the Q-values as logits, so argmax Q is the imitated action, plus
+a small Huber term pulling Q of the demonstrated action towards its discounted return under
+the spec's rewards (cross-entropy alone leaves the value's offset free), so Q stays on the
+scale DQN fine-tuning expects.
+
+Data: a buffer of recent demonstrations, refreshed continually. New episodes are the
+planner's plans (behaviour cloning) and, once `dagger_start` updates have passed, a growing
+share of DAgger episodes: the current policy drives, the planner labels every visited state.
+
+Usage:
+    python -m dhc_ros.training.imitation --run-dir runs/imitation_x [--flags]
+    python -m dhc_ros.training.imitation --resume runs/imitation_x [--max-hours H]
+A run folder holds config.json, metrics.csv, latest.pt (resumable: optimizer, counters,
+random states), best.pt (best evaluation so far) and log.txt when started detached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import dataclasses
+import json
+import os
+import random
+import shutil
+import sys
+import time
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from dhc_ros.checkpoint import load_checkpoint, read_checkpoint_file, save_checkpoint
+from dhc_ros.network import DHCNet, NetConfig
+from dhc_ros.policy import DHCPolicy
+from dhc_ros.runner import run_episode
+from dhc_ros.training.demos import NO_LABEL, Demo, InstanceSampler, dagger_demo, expert_demo
+from dhc_ros.training.planner import PlannerConfig
+from sim_world.instances import Instance, load_npz
+
+TESTSETS = "/work/shared/data/dhc_testsets"
+
+
+def _f(default, help_text):
+    return dataclasses.field(default=default, metadata={"help": help_text})
+
+
+@dataclasses.dataclass
+class ImitationConfig:
+    """Everything a run needs; stored as config.json in the run folder."""
+
+    run_dir: str = _f("runs/imitation_default", "run folder (config, metrics, checkpoints)")
+    seed: int = _f(0, "random seed")
+    # architecture
+    cnn_channels: int = _f(64, "conv encoder channels (paper: 128)")
+    hidden_dim: int = _f(256, "GRU hidden size = message size (paper: 256)")
+    head_dim: int = _f(64, "attention head size (paper: 64)")
+    res_blocks: int = _f(3, "residual blocks (paper: 3)")
+    # optimisation
+    lr: float = _f(1e-3, "Adam learning rate")
+    lr_final: float = _f(1e-4, "learning rate reached at lr_decay_updates (cosine)")
+    lr_decay_updates: int = _f(20000, "updates over which the learning rate decays")
+    grad_clip: float = _f(40.0, "gradient norm clip")
+    td_weight: float = _f(0.1, "weight of the Huber term on Q(s, a_demo) vs the demo's return")
+    batch_agents: int = _f(32, "agents per batch (episodes are added until this many)")
+    chunk: int = _f(16, "ticks per gradient step (truncated BPTT length)")
+    # data
+    buffer_samples: int = _f(150000, "agent-ticks of demonstrations kept for sampling (oldest dropped)")
+    reuse: float = _f(2.0, "trained agent-ticks per generated agent-tick (new data keeps this ratio)")
+    warmup_samples: int = _f(20000, "agent-ticks generated before the first update")
+    sizes: str = _f("10,15,20,25,30,35,40", "map sizes of training instances (comma-separated)")
+    size_weights: str = _f("1,1,1,1,1,1,6", "relative frequency of each size (the test sets are 40x40)")
+    agents_start: int = _f(4, "most agents per training instance at the start")
+    agents_end: int = _f(40, "most agents per training instance after the ramp")
+    agents_ramp_updates: int = _f(3000, "updates over which the most agents grows")
+    dagger_start: int = _f(1500, "updates before DAgger episodes start")
+    dagger_ramp_updates: int = _f(2000, "updates over which the DAgger share grows to dagger_frac")
+    dagger_frac: float = _f(0.5, "final share of new episodes that are DAgger rollouts")
+    dagger_epsilon: float = _f(0.02, "per-agent random-action probability in DAgger rollouts")
+    dagger_max_steps: int = _f(200, "tick limit of DAgger rollouts")
+    planner_restarts: int = _f(10, "priority orders the planner tries")
+    planner_expansions: int = _f(20000, "A* expansions per agent before the planner gives up on an order")
+    # bookkeeping
+    max_updates: int = _f(10**9, "stop after this many updates in total")
+    max_hours: float = _f(1e9, "stop after this many hours of this process")
+    log_seconds: float = _f(60.0, "seconds between metric rows")
+    checkpoint_seconds: float = _f(300.0, "seconds between resumable checkpoints")
+    eval_seconds: float = _f(900.0, "seconds between evaluations (0: never)")
+    eval_sets: str = _f("4,8,16", "agent counts of the shared 40x40 test sets to evaluate on")
+    eval_instances: int = _f(20, "instances per test set in evaluations")
+    eval_dir: str = _f(TESTSETS, "folder of the shared test sets")
+    export_best: str = _f("", "copy the best checkpoint here as well (e.g. models/dhc_default.pt)")
+
+    def net_config(self) -> NetConfig:
+        return NetConfig(
+            cnn_channels=self.cnn_channels,
+            hidden_dim=self.hidden_dim,
+            head_dim=self.head_dim,
+            res_blocks=self.res_blocks,
+        )
+
+    def planner_config(self) -> PlannerConfig:
+        return PlannerConfig(256, self.planner_restarts, self.planner_expansions)
+
+
+METRIC_FIELDS = [
+    "update",
+    "samples",
+    "episodes",
+    "wall_s",
+    "loss",
+    "ce",
+    "td",
+    "accuracy",
+    "lr",
+    "max_agents",
+    "dagger_share",
+    "dagger_success",
+    "eval_success",
+    "eval_avg_steps",
+    "eval_detail",
+]
+
+
+# --------------------------------------------------------------------------- batches
+
+
+def block_mask(masks: list[np.ndarray]) -> np.ndarray:
+    """Block-diagonal `(N, N)` of per-episode `(n_e, n_e)` masks."""
+    total = sum(m.shape[0] for m in masks)
+    out = np.zeros((total, total), dtype=bool)
+    o = 0
+    for m in masks:
+        k = m.shape[0]
+        out[o : o + k, o : o + k] = m
+        o += k
+    return out
+
+
+def train_batch(
+    net: DHCNet, opt: torch.optim.Optimizer, demos: list[Demo], config: ImitationConfig
+) -> dict[str, float]:
+    """Run `demos` together through time, one optimizer step per chunk. Returns mean metrics."""
+    sizes = [d.num_agents for d in demos]
+    hidden = [torch.zeros(n, config.hidden_dim) for n in sizes]
+    longest = max(d.length for d in demos)
+    totals = collections.Counter()
+    for start in range(0, longest, config.chunk):
+        active = [i for i, d in enumerate(demos) if d.length > start]
+        h = torch.cat([hidden[i] for i in active])
+        stop = min(start + config.chunk, longest)
+        ce_sum = td_sum = torch.zeros(())
+        count = correct = td_count = 0
+        for t in range(start, stop):
+            obs, masks, labels, rets = [], [], [], []
+            for i in active:
+                d = demos[i]
+                tt = min(t, d.length - 1)  # an episode that ended repeats its last tick, unlabelled
+                obs.append(d.obs[tt])
+                masks.append(d.comm[tt])
+                labels.append(d.labels[tt] if t < d.length else np.full(d.num_agents, NO_LABEL))
+                rets.append(d.returns[tt] if t < d.length else np.full(d.num_agents, np.nan, np.float32))
+            q, h = net(torch.from_numpy(np.concatenate(obs).astype(np.float32)), h, torch.from_numpy(block_mask(masks)))
+            lab = torch.from_numpy(np.concatenate(labels))
+            ret = torch.from_numpy(np.concatenate(rets))
+            valid = lab != NO_LABEL
+            if valid.any():
+                qv, lv = q[valid], lab[valid]
+                ce_sum = ce_sum + F.cross_entropy(qv, lv, reduction="sum")
+                correct += int((qv.argmax(-1) == lv).sum())
+                count += int(valid.sum())
+                has_ret = torch.isfinite(ret[valid])
+                if has_ret.any():
+                    q_demo = qv.gather(1, lv[:, None])[:, 0][has_ret]
+                    td_sum = td_sum + F.smooth_l1_loss(q_demo, ret[valid][has_ret], reduction="sum")
+                    td_count += int(has_ret.sum())
+        if count:
+            ce = ce_sum / count
+            td = td_sum / max(td_count, 1)
+            loss = ce + config.td_weight * td
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
+            opt.step()
+            totals["loss"] += float(loss.detach()) * count
+            totals["ce"] += float(ce.detach()) * count
+            totals["td"] += float(td.detach()) * count
+            totals["correct"] += correct
+            totals["count"] += count
+            totals["steps"] += 1
+        h = h.detach()
+        o = 0
+        for i in active:
+            hidden[i] = h[o : o + sizes[i]]
+            o += sizes[i]
+    c = max(totals["count"], 1)
+    return {
+        "loss": totals["loss"] / c,
+        "ce": totals["ce"] / c,
+        "td": totals["td"] / c,
+        "accuracy": totals["correct"] / c,
+        "samples": totals["count"],
+        "steps": totals["steps"],
+    }
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+@torch.no_grad()
+def imitation_accuracy(net: DHCNet, demos: list[Demo]) -> float:
+    """Share of labelled agent-ticks where argmax Q is the demonstrated action (teacher-forced states)."""
+    correct = count = 0
+    for d in demos:
+        h = net.initial_hidden(d.num_agents)
+        for t in range(d.length):
+            q, h = net(torch.from_numpy(d.obs[t].astype(np.float32)), h, torch.from_numpy(d.comm[t]))
+            valid = d.labels[t] != NO_LABEL
+            correct += int((q.argmax(-1).numpy() == d.labels[t])[valid].sum())
+            count += int(valid.sum())
+    return correct / max(count, 1)
+
+
+def load_eval_sets(config: ImitationConfig) -> dict[int, list[Instance]]:
+    sets = {}
+    for part in config.eval_sets.split(","):
+        if part.strip():
+            n = int(part)
+            path = os.path.join(config.eval_dir, f"40x40_{n}agents_0.3density.npz")
+            sets[n] = load_npz(path, limit=config.eval_instances)
+    return sets
+
+
+def evaluate(net: DHCNet, sets: dict[int, list[Instance]], max_steps: int = 256) -> dict[int, tuple[float, float]]:
+    """Success rate and average steps (failures count as `max_steps`) per agent count."""
+    net.eval()
+    policy = DHCPolicy(net)
+    out = {}
+    for n, instances in sets.items():
+        results = [run_episode(policy, inst, max_steps) for inst in instances]
+        out[n] = (float(np.mean([r.success for r in results])), float(np.mean([r.steps for r in results])))
+    net.train()
+    return out
+
+
+def eval_score(figures: dict[int, tuple[float, float]]) -> float:
+    """Higher is better: mean success, then fewer steps."""
+    if not figures:
+        return 0.0
+    return float(np.mean([s for s, _ in figures.values()]) - 1e-4 * np.mean([a for _, a in figures.values()]))
+
+
+# --------------------------------------------------------------------------- the run
+
+
+class Trainer:
+    """State of one imitation run; `run()` trains until a budget ends."""
+
+    def __init__(self, config: ImitationConfig, resume: bool = False):
+        self.config = config
+        os.makedirs(config.run_dir, exist_ok=True)
+        self.latest_path = os.path.join(config.run_dir, "latest.pt")
+        self.best_path = os.path.join(config.run_dir, "best.pt")
+        self.metrics_path = os.path.join(config.run_dir, "metrics.csv")
+        self.counters = {"update": 0, "samples": 0, "episodes": 0, "wall_s": 0.0, "best_score": -1.0}
+        self.best_figures: dict = {}
+        self.np_rng = np.random.default_rng(config.seed)
+        torch.manual_seed(config.seed)
+        random.seed(config.seed)
+        self.net = DHCNet(config.net_config())
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=config.lr)
+        if resume:
+            self._restore()
+        with open(os.path.join(config.run_dir, "config.json"), "w") as f:
+            json.dump(dataclasses.asdict(config), f, indent=2)
+        self.buffer: collections.deque[Demo] = collections.deque()
+        self.buffer_size = 0
+        self.sampler = InstanceSampler(
+            sizes=tuple(int(v) for v in config.sizes.split(",")),
+            size_weights=tuple(float(v) for v in config.size_weights.split(",")),
+        )
+        self.planner = config.planner_config()
+        self.dagger_results: collections.deque[bool] = collections.deque(maxlen=50)
+        self.generated = 0  # agent-ticks generated by this process
+        self.trained = 0  # agent-ticks trained by this process
+
+    # ---- schedules
+
+    def max_agents(self) -> int:
+        c = self.config
+        frac = min(1.0, self.counters["update"] / max(1, c.agents_ramp_updates))
+        return round(c.agents_start + frac * (c.agents_end - c.agents_start))
+
+    def dagger_share(self) -> float:
+        c = self.config
+        u = self.counters["update"] - c.dagger_start
+        if u < 0 or c.dagger_frac <= 0:
+            return 0.0
+        return c.dagger_frac * min(1.0, u / max(1, c.dagger_ramp_updates))
+
+    def lr(self) -> float:
+        c = self.config
+        frac = min(1.0, self.counters["update"] / max(1, c.lr_decay_updates))
+        return float(c.lr_final + 0.5 * (c.lr - c.lr_final) * (1 + np.cos(np.pi * frac)))
+
+    # ---- data
+
+    def new_demo(self) -> None:
+        inst = self.sampler.sample(self.np_rng, self.max_agents())
+        if self.np_rng.random() < self.dagger_share():
+            self.net.eval()
+            demo, solved, _ = dagger_demo(
+                self.net,
+                inst,
+                self.np_rng,
+                self.planner,
+                self.config.dagger_max_steps,
+                self.config.dagger_epsilon,
+            )
+            self.net.train()
+            self.dagger_results.append(solved)
+        else:
+            demo = expert_demo(inst, self.np_rng, self.planner)
+        if demo is not None and (demo.labels != NO_LABEL).any():
+            self.buffer.append(demo)
+            size = demo.length * demo.num_agents
+            self.buffer_size += size
+            self.generated += size
+            self.counters["episodes"] += 1
+            while self.buffer_size > self.config.buffer_samples and len(self.buffer) > 1:
+                old = self.buffer.popleft()
+                self.buffer_size -= old.length * old.num_agents
+
+    def sample_batch(self) -> list[Demo]:
+        chosen, agents = [], 0
+        while agents < self.config.batch_agents:
+            d = self.buffer[int(self.np_rng.integers(len(self.buffer)))]
+            chosen.append(d)
+            agents += d.num_agents
+        return chosen
+
+    # ---- checkpoints
+
+    def _metadata(self) -> dict:
+        c = self.config
+        return {
+            "method": "imitation (behaviour cloning + DAgger) of a prioritized space-time A* planner",
+            "trainer": "dhc_ros.training.imitation",
+            "updates": self.counters["update"],
+            "samples": self.counters["samples"],
+            "episodes": self.counters["episodes"],
+            "wall_hours": round(self.counters["wall_s"] / 3600, 3),
+            "run_dir": c.run_dir,
+            "eval": {str(k): list(v) for k, v in self.best_figures.items()},
+        }
+
+    def save(self, path: str) -> None:
+        save_checkpoint(
+            path,
+            self.net,
+            self._metadata(),
+            optimizer=self.opt.state_dict(),
+            counters=dict(self.counters),
+            best_figures={str(k): list(v) for k, v in self.best_figures.items()},
+            np_rng=self.np_rng.bit_generator.state,
+            torch_rng=torch.get_rng_state(),
+        )
+
+    def _restore(self) -> None:
+        raw = read_checkpoint_file(self.latest_path)
+        ckpt = load_checkpoint(self.latest_path, expect=self.config.net_config())
+        self.net.load_state_dict(ckpt.net.state_dict())
+        self.net.train()
+        self.opt.load_state_dict(raw["optimizer"])
+        self.counters.update(raw["counters"])
+        self.best_figures = {int(k): tuple(v) for k, v in raw.get("best_figures", {}).items()}
+        self.np_rng.bit_generator.state = raw["np_rng"]
+        torch.set_rng_state(raw["torch_rng"])
+
+    # ---- metrics
+
+    def write_row(self, row: dict) -> None:
+        new = not os.path.exists(self.metrics_path)
+        with open(self.metrics_path, "a", newline="") as f:
+            w = csv.DictWriter(f, METRIC_FIELDS)
+            if new:
+                w.writeheader()
+            w.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
+
+    def run(self, eval_sets: dict[int, list[Instance]] | None = None) -> dict:
+        c = self.config
+        if eval_sets is None:
+            eval_sets = load_eval_sets(c) if c.eval_seconds > 0 else {}
+        began = time.time()
+        wall0 = self.counters["wall_s"]
+        last_log = last_ckpt = last_eval = time.time()
+        window = collections.Counter()
+        last = {}
+        while self.buffer_size < min(c.warmup_samples, c.buffer_samples):
+            self.new_demo()
+        while self.counters["update"] < c.max_updates and time.time() - began < c.max_hours * 3600:
+            while self.generated * c.reuse < self.trained:
+                self.new_demo()
+            for group in self.opt.param_groups:
+                group["lr"] = self.lr()
+            stats = train_batch(self.net, self.opt, self.sample_batch(), c)
+            self.counters["update"] += stats["steps"]
+            self.counters["samples"] += stats["samples"]
+            self.trained += stats["samples"]
+            self.counters["wall_s"] = wall0 + time.time() - began
+            for k in ("loss", "ce", "td"):
+                window[k] += stats[k] * stats["samples"]
+            window["correct"] += stats["accuracy"] * stats["samples"]
+            window["count"] += stats["samples"]
+            now = time.time()
+            do_eval = bool(eval_sets) and c.eval_seconds > 0 and now - last_eval >= c.eval_seconds
+            if now - last_log >= c.log_seconds or do_eval or self.counters["update"] >= c.max_updates:
+                n = max(window["count"], 1)
+                last = {
+                    **{k: self.counters[k] for k in ("update", "samples", "episodes")},
+                    "wall_s": round(self.counters["wall_s"], 1),
+                    "loss": round(window["loss"] / n, 4),
+                    "ce": round(window["ce"] / n, 4),
+                    "td": round(window["td"] / n, 4),
+                    "accuracy": round(window["correct"] / n, 4),
+                    "lr": f"{self.lr():.2e}",
+                    "max_agents": self.max_agents(),
+                    "dagger_share": round(self.dagger_share(), 3),
+                    "dagger_success": round(float(np.mean(self.dagger_results)), 3) if self.dagger_results else "",
+                }
+                window.clear()
+                if do_eval:
+                    figures = evaluate(self.net, eval_sets)
+                    last["eval_success"] = round(float(np.mean([s for s, _ in figures.values()])), 3)
+                    last["eval_avg_steps"] = round(float(np.mean([a for _, a in figures.values()])), 2)
+                    last["eval_detail"] = " ".join(f"{k}:{s:.2f}/{a:.1f}" for k, (s, a) in figures.items())
+                    score = eval_score(figures)
+                    if score > self.counters["best_score"]:
+                        self.counters["best_score"] = score
+                        self.best_figures = figures
+                        self.save(self.best_path)
+                        if c.export_best:
+                            shutil.copyfile(self.best_path, c.export_best + ".tmp")
+                            os.replace(c.export_best + ".tmp", c.export_best)
+                    last_eval = time.time()
+                self.write_row(last)
+                print(json.dumps(last), flush=True)
+                last_log = time.time()
+            if time.time() - last_ckpt >= c.checkpoint_seconds:
+                self.save(self.latest_path)
+                last_ckpt = time.time()
+        self.save(self.latest_path)
+        return last
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[ImitationConfig, bool]:
+    p = argparse.ArgumentParser(description="Imitation pre-training of DHC from planner demonstrations.")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from latest.pt")
+    for f in dataclasses.fields(ImitationConfig):
+        p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None, help=f.metadata["help"])
+    args = p.parse_args(argv)
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(ImitationConfig)}
+    given = {k: v for k, v in given.items() if v is not None}
+    if args.resume:
+        path = os.path.join(args.resume, "config.json")
+        if not os.path.isfile(path):
+            p.error(f"--resume {args.resume}: no config.json there")
+        with open(path) as f:
+            base = json.load(f)
+        base.update(given)  # budgets and schedules may change on resume
+        base["run_dir"] = args.resume
+        return ImitationConfig(**base), True
+    return ImitationConfig(**given), False
+
+
+def main(argv: list[str] | None = None) -> int:
+    torch.set_num_threads(1)
+    config, resume = parse_args(argv)
+    trainer = Trainer(config, resume=resume)
+    print(
+        f"imitation run {config.run_dir}: {'resumed at update ' + str(trainer.counters['update']) if resume else 'new'}"
+    )
+    trainer.run()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

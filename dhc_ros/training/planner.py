@@ -1,0 +1,217 @@
+"""A fast centralized MAPF planner for demonstrations: prioritized planning with space-time A*.
+
+Each agent in priority order plans a shortest path in (cell, time) that avoids the cells
+and moves of the agents planned before it: vertex conflicts (two agents in one cell) and
+swaps (two agents trading cells). Agents stay on their goals after arriving, as in the
+world, so a planned agent's goal is blocked for everyone after its arrival, and an agent
+may only finish at a time after which nobody planned earlier passes through its goal.
+When an agent finds no path, the order is changed (the failed agent first, the rest
+shuffled) and planning restarts.
+
+Plans are standard MAPF solutions (no vertex or swap conflict), which the world's
+collision rules accept unchanged: it also allows following and rotations, so a plan
+executed through `sim_world.collisions.tick` moves every agent exactly as planned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+
+import numpy as np
+
+from sim_world.grid import ACTION_DELTAS
+from sim_world.heuristic import UNREACHABLE, bfs_distances
+
+NEVER = 1 << 30
+
+
+@dataclasses.dataclass
+class Plan:
+    """A solution: `positions (T+1, n, 2)` from the starts, `actions (T, n)`, T = makespan."""
+
+    positions: np.ndarray
+    actions: np.ndarray
+    restarts: int
+
+    @property
+    def makespan(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def sum_of_costs(self) -> int:
+        """Sum over agents of the time of their last arrival at the goal."""
+        on_goal = (self.positions == self.positions[-1][None]).all(-1)  # (T+1, n)
+        # last time step at which the agent is still not parked for good
+        moving = ~np.flip(np.logical_and.accumulate(np.flip(on_goal, 0), 0), 0)
+        return int(moving.sum())
+
+
+@dataclasses.dataclass
+class PlannerConfig:
+    """Settings of prioritized planning."""
+
+    max_steps: int = dataclasses.field(default=256, metadata={"help": "horizon: plans must finish by this tick"})
+    restarts: int = dataclasses.field(default=20, metadata={"help": "priority orders tried before giving up"})
+    max_expansions: int = dataclasses.field(
+        default=20000, metadata={"help": "A* expansions per agent before it counts as failed"}
+    )
+
+
+class _Grid:
+    """Flat-cell adjacency of a map: `moves[c]` = [(action, cell), ...], stay first."""
+
+    def __init__(self, grid: np.ndarray):
+        grid = np.asarray(grid)
+        self.h, self.w = grid.shape
+        self.size = self.h * self.w
+        free = (grid == 0).ravel().tolist()
+        self.moves: list[list[tuple[int, int]]] = []
+        for c in range(self.size):
+            r, col = divmod(c, self.w)
+            out = [(0, c)]
+            for a in (1, 2, 3, 4):
+                dr, dc = ACTION_DELTAS[a]
+                nr, nc = r + int(dr), col + int(dc)
+                if 0 <= nr < self.h and 0 <= nc < self.w and free[nr * self.w + nc]:
+                    out.append((a, nr * self.w + nc))
+            self.moves.append(out)
+
+
+class _Reservations:
+    """Cells and moves taken by the agents planned so far."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self.vertex: set[int] = set()  # t * size + cell
+        self.edge: set[int] = set()  # (t * size + from) * size + to, a move from t to t+1
+        self.parked: dict[int, int] = {}  # cell -> time from which an agent stays there forever
+        self.last_visit: dict[int, int] = {}  # cell -> last time anyone stands there before parking
+
+    def blocked(self, t: int, c: int) -> bool:
+        return t * self.size + c in self.vertex or t >= self.parked.get(c, NEVER)
+
+    def swap(self, t: int, u: int, v: int) -> bool:
+        """Would moving u -> v between t and t+1 swap with a planned agent moving v -> u?"""
+        return (t * self.size + v) * self.size + u in self.edge
+
+    def add(self, path: list[int]) -> None:
+        s = self.size
+        for t, c in enumerate(path):
+            self.vertex.add(t * s + c)
+            if self.last_visit.get(c, -1) < t:
+                self.last_visit[c] = t
+            if t + 1 < len(path):
+                self.edge.add((t * s + c) * s + path[t + 1])
+        self.parked[path[-1]] = len(path) - 1
+
+
+def space_time_astar(
+    g: _Grid, dist: list[int], start: int, goal: int, res: _Reservations, max_steps: int, max_expansions: int
+) -> list[int] | None:
+    """Cells of a shortest conflict-free path from t = 0 until parking on `goal`, or None."""
+    # The agent may only park once nobody planned before it passes its goal any more.
+    earliest = res.last_visit.get(goal, -1) + 1
+    if dist[start] >= UNREACHABLE:
+        return None
+    size = g.size
+    moves = g.moves
+    open_heap = [(dist[start], 0, start)]
+    parent: dict[int, int] = {start: -1}  # key t * size + cell
+    expansions = 0
+    while open_heap:
+        _f, neg_t, c = heapq.heappop(open_heap)
+        t = -neg_t
+        if c == goal and t >= earliest:
+            path = []
+            key = t * size + c
+            while key >= 0:
+                path.append(key % size)
+                key = parent[key]
+            return path[::-1]
+        expansions += 1
+        if expansions > max_expansions:
+            return None
+        nt = t + 1
+        if nt > max_steps:
+            continue
+        base = nt * size
+        here = t * size + c
+        for _a, v in moves[c]:
+            key = base + v
+            if key in parent or res.blocked(nt, v) or (v != c and res.swap(t, c, v)):
+                continue
+            d = dist[v]
+            if d >= UNREACHABLE or nt + d > max_steps:
+                continue
+            parent[key] = here
+            # Ties on f go to the deeper node (lower -t), which reaches the goal with fewer expansions.
+            heapq.heappush(open_heap, (nt + d, -nt, v))
+    return None
+
+
+def plan(
+    grid: np.ndarray,
+    starts: np.ndarray,
+    goals: np.ndarray,
+    config: PlannerConfig | None = None,
+    rng: np.random.Generator | int | None = 0,
+    dist: np.ndarray | None = None,
+    order: list[int] | None = None,
+) -> Plan | None:
+    """Prioritized plan for all agents from `starts`, or None when every order tried failed.
+
+    `dist` may pass precomputed `bfs_distances(grid, goals)`; `order` the first priority order
+    (default: longest distance first).
+    """
+    config = config or PlannerConfig()
+    if not isinstance(rng, np.random.Generator):
+        rng = np.random.default_rng(rng)
+    grid = np.asarray(grid)
+    starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
+    goals = np.asarray(goals, dtype=np.int64).reshape(-1, 2)
+    n = len(starts)
+    g = _Grid(grid)
+    if dist is None:
+        dist = bfs_distances(grid, goals)
+    flat = [d.ravel().tolist() for d in np.asarray(dist)]
+    s_cells = (starts[:, 0] * g.w + starts[:, 1]).tolist()
+    g_cells = (goals[:, 0] * g.w + goals[:, 1]).tolist()
+    if order is None:
+        d0 = [flat[i][s_cells[i]] for i in range(n)]
+        order = sorted(range(n), key=lambda i: -d0[i])
+    for attempt in range(config.restarts):
+        res = _Reservations(g.size)
+        paths: list[list[int] | None] = [None] * n
+        failed = None
+        for i in order:
+            path = space_time_astar(g, flat[i], s_cells[i], g_cells[i], res, config.max_steps, config.max_expansions)
+            if path is None:
+                failed = i
+                break
+            paths[i] = path
+            res.add(path)
+        if failed is None and _parked_ok(paths, g_cells):
+            return _to_plan(paths, g.w, attempt)
+        rest = [j for j in order if j != failed]
+        rng.shuffle(rest)
+        order = ([failed] if failed is not None else []) + rest
+    return None
+
+
+def _parked_ok(paths, g_cells) -> bool:
+    """Later agents respect earlier ones; earlier agents never saw later ones' goals, so check
+    that no agent walks over the goal of an agent already parked there."""
+    parked_at = {p[-1]: len(p) - 1 for p in paths}
+    return all(not (c in parked_at and t >= parked_at[c] and c != p[-1]) for p in paths for t, c in enumerate(p))
+
+
+def _to_plan(paths: list[list[int]], width: int, restarts: int) -> Plan:
+    makespan = max(len(p) for p in paths) - 1
+    cells = np.array([p + [p[-1]] * (makespan + 1 - len(p)) for p in paths], dtype=np.int64).T  # (T+1, n)
+    positions = np.stack([cells // width, cells % width], axis=-1)
+    delta = positions[1:] - positions[:-1]  # (T, n, 2)
+    actions = np.zeros(delta.shape[:2], dtype=np.int64)
+    for a in range(1, 5):
+        actions[(delta == ACTION_DELTAS[a]).all(-1)] = a
+    return Plan(positions, actions, restarts)

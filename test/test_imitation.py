@@ -1,0 +1,95 @@
+"""Imitation pre-training: a tiny net learns to imitate the planner, and a run resumes exactly."""
+
+import numpy as np
+import torch
+
+from dhc_ros.training.demos import NO_LABEL, InstanceSampler, dagger_demo, expert_demo
+from dhc_ros.training.imitation import ImitationConfig, Trainer, imitation_accuracy, parse_args
+from sim_world.collisions import tick
+
+torch.set_num_threads(1)  # 2 cores shared with other work
+
+TINY = {
+    "cnn_channels": 8,
+    "hidden_dim": 32,
+    "head_dim": 16,
+    "res_blocks": 1,
+    "batch_agents": 8,
+    "chunk": 8,
+    "sizes": "10",
+    "size_weights": "1",
+    "agents_start": 3,
+    "agents_end": 3,
+    "warmup_samples": 1500,
+    "buffer_samples": 20000,
+    "lr": 3e-3,
+    "eval_seconds": 0.0,
+    "log_seconds": 1e9,
+    "checkpoint_seconds": 1e9,
+    "dagger_start": 10**9,
+}
+
+
+def held_out(count=12, seed=123):
+    rng = np.random.default_rng(seed)
+    sampler = InstanceSampler(sizes=(10,), size_weights=(1,))
+    demos = []
+    while len(demos) < count:
+        d = expert_demo(sampler.sample(rng, 3), rng)
+        if d is not None:
+            demos.append(d)
+    return demos
+
+
+def test_expert_demo_matches_its_plan():
+    demo = held_out(1)[0]
+    assert demo.obs.shape == (demo.length, demo.num_agents, 6, 9, 9)
+    assert demo.comm.shape == (demo.length, demo.num_agents, demo.num_agents)
+    assert demo.comm[:, np.arange(demo.num_agents), np.arange(demo.num_agents)].all()
+    assert (demo.labels != NO_LABEL).all()
+    assert np.isfinite(demo.returns).all()
+
+
+def test_dagger_labels_come_from_the_planner(tmp_path):
+    torch.manual_seed(0)
+    trainer = Trainer(ImitationConfig(run_dir=str(tmp_path), **TINY))
+    rng = np.random.default_rng(5)
+    inst = InstanceSampler(sizes=(10,), size_weights=(1,)).sample(rng, 3)
+    demo, _solved, steps = dagger_demo(trainer.net, inst, rng, max_steps=30)
+    assert demo is not None and demo.length == steps
+    assert demo.source == "dagger"
+    # the first label is the first action of a valid plan: following it never collides
+    first = demo.labels[0]
+    if (first != NO_LABEL).all():
+        assert not tick(inst.grid, inst.starts, first, inst.goals).collided.any()
+
+
+def test_tiny_net_learns_to_imitate(tmp_path):
+    torch.manual_seed(0)
+    config = ImitationConfig(run_dir=str(tmp_path / "run"), max_updates=150, **TINY)
+    trainer = Trainer(config)
+    demos = held_out()
+    before = imitation_accuracy(trainer.net, demos)
+    trainer.run(eval_sets={})
+    after = imitation_accuracy(trainer.net, demos)
+    assert after > before + 0.2, (before, after)
+    assert after > 0.5, after
+
+
+def test_resume_restores_counters_and_state(tmp_path):
+    run = tmp_path / "run"
+    config = ImitationConfig(run_dir=str(run), max_updates=20, **TINY)
+    first = Trainer(config)
+    first.run(eval_sets={})
+    saved = dict(first.counters)
+    again, resumed = parse_args(["--resume", str(run), "--max-updates", "40"])
+    assert resumed and again.max_updates == 40 and again.cnn_channels == 8
+    second = Trainer(again, resume=True)
+    assert second.counters == saved
+    for (k, a), b in zip(first.net.state_dict().items(), second.net.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+    assert second.opt.state_dict()["state"][0]["step"] == first.opt.state_dict()["state"][0]["step"]
+    assert second.np_rng.bit_generator.state == first.np_rng.bit_generator.state
+    second.run(eval_sets={})
+    assert second.counters["update"] >= 40
+    assert second.counters["samples"] > saved["samples"]

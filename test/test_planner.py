@@ -1,0 +1,82 @@
+"""The demonstration planner: its plans run through the world's rules without a collision,
+reach every goal, and match the BFS lower bound where nothing interferes."""
+
+import numpy as np
+import pytest
+
+from dhc_ros.training.planner import PlannerConfig, plan
+from sim_world.collisions import tick
+from sim_world.heuristic import bfs_distances
+from sim_world.instances import make_instance, random_instance
+
+
+def execute(inst, actions):
+    """Positions after each tick when `actions (T, n)` go through the world's collision rules."""
+    pos = inst.starts.copy()
+    trace = [pos]
+    for t, act in enumerate(actions):
+        result = tick(inst.grid, pos, act, inst.goals)
+        assert not result.collided.any(), f"{inst.name}: collision at tick {t}: {np.flatnonzero(result.collided)}"
+        pos = result.positions
+        trace.append(pos)
+    return np.stack(trace)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_plans_are_collision_free_and_reach_goals(seed):
+    rng = np.random.default_rng(seed)
+    size = int(rng.choice([8, 10, 15, 20]))
+    n = int(rng.integers(2, 13))
+    inst = random_instance(rng, size, n, float(rng.uniform(0.0, 0.35)))
+    sol = plan(inst.grid, inst.starts, inst.goals, rng=seed)
+    assert sol is not None, inst.name
+    trace = execute(inst, sol.actions)
+    np.testing.assert_array_equal(trace, sol.positions)
+    np.testing.assert_array_equal(trace[-1], inst.goals)
+    assert sol.makespan >= inst.lower_bound()
+    # no idle ticks at the end: someone still moves on the last tick
+    assert (sol.actions[-1] != 0).any() or sol.makespan == 0
+
+
+def test_single_agent_path_is_a_shortest_path():
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        inst = random_instance(rng, 20, 1, 0.3)
+        sol = plan(inst.grid, inst.starts, inst.goals)
+        d = bfs_distances(inst.grid, inst.goals)[0, inst.starts[0, 0], inst.starts[0, 1]]
+        assert sol.makespan == d == sol.sum_of_costs
+
+
+def test_corridor_swap_needs_a_side_pocket():
+    # Two agents must pass each other in a corridor with one pocket: a swap is forbidden,
+    # so one of them waits in the pocket. (With the pocket in the middle prioritized planning
+    # fails: the first agent plans straight through before the other can reach it.)
+    grid = np.ones((3, 7), dtype=np.uint8)
+    grid[1, :] = 0
+    grid[2, 5] = 0
+    inst = make_instance(grid, [[1, 0], [1, 6]], [[1, 6], [1, 0]], "corridor")
+    sol = plan(inst.grid, inst.starts, inst.goals)
+    assert sol is not None
+    trace = execute(inst, sol.actions)
+    np.testing.assert_array_equal(trace[-1], inst.goals)
+    assert (trace[:, :, 0] == 2).any(), "one agent must step into the pocket"
+    assert sol.makespan > inst.lower_bound()
+
+
+def test_impossible_instance_returns_none():
+    # A corridor without a pocket: the agents cannot pass each other.
+    grid = np.zeros((1, 5), dtype=np.uint8)
+    inst = make_instance(grid, [[0, 0], [0, 4]], [[0, 4], [0, 0]], "dead end")
+    assert plan(inst.grid, inst.starts, inst.goals, PlannerConfig(max_steps=20, restarts=3)) is None
+
+
+def test_parked_agent_goal_is_not_crossed():
+    # Agent 0's goal sits in the only passage agent 1 needs later: agent 1 must go first.
+    grid = np.ones((3, 5), dtype=np.uint8)
+    grid[1, :] = 0
+    grid[0, 1] = 0
+    inst = make_instance(grid, [[0, 1], [1, 0]], [[1, 2], [1, 4]], "passage")
+    sol = plan(inst.grid, inst.starts, inst.goals, order=[0, 1])
+    assert sol is not None
+    trace = execute(inst, sol.actions)
+    np.testing.assert_array_equal(trace[-1], inst.goals)
