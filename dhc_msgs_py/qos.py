@@ -23,6 +23,16 @@ LATCHED = QoSProfile(
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 
+# The world reads everyone's latched readiness on one topic. A keyless topic is one DDS
+# instance, so a reader's KEEP_LAST depth is shared by all writers: with depth 1 a burst of
+# latched samples from 64 agents would overwrite each other before the callback ran.
+LATCHED_MANY_WRITERS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1024,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
 TICK = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=16,

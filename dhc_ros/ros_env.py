@@ -60,3 +60,18 @@ def setup_ros_env(fresh_domain: bool = False, env: dict | None = None) -> dict:
 def describe_env(env: dict | None = None) -> str:
     env = os.environ if env is None else env
     return f"{DOMAIN_ENV}={env.get(DOMAIN_ENV)} {RANGE_ENV}={env.get(RANGE_ENV)}"
+
+
+def make_executor(context=None):
+    """The SingleThreadedExecutor, or `rclpy.experimental.EventsExecutor` with DHC_EXECUTOR=events.
+
+    EventsExecutor is faster at fan-out, but with it (rclpy 7.1.6) an agent node stopped
+    receiving its sensing after start-up (a timer cancelled while idle is our suspect),
+    and it did not leave spin() on SIGTERM; so it is opt-in until that is understood."""
+    if os.environ.get("DHC_EXECUTOR", "single") == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    from rclpy.executors import SingleThreadedExecutor
+
+    return SingleThreadedExecutor(context=context)

@@ -1,0 +1,279 @@
+"""`dhc-agent`: one DHC agent as a ROS node, knowing only its own sensing and its neighbours' messages.
+
+    dhc-agent --ros-args -p agent_id:=3 -p checkpoint:=models/dhc_default.pt
+    dhc-agent --ids 0-7 --ros-args -p checkpoint:=...     # several agent nodes, one process, one executor
+
+The tick logic is `dhc_ros.agent_core.AgentCore`; this node adapts it to its topics:
+the map and episode announcement (latched), its own sensing and inbox in, its comm
+messages and action out, and its readiness (latched) for the world's start barrier. The
+checkpoint is loaded and validated before the node creates any topic, so a bad file
+makes the process exit (code 2) with the file and problem named before it can take part.
+Setting the `checkpoint` parameter of a running node loads and validates the new file
+(same architecture required, so its neighbours still understand it): a bad one is refused
+with the reason and the old network keeps running; a good one takes effect at the next
+episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import rclpy
+from nav_msgs.msg import OccupancyGrid
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float32MultiArray, Int32MultiArray
+
+from dhc_msgs_py import codecs, params, qos, topics
+from dhc_msgs_py.codecs import MessageError
+from dhc_ros.agent_core import AgentConfig, AgentCore
+from dhc_ros.checkpoint import CheckpointError, load_checkpoint
+from dhc_ros.neighbours import SENSING_RADIUS
+from dhc_ros.policy import DHCPolicy
+from dhc_ros.ros_env import make_executor, setup_ros_env
+
+UNTRAINED_SEED = 0
+_policy_cache: dict[str, DHCPolicy] = {}  # agents hosted in one process share one loaded network
+
+
+def load_policy(path: str, expect=None, cache: bool = True) -> DHCPolicy:
+    """The policy of a checkpoint path ('' = untrained, seed 0); raises CheckpointError."""
+    if cache and path in _policy_cache:
+        policy = _policy_cache[path]
+    elif not path:
+        policy = DHCPolicy.untrained(UNTRAINED_SEED)
+    else:
+        ckpt = load_checkpoint(path, expect=expect)
+        policy = DHCPolicy(ckpt.net, ckpt.metadata)
+    if expect is not None and policy.config != expect:
+        raise CheckpointError(f"{path or 'untrained'}: architecture differs from the running one")
+    if cache:
+        _policy_cache[path] = policy
+    return policy
+
+
+class AgentNode(Node):
+    def __init__(self, agent_id: int | None = None, **node_kwargs):
+        overrides = [Parameter("agent_id", value=agent_id)] if agent_id is not None else None
+        name = f"dhc_agent_{agent_id if agent_id is not None else _agent_id_from_args()}"
+        super().__init__(name, parameter_overrides=overrides, **node_kwargs)
+        self.agent_id = self.declare_parameter(
+            "agent_id", -1, ParameterDescriptor(description="this agent's id, 0..n-1", read_only=True)
+        ).value
+        if not isinstance(self.agent_id, int) or self.agent_id < 0:
+            raise ValueError(f"parameter agent_id must be an integer >= 0, got {self.agent_id!r}")
+        self.checkpoint = self.declare_parameter(
+            "checkpoint", "", ParameterDescriptor(description="checkpoint file ('' = untrained network, seed 0)")
+        ).value
+        config = params.declare(self, AgentConfig)
+        # Before any topic exists: a bad checkpoint must never take part in an episode.
+        policy = load_policy(self.checkpoint)
+        self.core = AgentCore(self.agent_id, policy, config)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        i = self.agent_id
+        self.pub_comm = self.create_publisher(Float32MultiArray, topics.comm(i), qos.TICK)
+        self.pub_action = self.create_publisher(Int32MultiArray, topics.action(i), qos.TICK)
+        self.pub_ready = self.create_publisher(Int32MultiArray, topics.READY, qos.LATCHED)
+        self.sub_map = self.create_subscription(OccupancyGrid, topics.MAP, self._on_map, qos.LATCHED)
+        self.sub_episode = self.create_subscription(Int32MultiArray, topics.EPISODE, self._on_episode, qos.LATCHED)
+        self.sub_sensing = self.create_subscription(Int32MultiArray, topics.sensing(i), self._on_sensing, qos.TICK)
+        self.sub_inbox = self.create_subscription(Float32MultiArray, topics.inbox(i), self._on_inbox, qos.INBOX)
+        self._maps: dict[int, object] = {}  # crc32 -> grid, the last few
+        self._info: codecs.EpisodeInfo | None = None
+        self._ready_sent: tuple | None = None
+        self._warned: set[tuple[str, int | None]] = set()
+        # Wakes up only while a round waits for a neighbour: 64 idle 50 Hz timers would cost a core.
+        self.wait_timer = self.create_timer(0.02, self._on_wait_timer)
+        self.wait_timer.cancel()
+        self.link_timer = self.create_timer(0.1, self._publish_ready)
+        self.get_logger().info(f"agent {i} up, network: {policy.metadata.get('source', self.checkpoint)}")
+
+    # ------------------------------------------------------------------ parameters
+
+    def _on_set_parameters(self, changes: list[Parameter]) -> SetParametersResult:
+        for p in changes:
+            if p.name == "checkpoint":
+                try:
+                    new = load_policy(p.value, expect=self.core.policy.config, cache=False)
+                except CheckpointError as err:
+                    self.get_logger().error(f"refused checkpoint: {err}")
+                    return SetParametersResult(successful=False, reason=str(err))
+                self.core.pending_policy = new
+                self.checkpoint = p.value
+                self.get_logger().info(f"checkpoint {p.value or 'untrained'} accepted, used from the next episode")
+            elif p.name in ("msg_timeout", "suspect_grace"):
+                if not isinstance(p.value, (int, float)) or p.value < 0:
+                    return SetParametersResult(successful=False, reason=f"{p.name} must be a number >= 0")
+                setattr(self.core.config, p.name, float(p.value))
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ callbacks
+
+    def _malformed(self, topic: str, msg, err: MessageError) -> None:
+        self.core.count_malformed()
+        key = (topic, codecs.peek_sender(msg))
+        if key not in self._warned:
+            self._warned.add(key)
+            self.get_logger().warning(f"dropped malformed message on {topic}: {err} (further ones counted silently)")
+
+    def _on_map(self, msg) -> None:
+        try:
+            grid = codecs.decode_map(msg)
+        except MessageError as err:
+            self._malformed(topics.MAP, msg, err)
+            return
+        self._maps[codecs.map_crc32(grid)] = grid
+        while len(self._maps) > 4:
+            self._maps.pop(next(iter(self._maps)))
+        self._try_episode()
+
+    def _on_episode(self, msg) -> None:
+        try:
+            info = codecs.decode_episode(msg)
+        except MessageError as err:
+            self._malformed(topics.EPISODE, msg, err)
+            return
+        if info.num_agents <= self.agent_id:
+            self.get_logger().warning(
+                f"episode {info.episode} has {info.num_agents} agents; agent {self.agent_id} idles"
+            )
+            return
+        self._info = info
+        self._try_episode()
+
+    def _try_episode(self) -> None:
+        info = self._info
+        if info is None or info.map_crc32 not in self._maps:
+            return
+        grid = self._maps[info.map_crc32]
+        if grid.shape != tuple(info.map_shape):
+            return
+        self._publish(self.core.set_episode(info, grid, time.monotonic()))
+        self._publish_ready()
+
+    def _on_sensing(self, msg) -> None:
+        info = self.core.episode
+        try:
+            s = codecs.decode_sensing(
+                msg,
+                agent=self.agent_id,
+                num_agents=info.num_agents if info else None,
+                window=self.core.policy.config.window,
+                radius=SENSING_RADIUS,
+                map_shape=info.map_shape if info else None,
+            )
+        except MessageError as err:
+            self._malformed(topics.sensing(self.agent_id), msg, err)
+            return
+        self._publish(self.core.on_sensing(s, time.monotonic()))
+
+    def _on_inbox(self, msg) -> None:
+        info = self.core.episode
+        cfg = self.core.policy.config
+        try:
+            m = codecs.decode_comm(
+                msg, dim=cfg.hidden_dim, num_agents=info.num_agents if info else None, rounds=cfg.comm_rounds
+            )
+            if m.sender == self.agent_id:
+                raise MessageError("comm", "sender", "is this agent itself", m.sender)
+        except MessageError as err:
+            self._malformed(topics.inbox(self.agent_id), msg, err)
+            return
+        self._publish(self.core.on_comm(m, time.monotonic()))
+
+    def _on_wait_timer(self) -> None:
+        self._publish(self.core.on_timer(time.monotonic()))
+
+    def _linked(self) -> bool:
+        return (
+            self.sub_sensing.get_publisher_count() > 0
+            and self.sub_inbox.get_publisher_count() > 0
+            and self.pub_comm.get_subscription_count() > 0
+            and self.pub_action.get_subscription_count() > 0
+        )
+
+    def _publish_ready(self) -> None:
+        state = (self.core.ready_episode, self._linked())
+        if state != self._ready_sent:
+            self._ready_sent = state
+            self.pub_ready.publish(codecs.encode_ready(codecs.Ready(self.agent_id, state[0], state[1], os.getpid())))
+
+    def _publish(self, outputs) -> None:
+        for m in outputs:
+            if isinstance(m, codecs.CommMessage):
+                self.pub_comm.publish(codecs.encode_comm(m))
+            else:
+                self.pub_action.publish(codecs.encode_action(m))
+        if self.core.waiting and self.wait_timer.is_canceled():
+            self.wait_timer.reset()
+        elif not self.core.waiting and not self.wait_timer.is_canceled():
+            self.wait_timer.cancel()
+
+
+def _agent_id_from_args(argv: list[str] | None = None) -> str:
+    """The `agent_id:=N` of the ROS arguments, for the node name (parameters are read later)."""
+    for arg in argv if argv is not None else sys.argv:
+        if arg.startswith("agent_id:="):
+            return arg.split(":=", 1)[1].strip()
+    return "unset"
+
+
+def parse_ids(text: str) -> list[int]:
+    """`"0-3,7"` -> `[0, 1, 2, 3, 7]`."""
+    ids: list[int] = []
+    for raw in text.split(","):
+        part = raw.strip()
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            ids.extend(range(int(lo), int(hi) + 1))
+        elif part:
+            ids.append(int(part))
+    if not ids or min(ids) < 0 or len(set(ids)) != len(ids):
+        raise ValueError(f"agent ids {text!r}: expected distinct ids >= 0 such as 0-7 or 0,2,5")
+    return ids
+
+
+def main(args=None) -> int:
+    setup_ros_env()
+    import torch
+
+    torch.set_num_threads(1)  # many agents share two cores; intra-op threads only fight each other
+    argv = sys.argv if args is None else args
+    non_ros = rclpy.utilities.remove_ros_args(argv)[1:]
+    parser = argparse.ArgumentParser(prog="dhc-agent", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--ids", help="host several agents in this process, e.g. 0-7 (default: -p agent_id)")
+    ns = parser.parse_args(non_ros)
+    rclpy.init(args=argv)
+    nodes: list[AgentNode] = []
+    code = 0
+    try:
+        try:
+            ids = parse_ids(ns.ids) if ns.ids else [None]
+            nodes = [AgentNode(i) for i in ids]
+        except (CheckpointError, ValueError) as err:
+            who = f"agent {ids[len(nodes)]}" if ns.ids else "agent"
+            print(f"dhc-agent: {who}: {err}", file=sys.stderr)
+            return 2
+        executor = make_executor()
+        for node in nodes:
+            executor.add_node(node)
+        executor.spin()
+    except KeyboardInterrupt:
+        code = 130
+    except ExternalShutdownException:
+        code = 1
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,208 @@
+"""`dhc-world`: the simulated grid as a ROS node, and the comm relay (the radio medium) beside it.
+
+    dhc-world --ros-args -p instances:=set.npz -p index:=0 -p count:=20 -p result_path:=out.json
+    dhc-world --ros-args -p random_seed:=1 -p agents:=8 -p size:=20
+
+The episode logic is `sim_world.world_core.WorldCore`; this node adapts it to topics
+(names in `dhc_msgs_py.topics`, QoS in `dhc_msgs_py.qos`) and checks discovery: an agent
+counts as ready only once this node also sees it on its four per-agent topics. The relay
+runs on the same executor because it needs each tick's positions, which only the world
+has. Exits 0 when every episode ran (solved or not), 2 on a bad configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from functools import partial
+
+import rclpy
+from nav_msgs.msg import OccupancyGrid
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import Float32MultiArray, Int32MultiArray, String
+
+from dhc_msgs_py import codecs, params, qos, topics
+from dhc_msgs_py.codecs import MessageError
+from dhc_ros.ros_env import make_executor, setup_ros_env
+from sim_world.instances import InstanceError
+from sim_world.world_core import WorldConfig, WorldCore, load_instances, totals
+
+RESULT_PREFIX = "DHC_RESULT "  # machine-readable line per episode on stdout (no trace)
+
+
+class WorldNode(Node):
+    def __init__(self, config: WorldConfig | None = None, **node_kwargs):
+        super().__init__("dhc_world", **node_kwargs)
+        self.config = (config or params.declare(self, WorldConfig)).validate()
+        instances = load_instances(self.config)
+        self.core = WorldCore(instances, self.config, linked=self._linked)
+        n = self.core.num_agents
+        self.pub_map = self.create_publisher(OccupancyGrid, topics.MAP, qos.LATCHED)
+        self.pub_episode = self.create_publisher(Int32MultiArray, topics.EPISODE, qos.LATCHED)
+        self.pub_status = self.create_publisher(Int32MultiArray, topics.STATUS, qos.STATUS)
+        self.pub_result = self.create_publisher(String, topics.RESULT, qos.LATCHED)
+        self.pub_sensing = [self.create_publisher(Int32MultiArray, topics.sensing(i), qos.TICK) for i in range(n)]
+        self.pub_inbox = [self.create_publisher(Float32MultiArray, topics.inbox(i), qos.INBOX) for i in range(n)]
+        self.sub_action = [
+            self.create_subscription(Int32MultiArray, topics.action(i), partial(self._on_action, i), qos.TICK)
+            for i in range(n)
+        ]
+        self.sub_comm = [
+            self.create_subscription(Float32MultiArray, topics.comm(i), partial(self._on_comm, i), qos.TICK)
+            for i in range(n)
+        ]
+        self.sub_ready = self.create_subscription(
+            Int32MultiArray, topics.READY, self._on_ready, qos.LATCHED_MANY_WRITERS
+        )
+        self._warned: set[tuple[str, int | None]] = set()
+        self._last_progress = 0.0
+        self.finished = False
+        self.get_logger().info(
+            f"{len(instances)} instance(s), {n} agents, step limit {self.config.max_steps}; waiting for agents"
+        )
+        self._emit(self.core.start(time.monotonic()))
+        self.timer = self.create_timer(0.02, self._on_timer)
+
+    # ------------------------------------------------------------------ callbacks
+
+    def _linked(self, i: int) -> bool:
+        return (
+            self.pub_sensing[i].get_subscription_count() > 0
+            and self.pub_inbox[i].get_subscription_count() > 0
+            and self.sub_action[i].get_publisher_count() > 0
+            and self.sub_comm[i].get_publisher_count() > 0
+        )
+
+    def _malformed(self, topic: str, msg, err: MessageError) -> None:
+        self.core.on_malformed(topic)
+        key = (topic, codecs.peek_sender(msg))
+        if key not in self._warned:  # once per topic and sender: a flood must not flood the log
+            self._warned.add(key)
+            self.get_logger().warning(f"dropped malformed message on {topic}: {err} (further ones counted silently)")
+
+    def _on_ready(self, msg) -> None:
+        try:
+            r = codecs.decode_ready(msg, self.core.num_agents)
+        except MessageError as err:
+            self._malformed(topics.READY, msg, err)
+            return
+        self._emit(self.core.on_ready(r, time.monotonic()))
+
+    def _on_action(self, i: int, msg) -> None:
+        try:
+            a = codecs.decode_action(msg, agent=i)
+        except MessageError as err:
+            self._malformed(topics.action(i), msg, err)
+            return
+        self._emit(self.core.on_action(a, time.monotonic()))
+
+    def _on_comm(self, i: int, msg) -> None:
+        try:
+            m = codecs.decode_comm(msg, num_agents=self.core.num_agents, sender=i)
+        except MessageError as err:
+            self._malformed(topics.comm(i), msg, err)
+            return
+        self._emit(self.core.on_comm(msg, m))
+
+    def _on_timer(self) -> None:
+        self._emit(self.core.poll(time.monotonic()))
+
+    # ------------------------------------------------------------------ outputs
+
+    def _emit(self, outputs) -> None:
+        for out in outputs:
+            kind = out[0]
+            if kind == "inbox":
+                self.pub_inbox[out[1]].publish(out[2])
+            elif kind == "sensing":
+                self.pub_sensing[out[1]].publish(codecs.encode_sensing(out[2]))
+            elif kind == "status":
+                self.pub_status.publish(codecs.encode_status(out[1]))
+                self._progress(out[1])
+            elif kind == "map":
+                self.pub_map.publish(codecs.encode_map(out[1], self.get_clock().now().to_msg()))
+            elif kind == "episode":
+                self.pub_episode.publish(codecs.encode_episode(out[1]))
+            elif kind == "result":
+                self._report(out[1])
+            elif kind == "log":
+                self.get_logger().warning(out[1])
+        if self.core.done:
+            self.finished = True
+
+    def _progress(self, s: codecs.Status) -> None:
+        if not self.config.progress:
+            return
+        now = time.monotonic()
+        if s.state == codecs.STATE_RUNNING and now - self._last_progress < 0.5:
+            return
+        self._last_progress = now
+        n = self.core.num_agents
+        print(f"episode {s.episode} tick {s.tick}/{s.max_steps} on goal {s.on_goal}/{n} [{s.state_name}]", flush=True)
+
+    def _report(self, summary: dict) -> None:
+        brief = {k: v for k, v in summary.items() if k not in ("positions", "actions")}
+        self.pub_result.publish(codecs.encode_result(brief))
+        outcome = (
+            f"solved in {summary['steps']} steps" if summary["success"] else f"not solved ({summary['steps']} steps)"
+        )
+        print(
+            f"episode {summary['episode']} ({summary['instance']}): {outcome}, {summary['ticks_per_s']} ticks/s; "
+            f"action timeouts {sum(summary['action_timeouts'])}, message timeouts {sum(summary['msg_timeouts'])}, "
+            f"malformed {sum(summary['malformed'].values()) + sum(summary['agent_malformed'])}, "
+            f"relay drops {summary['relay']['dropped']}",
+            flush=True,
+        )
+        print(RESULT_PREFIX + json.dumps(brief, sort_keys=True), flush=True)
+
+    def write_results(self) -> None:
+        if not self.config.result_path:
+            return
+        data = {
+            "config": dataclasses.asdict(self.config),
+            "episodes": self.core.results,
+            "totals": totals(self.core.results),
+        }
+        tmp = self.config.result_path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(data, f)
+        os.replace(tmp, self.config.result_path)
+        print(f"results written to {self.config.result_path}", flush=True)
+
+
+def main(args=None) -> int:
+    setup_ros_env()
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        try:
+            node = WorldNode()
+        except (ValueError, InstanceError, OSError) as err:
+            print(f"dhc-world: {err}", file=sys.stderr)
+            return 2
+        executor = make_executor()
+        executor.add_node(node)
+        while rclpy.ok() and not node.finished:
+            executor.spin_once(timeout_sec=0.1)
+        node.write_results()
+        t_end = time.monotonic() + 0.5  # let the latched result and last status reach subscribers
+        while rclpy.ok() and time.monotonic() < t_end:
+            executor.spin_once(timeout_sec=0.05)
+    except KeyboardInterrupt:
+        code = 130
+    except ExternalShutdownException:
+        code = 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
