@@ -1,0 +1,246 @@
+"""`dhc-launch`: the world and N agent nodes as separate processes from one command.
+
+    dhc-launch --instances /work/shared/data/dhc_testsets/40x40_8agents_0.3density.npz --index 0
+    dhc-launch --random-seed 1 --agents 8 --size 20 --checkpoint models/dhc_default.pt
+    dhc-launch ... --single-process      # all agent nodes (one rclpy node each) in one process
+
+Each child runs in its own process group (and dies with the launcher via
+PR_SET_PDEATHSIG), and every exit path (the world done, a failure, Ctrl-C, SIGTERM, a
+dead world) ends with every group signalled and reaped, so no process is left behind.
+An agent that exits with an error before the run gets going (a bad checkpoint) stops
+the launch; an agent that dies mid-run is reported and the world carries on without it
+(that is the fault tolerance under test). Progress lines come from the world.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+
+from dhc_msgs_py import params
+from dhc_ros.agent_core import AgentConfig
+from dhc_ros.ros_env import describe_env, setup_ros_env
+from sim_world.instances import InstanceError
+from sim_world.world_core import WorldConfig, load_instances
+
+RESULT_PREFIX = "DHC_RESULT "
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """preexec_fn: the kernel sends SIGKILL to the child when the launcher dies, even by kill -9."""
+    with contextlib.suppress(OSError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+class Launch:
+    """A running world plus agent processes. Use `run()` or start/wait/stop yourself."""
+
+    def __init__(
+        self,
+        world: WorldConfig,
+        checkpoint: str = "",
+        single_process: bool = False,
+        agent: AgentConfig | None = None,
+        log_dir: str | None = None,
+        echo: bool = True,
+        on_result: Callable[[dict], None] | None = None,
+        env: dict | None = None,
+    ):
+        self.world_config = world
+        self.num_agents = load_instances(world)[0].num_agents  # refuses a bad source before any process starts
+        self.checkpoint = checkpoint
+        self.single_process = single_process
+        self.agent_config = agent or AgentConfig()
+        self.log_dir = log_dir or tempfile.mkdtemp(prefix="dhc_launch_")
+        self.echo = echo
+        self.on_result = on_result
+        self.env = setup_ros_env(fresh_domain=True, env=dict(os.environ if env is None else env))
+        self.env.setdefault("PYTHONUNBUFFERED", "1")
+        self.world: subprocess.Popen | None = None
+        self.agents: dict[str, subprocess.Popen] = {}
+        self.results: list[dict] = []
+        self.dead_agents: list[tuple[str, int]] = []
+        self._reader: threading.Thread | None = None
+
+    # ------------------------------------------------------------------ processes
+
+    def _spawn(self, cmd: list[str], log_name: str | None, stdout=None) -> subprocess.Popen:
+        out = stdout
+        if out is None:
+            out = open(os.path.join(self.log_dir, f"{log_name}.log"), "w")  # noqa: SIM115 - closed with the process
+        return subprocess.Popen(
+            cmd,
+            env=self.env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,  # its own process group: one killpg ends it and anything it started
+            # Only prctl runs in the child before exec, no locks taken, so threads in the parent are harmless.
+            preexec_fn=_die_with_parent,  # noqa: PLW1509
+        )
+
+    def start(self) -> None:
+        py = sys.executable
+        agent_args = ["-p", f"checkpoint:={self._quote(self.checkpoint)}", *params.to_ros_args(self.agent_config)]
+        if self.single_process:
+            ids = f"0-{self.num_agents - 1}"
+            self.agents["agents"] = self._spawn(
+                [py, "-m", "dhc_ros.agent_node", "--ids", ids, "--ros-args", *agent_args], "agents"
+            )
+        else:
+            for i in range(self.num_agents):
+                cmd = [py, "-m", "dhc_ros.agent_node", "--ros-args", "-p", f"agent_id:={i}", *agent_args]
+                self.agents[f"agent_{i}"] = self._spawn(cmd, f"agent_{i}")
+        world_cmd = [py, "-m", "sim_world.world_node", "--ros-args", *params.to_ros_args(self.world_config)]
+        self.world = self._spawn(world_cmd, None, stdout=subprocess.PIPE)
+        self._reader = threading.Thread(target=self._read_world, daemon=True)
+        self._reader.start()
+
+    @staticmethod
+    def _quote(text: str) -> str:
+        return "'" + text.replace("'", "''") + "'"
+
+    def _read_world(self) -> None:
+        assert self.world is not None and self.world.stdout is not None
+        with open(os.path.join(self.log_dir, "world.log"), "w") as log:
+            for raw in self.world.stdout:
+                line = raw.decode(errors="replace").rstrip("\n")
+                log.write(line + "\n")
+                if line.startswith(RESULT_PREFIX):
+                    summary = json.loads(line[len(RESULT_PREFIX) :])
+                    self.results.append(summary)
+                    if self.on_result:
+                        self.on_result(summary)
+                elif self.echo and "RTPS_TRANSPORT_SHM" not in line:
+                    print(line, flush=True)
+
+    def wait(self, timeout: float | None = None) -> int:
+        """Until the world exits (its code), an agent fails at start-up (2), or `timeout` (124)."""
+        assert self.world is not None
+        end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            code = self.world.poll()
+            if code is not None:
+                if self._reader:
+                    self._reader.join(timeout=5)
+                return code
+            for name, proc in self.agents.items():
+                rc = proc.poll()
+                if rc is not None and (name, rc) not in self.dead_agents:
+                    self.dead_agents.append((name, rc))
+                    self._say(f"dhc-launch: {name} exited with code {rc}{self._log_tail(name)}")
+                    if rc == 2 and not self.results:  # refused its configuration: the run cannot be right
+                        return 2
+            if end is not None and time.monotonic() > end:
+                return 124
+            time.sleep(0.1)
+
+    def _log_tail(self, name: str, lines: int = 5) -> str:
+        try:
+            with open(os.path.join(self.log_dir, f"{name}.log")) as f:
+                tail = [ln for ln in f.read().splitlines() if "RTPS_TRANSPORT_SHM" not in ln][-lines:]
+        except OSError:
+            return ""
+        return ("\n  " + "\n  ".join(tail)) if tail else ""
+
+    def _say(self, text: str) -> None:
+        print(text, file=sys.stderr, flush=True)
+
+    def pids(self) -> list[int]:
+        procs = ([self.world] if self.world else []) + list(self.agents.values())
+        return [p.pid for p in procs]
+
+    def stop(self, grace: float = 5.0) -> None:
+        """SIGTERM every process group, then SIGKILL what is left after `grace`, and reap."""
+        procs = ([self.world] if self.world else []) + list(self.agents.values())
+        for p in procs:
+            self._signal_group(p, signal.SIGTERM)
+        end = time.monotonic() + grace
+        for p in procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=max(0.0, end - time.monotonic()))
+        for p in procs:
+            self._signal_group(p, signal.SIGKILL)  # also anything the child left in its group
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self._say(f"dhc-launch: process {p.pid} did not die")
+
+    @staticmethod
+    def _signal_group(p: subprocess.Popen, sig: int) -> None:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(p.pid, sig)
+
+    def run(self, timeout: float | None = None) -> int:
+        """Start, wait, stop: the world's exit code (0 when every episode ran)."""
+        try:
+            self.start()
+            return self.wait(timeout)
+        finally:
+            self.stop()
+
+
+def _on_signal(signum, _frame) -> None:
+    raise KeyboardInterrupt(signum)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dhc-launch",
+        description="Run the DHC world and one ROS node per agent as separate processes.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--checkpoint", default="", help="checkpoint of every agent ('' = untrained, seed 0)")
+    parser.add_argument("--single-process", action="store_true", help="host all agent nodes in one process")
+    parser.add_argument("--log-dir", default=None, help="where the children's logs go (default: a temp dir)")
+    parser.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
+    params.add_arguments(parser, WorldConfig)
+    params.add_arguments(parser, AgentConfig)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    ns = build_parser().parse_args(argv)
+    world = params.from_namespace(WorldConfig, ns)
+    agent = params.from_namespace(AgentConfig, ns)
+    if world.result_path:
+        world.result_path = os.path.abspath(world.result_path)
+    try:
+        launch = Launch(world, ns.checkpoint, ns.single_process, agent, ns.log_dir)
+    except (ValueError, InstanceError) as err:
+        print(f"dhc-launch: {err}", file=sys.stderr)
+        return 2
+    signal.signal(signal.SIGTERM, _on_signal)
+    print(
+        f"dhc-launch: world + {launch.num_agents} agents "
+        f"({'one process' if ns.single_process else 'one process each'}), {describe_env(launch.env)}, "
+        f"logs in {launch.log_dir}",
+        flush=True,
+    )
+    code = 1
+    try:
+        launch.start()
+        code = launch.wait(ns.timeout)
+    except KeyboardInterrupt:
+        print("dhc-launch: interrupted, stopping every process", file=sys.stderr, flush=True)
+        code = 130
+    finally:
+        launch.stop()
+    solved = sum(r["success"] for r in launch.results)
+    print(f"dhc-launch: {len(launch.results)} episode(s) ran, {solved} solved; exit {code}", flush=True)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,131 @@
+"""`dhc-eval --runtime ros`: instances run through real world and agent processes.
+
+The instances go to a temporary `.npz`, one `dhc-launch` run (world + one process per
+agent, or all agents in one process) plays them as consecutive episodes, and the
+world's JSON trace comes back as `EpisodeResult`s, comparable tick for tick with
+`dhc_ros.runner.run_episode`. Instances with different agent counts run as separate
+launches, in order.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+
+import numpy as np
+
+from dhc_ros.agent_core import AgentConfig
+from dhc_ros.launch import Launch
+from dhc_ros.runner import EpisodeResult
+from sim_world.instances import Instance, save_npz
+from sim_world.world_core import WorldConfig
+
+
+class RosRuntimeError(RuntimeError):
+    """The ROS run did not complete; the message says where its logs are."""
+
+
+def _groups(instances: Sequence[Instance]) -> list[list[int]]:
+    groups: list[list[int]] = []
+    for i, inst in enumerate(instances):
+        if groups and instances[groups[-1][0]].num_agents == inst.num_agents:
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+    return groups
+
+
+def _report(progress, index: int, result: EpisodeResult) -> None:
+    if progress is None:
+        return
+    if hasattr(progress, "update"):  # a tqdm bar
+        progress.update(1)
+    else:
+        progress(index, result)
+
+
+def evaluate(
+    checkpoint: str | None,
+    instances: list[Instance],
+    max_steps: int,
+    *,
+    single_process: bool = False,
+    action_timeout: float = 30.0,
+    progress=None,
+    msg_timeout: float | None = None,
+    join_timeout: float = 300.0,
+    timeout: float | None = None,
+    log_dir: str | None = None,
+) -> list[EpisodeResult]:
+    """One `EpisodeResult` per instance, in order, from a ROS run of the instances.
+
+    `checkpoint` None or '' is the untrained network (seed 0). The timeouts are fault
+    limits, not pacing: generous defaults, so that a busy machine never turns a slow
+    tick into a skipped message (which would change the trace). `progress` is a tqdm-like
+    object (`update(1)`) or a callable `(index, result)`, called per finished instance.
+    """
+    if not instances:
+        return []
+    agent = AgentConfig(msg_timeout=msg_timeout if msg_timeout is not None else action_timeout / 3)
+    results: list[EpisodeResult | None] = [None] * len(instances)
+    with tempfile.TemporaryDirectory(prefix="dhc_ros_eval_") as tmp:
+        for g, group in enumerate(_groups(instances)):
+            path = os.path.join(tmp, f"group{g}.npz")
+            save_npz(path, [instances[i] for i in group])
+            result_path = os.path.join(tmp, f"group{g}.json")
+            config = WorldConfig(
+                instances=path,
+                index=0,
+                count=len(group),
+                max_steps=max_steps,
+                action_timeout=action_timeout,
+                join_timeout=join_timeout,
+                result_path=result_path,
+                trace=True,
+                progress=False,
+            )
+
+            def on_result(summary: dict, group=group) -> None:
+                # The stdout summary has no trace; the file (read below) has. Report progress now.
+                index = group[summary["episode"]]
+                n = instances[index].num_agents
+                stub = EpisodeResult(summary["success"], summary["steps"], np.zeros((0, n, 2)), np.zeros((0, n)))
+                _report(progress, index, stub)
+
+            launch = Launch(
+                config,
+                checkpoint or "",
+                single_process,
+                agent,
+                log_dir=os.path.join(log_dir, f"group{g}") if log_dir else None,
+                echo=False,
+                on_result=on_result,
+            )
+            if log_dir:
+                os.makedirs(launch.log_dir, exist_ok=True)
+            code = launch.run(timeout)
+            if code != 0 or not os.path.exists(result_path):
+                raise RosRuntimeError(f"ROS run of group {g} ended with code {code}; logs in {launch.log_dir}")
+            with open(result_path) as f:
+                data = json.load(f)
+            for k, ep in enumerate(data["episodes"]):
+                n = instances[group[k]].num_agents
+                results[group[k]] = EpisodeResult(
+                    success=bool(ep["success"]),
+                    steps=int(ep["steps"]),
+                    positions=np.asarray(ep["positions"], dtype=np.int64).reshape(-1, n, 2),
+                    actions=np.asarray(ep["actions"], dtype=np.int64).reshape(-1, n),
+                )
+    missing = [i for i, r in enumerate(results) if r is None]
+    if missing:
+        raise RosRuntimeError(f"no result for instance(s) {missing}")
+    return results  # type: ignore[return-value]
+
+
+def episode_counters(result_path: str) -> list[dict]:
+    """The per-episode counters of a world result file (everything but the trace)."""
+    with open(result_path) as f:
+        data = json.load(f)
+    return [{k: v for k, v in ep.items() if k not in ("positions", "actions")} for ep in data["episodes"]]
