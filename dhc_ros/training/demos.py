@@ -124,12 +124,15 @@ def dagger_demo(
     planner: PlannerConfig | None = None,
     max_steps: int = 256,
     epsilon: float = 0.0,
+    stall_ticks: int = 0,
 ) -> tuple[Demo | None, bool, int]:
     """Roll out the greedy policy (each agent random with prob. `epsilon`) and label every state
     with the planner's next action from there. Returns (demo, solved, steps).
 
     The plan is only recomputed when the agents left it: while they follow it, its rest is
-    still a valid plan from the current state.
+    still a valid plan from the current state. With `stall_ticks` > 0 the rollout ends once no
+    agent has moved for that many ticks: a deadlock's states are labelled a few times, not
+    until the tick limit.
     """
     planner = planner or PlannerConfig()
     grid, goals = instance.grid, instance.goals
@@ -143,6 +146,7 @@ def dagger_demo(
     offset = 0
     solved = False
     steps = 0
+    stalled = 0
     for t in range(max_steps):
         if (positions == goals).all():
             solved = True
@@ -162,9 +166,13 @@ def dagger_demo(
         obs_l.append(obs.astype(np.uint8))
         comm_l.append(comm)
         labels_l.append(label if label is not None else np.full(n, NO_LABEL, dtype=np.int64))
-        positions = tick(grid, positions, act, goals).positions
+        new_positions = tick(grid, positions, act, goals).positions
+        stalled = 0 if (new_positions != positions).any() else stalled + 1
+        positions = new_positions
         offset += 1
         steps = t + 1
+        if stall_ticks and stalled >= stall_ticks:
+            break
     else:
         solved = bool((positions == goals).all())
     if not labels_l:

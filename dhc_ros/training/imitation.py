@@ -34,7 +34,9 @@ import json
 import os
 import random
 import shutil
+import signal
 import sys
+import threading
 import time
 
 import numpy as np
@@ -89,6 +91,7 @@ class ImitationConfig:
     dagger_frac: float = _f(0.5, "final share of new episodes that are DAgger rollouts")
     dagger_epsilon: float = _f(0.02, "per-agent random-action probability in DAgger rollouts")
     dagger_max_steps: int = _f(200, "tick limit of DAgger rollouts")
+    dagger_stall_ticks: int = _f(12, "end a DAgger rollout after this many ticks without any agent moving")
     planner_restarts: int = _f(10, "priority orders the planner tries")
     planner_expansions: int = _f(20000, "A* expansions per agent before the planner gives up on an order")
     # bookkeeping
@@ -100,6 +103,11 @@ class ImitationConfig:
     eval_sets: str = _f("4,8,16", "agent counts of the shared 40x40 test sets to evaluate on")
     eval_instances: int = _f(20, "instances per test set in evaluations")
     eval_dir: str = _f(TESTSETS, "folder of the shared test sets")
+    init_from: str = _f(
+        "",
+        "when the run folder has no latest.pt: start from these weights (e.g. models/dhc_default.pt), "
+        "counters from its metadata, fresh optimizer",
+    )
     export_best: str = _f("", "copy the best checkpoint here as well (e.g. models/dhc_default.pt)")
 
     def net_config(self) -> NetConfig:
@@ -327,6 +335,7 @@ class Trainer:
                 self.planner,
                 self.config.dagger_max_steps,
                 self.config.dagger_epsilon,
+                self.config.dagger_stall_ticks,
             )
             self.net.train()
             self.dagger_results.append(solved)
@@ -378,6 +387,9 @@ class Trainer:
         )
 
     def _restore(self) -> None:
+        if not os.path.isfile(self.latest_path) and self.config.init_from:
+            self._init_from(self.config.init_from)
+            return
         raw = read_checkpoint_file(self.latest_path)
         ckpt = load_checkpoint(self.latest_path, expect=self.config.net_config())
         self.net.load_state_dict(ckpt.net.state_dict())
@@ -387,6 +399,23 @@ class Trainer:
         self.best_figures = {int(k): tuple(v) for k, v in raw.get("best_figures", {}).items()}
         self.np_rng.bit_generator.state = raw["np_rng"]
         torch.set_rng_state(raw["torch_rng"])
+
+    def _init_from(self, path: str) -> None:
+        """Weights of a shipped checkpoint (which carries no optimizer state); counters from its metadata."""
+        ckpt = load_checkpoint(path, expect=self.config.net_config())
+        self.net.load_state_dict(ckpt.net.state_dict())
+        self.net.train()
+        meta = ckpt.metadata
+        self.counters.update(
+            update=int(meta.get("updates", 0)),
+            samples=int(meta.get("samples", 0)),
+            episodes=int(meta.get("episodes", 0)),
+            wall_s=float(meta.get("wall_hours", 0.0)) * 3600,
+        )
+        self.best_figures = {int(k): tuple(v) for k, v in (meta.get("eval") or {}).items()}
+        self.counters["best_score"] = eval_score(self.best_figures) if self.best_figures else -1.0
+        self.np_rng = np.random.default_rng([self.config.seed, self.counters["update"]])
+        print(f"no {self.latest_path}: starting from the weights of {path} at update {self.counters['update']}")
 
     # ---- metrics
 
@@ -409,7 +438,11 @@ class Trainer:
         last = {}
         while self.buffer_size < min(c.warmup_samples, c.buffer_samples):
             self.new_demo()
-        while self.counters["update"] < c.max_updates and time.time() - began < c.max_hours * 3600:
+        stop = []
+        if threading.current_thread() is threading.main_thread():
+            # A killed session sends SIGTERM: save the resumable state before going.
+            signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+        while not stop and self.counters["update"] < c.max_updates and time.time() - began < c.max_hours * 3600:
             while self.generated * c.reuse < self.trained:
                 self.new_demo()
             for group in self.opt.param_groups:
@@ -449,7 +482,7 @@ class Trainer:
                     if score > self.counters["best_score"]:
                         self.counters["best_score"] = score
                         self.best_figures = figures
-                        self.save(self.best_path)
+                        save_checkpoint(self.best_path, self.net, self._metadata())  # weights only: shippable
                         if c.export_best:
                             shutil.copyfile(self.best_path, c.export_best + ".tmp")
                             os.replace(c.export_best + ".tmp", c.export_best)
