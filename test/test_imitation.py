@@ -3,6 +3,7 @@
 import numpy as np
 import torch
 
+from dhc_ros.checkpoint import save_checkpoint
 from dhc_ros.training.demos import NO_LABEL, InstanceSampler, dagger_demo, expert_demo
 from dhc_ros.training.imitation import ImitationConfig, Trainer, imitation_accuracy, parse_args
 from sim_world.collisions import tick
@@ -93,3 +94,16 @@ def test_resume_restores_counters_and_state(tmp_path):
     second.run(eval_sets={})
     assert second.counters["update"] >= 40
     assert second.counters["samples"] > saved["samples"]
+
+
+def test_init_from_a_shipped_checkpoint(tmp_path):
+    first = Trainer(ImitationConfig(run_dir=str(tmp_path / "a"), max_updates=10, **TINY))
+    first.run(eval_sets={})
+    shipped = tmp_path / "shipped.pt"
+    save_checkpoint(shipped, first.net, first._metadata())  # weights and metadata only
+    config = ImitationConfig(run_dir=str(tmp_path / "b"), init_from=str(shipped), **TINY)
+    second = Trainer(config, resume=True)
+    assert second.counters["update"] == first.counters["update"]
+    assert second.counters["samples"] == first.counters["samples"]
+    for a, b in zip(first.net.state_dict().values(), second.net.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
