@@ -117,6 +117,7 @@ class Launch:
             for raw in self.world.stdout:
                 line = raw.decode(errors="replace").rstrip("\n")
                 log.write(line + "\n")
+                log.flush()  # others (tests, tail -f) follow the world's progress through this file
                 if line.startswith(RESULT_PREFIX):
                     summary = json.loads(line[len(RESULT_PREFIX) :])
                     self.results.append(summary)

@@ -58,6 +58,7 @@ def evaluate(
     join_timeout: float = 300.0,
     timeout: float | None = None,
     log_dir: str | None = None,
+    counters: list | None = None,
 ) -> list[EpisodeResult]:
     """One `EpisodeResult` per instance, in order, from a ROS run of the instances.
 
@@ -65,6 +66,8 @@ def evaluate(
     limits, not pacing: generous defaults, so that a busy machine never turns a slow
     tick into a skipped message (which would change the trace). `progress` is a tqdm-like
     object (`update(1)`) or a callable `(index, result)`, called per finished instance.
+    `log_dir` keeps the children's logs and each group's result JSON (`group<g>/result.json`);
+    `counters`, a list, receives each instance's counters (timeouts, malformed, relay, timing).
     """
     if not instances:
         return []
@@ -74,7 +77,10 @@ def evaluate(
         for g, group in enumerate(_groups(instances)):
             path = os.path.join(tmp, f"group{g}.npz")
             save_npz(path, [instances[i] for i in group])
-            result_path = os.path.join(tmp, f"group{g}.json")
+            group_log = os.path.join(log_dir, f"group{g}") if log_dir else None
+            if group_log:
+                os.makedirs(group_log, exist_ok=True)
+            result_path = os.path.join(group_log, "result.json") if group_log else os.path.join(tmp, f"group{g}.json")
             config = WorldConfig(
                 instances=path,
                 index=0,
@@ -99,17 +105,19 @@ def evaluate(
                 checkpoint or "",
                 single_process,
                 agent,
-                log_dir=os.path.join(log_dir, f"group{g}") if log_dir else None,
+                log_dir=group_log,
                 echo=False,
                 on_result=on_result,
             )
-            if log_dir:
-                os.makedirs(launch.log_dir, exist_ok=True)
             code = launch.run(timeout)
             if code != 0 or not os.path.exists(result_path):
                 raise RosRuntimeError(f"ROS run of group {g} ended with code {code}; logs in {launch.log_dir}")
             with open(result_path) as f:
                 data = json.load(f)
+            if counters is not None:
+                counters.extend(
+                    {k: v for k, v in ep.items() if k not in ("positions", "actions")} for ep in data["episodes"]
+                )
             for k, ep in enumerate(data["episodes"]):
                 n = instances[group[k]].num_agents
                 results[group[k]] = EpisodeResult(

@@ -15,6 +15,10 @@ from dhc_ros.ros_env import DOMAIN_ENV, RANGE_ENV, claim_free_domain
 
 os.environ[RANGE_ENV] = "LOCALHOST"
 os.environ[DOMAIN_ENV] = str(claim_free_domain())
+# Two cores shared by everyone: torch's intra-op threads spin against each other and other
+# processes (a batched 6-agent episode took 118 s with 2 threads under load, 4.6 s with 1).
+# Set before any test imports torch; child processes inherit it.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 @pytest.fixture(scope="session")
@@ -34,3 +38,21 @@ def ros_context():
         yield context
     finally:
         context.try_shutdown()
+
+
+@pytest.fixture
+def saved_instances(tmp_path):
+    """`make(n_agents, count, size, seed)` -> (path, instances): random instances written with save_npz
+    and read back with load_npz, as a user's test set would be."""
+    import numpy as np
+
+    from sim_world.instances import load_npz, random_instance, save_npz
+
+    def make(n_agents: int, count: int = 2, size: int = 20, seed: int = 0, density: float = 0.3):
+        rng = np.random.default_rng(seed)
+        insts = [random_instance(rng, size, n_agents, density) for _ in range(count)]
+        path = tmp_path / f"set_{n_agents}a_{size}_{seed}.npz"
+        save_npz(path, insts)
+        return str(path), load_npz(path)
+
+    return make

@@ -1,0 +1,190 @@
+"""Faults with real processes: a killed and restarted agent, lossy links, garbage on topics,
+bad checkpoints, and Ctrl-C of dhc-launch."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import psutil
+import pytest
+
+from dhc_ros.agent_core import AgentConfig
+from dhc_ros.launch import Launch
+from dhc_ros.policy import DHCPolicy
+from dhc_ros.runner import run_episode
+from sim_world.world_core import WorldConfig, load_instances
+
+pytestmark = pytest.mark.timeout(240)
+PY = sys.executable
+
+
+def _wait_for_tick(log_path: str, tick: int, timeout: float = 120.0) -> None:
+    """Until the world's progress output shows a tick >= `tick` (it prints about twice a second)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if os.path.exists(log_path):
+            with open(log_path) as f:
+                for line in f:
+                    parts = line.split()
+                    is_tick = len(parts) > 3 and parts[0] == "episode" and parts[2] == "tick"
+                    if is_tick and int(parts[3].split("/")[0]) >= tick:
+                        return
+        time.sleep(0.2)
+    raise AssertionError(f"world never reached tick {tick}; log {log_path}")
+
+
+def test_bad_checkpoint_path_and_file_exit_before_joining(tmp_path):
+    missing = tmp_path / "nope.pt"
+    out = subprocess.run(
+        [PY, "-m", "dhc_ros.agent_node", "--ros-args", "-p", "agent_id:=0", "-p", f"checkpoint:={missing}"],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2
+    assert str(missing) in out.stderr and "no such checkpoint file" in out.stderr
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"this is not a torch file")
+    out = subprocess.run(
+        [PY, "-m", "dhc_ros.agent_node", "--ros-args", "-p", "agent_id:=1", "-p", f"checkpoint:={garbage}"],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2
+    assert str(garbage) in out.stderr and "not a readable torch file" in out.stderr
+
+
+def test_launch_with_bad_checkpoint_stops_before_any_episode(tmp_path):
+    world = WorldConfig(random_seed=0, agents=2, size=10, max_steps=5, progress=False)
+    launch = Launch(world, str(tmp_path / "missing.pt"), single_process=True, log_dir=str(tmp_path), echo=False)
+    assert launch.run(timeout=120) == 2
+    assert launch.results == []
+    with open(tmp_path / "agents.log") as f:
+        assert "no such checkpoint file" in f.read()
+
+
+def test_kill_one_agent_mid_episode_then_restart(tmp_path):
+    world = WorldConfig(
+        random_seed=3,
+        agents=4,
+        size=12,
+        max_steps=60,
+        tick_rate=4.0,
+        action_timeout=3.0,
+        result_path=str(tmp_path / "r.json"),
+    )
+    launch = Launch(
+        world, "", single_process=False, agent=AgentConfig(msg_timeout=1.0), log_dir=str(tmp_path), echo=False
+    )
+    try:
+        launch.start()
+        _wait_for_tick(str(tmp_path / "world.log"), 4)
+        victim = launch.agents["agent_1"]
+        os.kill(victim.pid, signal.SIGKILL)
+        victim.wait(timeout=10)
+        # Restarted with the same command: it must learn episode and tick from its next sensing.
+        launch.agents["agent_1_restarted"] = launch._spawn(
+            [PY, "-m", "dhc_ros.agent_node", "--ros-args", "-p", "agent_id:=1", "-p", "msg_timeout:=1.0"], "agent_1b"
+        )
+        assert launch.wait(timeout=200) == 0
+    finally:
+        launch.stop()
+    (res,) = launch.results
+    assert res["steps"] == 60 or res["success"]
+    assert res["action_timeouts"][1] == 1  # waited for once, then not until it spoke again
+    assert res["missing_actions"][1] >= 1
+    assert res["rejoins"][1] == 1  # the restarted process acted again
+    assert res["action_timeouts"][0] == res["action_timeouts"][2] == res["action_timeouts"][3] == 0
+    assert res["missing_actions"][1] < 60
+
+
+def test_dropped_messages_complete_and_count(tmp_path):
+    world = WorldConfig(
+        random_seed=5, agents=6, size=8, density=0.1, max_steps=12, drop_probability=0.3, drop_seed=2, progress=False
+    )
+    launch = Launch(
+        world, "", single_process=True, agent=AgentConfig(msg_timeout=0.3), log_dir=str(tmp_path), echo=False
+    )
+    assert launch.run(timeout=200) == 0
+    (res,) = launch.results
+    assert res["steps"] == 12 or res["success"]
+    assert res["relay"]["dropped"] > 0
+    assert sum(res["msg_timeouts"]) > 0
+    assert sum(res["action_timeouts"]) == 0
+
+
+def test_garbage_on_topics_is_dropped_counted_and_harmless(tmp_path, ros_context):
+    import rclpy
+    from std_msgs.msg import Float32MultiArray, Int32MultiArray, MultiArrayDimension
+
+    from dhc_msgs_py import qos, topics
+
+    world = WorldConfig(random_seed=7, agents=4, size=12, max_steps=16, tick_rate=5.0, progress=True)
+    world.result_path = str(tmp_path / "r.json")
+    node = rclpy.create_node("garbage", context=ros_context)
+    pubs = {
+        "comm": node.create_publisher(Float32MultiArray, topics.comm(1), qos.TICK),
+        "inbox": node.create_publisher(Float32MultiArray, topics.inbox(2), qos.INBOX),
+        "action": node.create_publisher(Int32MultiArray, topics.action(0), qos.TICK),
+    }
+    bad_comm = Float32MultiArray(data=[float("nan")] * 3)
+    bad_comm.layout.dim = [MultiArrayDimension(label="episode", size=0, stride=0)]
+    bad_action = Int32MultiArray(data=[9, 9])
+    stop = threading.Event()
+
+    def spam():
+        while not stop.is_set():
+            pubs["comm"].publish(bad_comm)
+            pubs["inbox"].publish(bad_comm)
+            pubs["action"].publish(bad_action)
+            time.sleep(0.05)
+
+    launch = Launch(world, "", single_process=True, log_dir=str(tmp_path), echo=False)
+    spammer = threading.Thread(target=spam, daemon=True)
+    try:
+        launch.start()
+        spammer.start()
+        assert launch.wait(timeout=200) == 0
+    finally:
+        stop.set()
+        launch.stop()
+        node.destroy_node()
+    (res,) = launch.results
+    assert res["malformed"].get(topics.comm(1), 0) > 0
+    assert res["malformed"].get(topics.action(0), 0) > 0
+    assert res["agent_malformed"][2] > 0
+    import json
+
+    with open(world.result_path) as f:
+        ep = json.load(f)["episodes"][0]
+    ref = run_episode(DHCPolicy.untrained(0), load_instances(world)[0], 16)
+    np.testing.assert_array_equal(np.array(ep["actions"]), ref.actions)
+    np.testing.assert_array_equal(np.array(ep["positions"]), ref.positions)
+    assert sum(res["action_timeouts"]) == 0
+
+
+def test_sigint_of_launch_leaves_no_process(tmp_path):
+    cmd = [PY, "-m", "dhc_ros.launch", "--random-seed", "1", "--agents", "3", "--size", "12"]
+    cmd += ["--max-steps", "500", "--tick-rate", "5", "--log-dir", str(tmp_path)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        _wait_for_tick(str(tmp_path / "world.log"), 2)
+        family = psutil.Process(proc.pid).children(recursive=True)
+        assert len(family) >= 4  # the world and three agents
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, out
+    _gone, alive = psutil.wait_procs(family, timeout=10)
+    assert alive == [], f"left behind: {[p.pid for p in alive]}"
