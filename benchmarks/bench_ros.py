@@ -70,8 +70,9 @@ TESTSET = "/work/shared/data/dhc_testsets/40x40_{n}agents_0.3density.npz"
 PHASES = ("world", "sensing", "encode", "round1", "round2", "action")
 MIB = 2**20
 # Memory one agent process needs (torch + the network + rclpy), for the check before a run.
-AGENT_PROCESS_MIB = 300
+AGENT_PROCESS_MIB = 200  # PSS measured ~180 MiB (RSS ~290: torch's libraries are shared)
 MODES = {"processes": False, "single": True}
+SNAPSHOT_EVERY = 0.1  # s between CPU snapshots (each reads /proc of every process of the run)
 
 
 # --------------------------------------------------------------------------- cases
@@ -171,12 +172,13 @@ class Processes:
         return left
 
 
-def cpu_seconds(procs: list[psutil.Process]) -> dict[int, float]:
+def cpu_seconds(procs: list[psutil.Process]) -> dict[int, tuple[float, float]]:
+    """(user, system) CPU seconds of each live process."""
     out = {}
     for p in procs:
         with contextlib.suppress(psutil.Error):
             t = p.cpu_times()
-            out[p.pid] = t.user + t.system
+            out[p.pid] = (t.user, t.system)
     return out
 
 
@@ -267,22 +269,21 @@ def run_ros(case: Case, single: bool, checkpoint: str, args, registry: list, pro
     print(f"# ROS run: {where}, {describe_env(launch.env)}, logs in {launch.log_dir}", file=sys.stderr, flush=True)
     world_lines = JsonLines(os.path.join(stamps, "world.jsonl"))
     started = time.monotonic()
-    snap0 = snap1 = None
+    snaps: list[dict] = []
     mem = {}
     try:
         launch.start()
         procs = processes.add(launch.pids())
-        # The CPU window opens when tick warmup-1 is resolved and closes two ticks before the last, so both
-        # ends fall while ticks run and the fractional tick count between them can be interpolated.
+        # CPU snapshots from the resolve of tick warmup-1 on, every SNAPSHOT_EVERY s; the analysis keeps the
+        # first and the last one taken while ticks still ran (an episode may be solved before the step limit).
         first = args.warmup - 1
-        last = steps - 3
         while True:
             world_lines.poll()
             ticks_done = [r["t"] for r in world_lines.rows if r.get("e") == 0]
-            if snap0 is None and ticks_done and max(ticks_done) >= first:
-                snap0 = snapshot(procs)
-            if snap0 is not None and snap1 is None and ((ticks_done and max(ticks_done) >= last) or launch.results):
-                snap1 = snapshot(procs)
+            running = bool(ticks_done) and max(ticks_done) >= first
+            if running and (not snaps or time.monotonic() - snaps[-1]["t"] >= SNAPSHOT_EVERY):
+                snaps.append(snapshot(procs))
+            if running and ((ticks_done and max(ticks_done) >= steps - 1) or launch.results):
                 mem = {
                     name: memory(p) for name, p in zip(["world", *launch.agents], _named(launch, procs), strict=True)
                 }
@@ -294,7 +295,7 @@ def run_ros(case: Case, single: bool, checkpoint: str, args, registry: list, pro
                 raise RunFailed(f"agent process(es) exited: {dead[:5]}{_tail(launch, dead[0][0])}")
             if time.monotonic() - started > args.timeout:
                 raise RunFailed(f"no result within --timeout {args.timeout} s (ticks resolved: {len(ticks_done)})")
-            time.sleep(0.005 if snap0 is not None else 0.05)
+            time.sleep(0.01 if snaps else 0.05)
         code = launch.wait(timeout=60)
         if code != 0 or not os.path.exists(result_path):
             raise RunFailed(f"the world ended with code {code}{_tail(launch, None)}")
@@ -307,7 +308,7 @@ def run_ros(case: Case, single: bool, checkpoint: str, args, registry: list, pro
         if name.startswith("agent_"):
             agents_rows.extend(read_lines(os.path.join(stamps, name)))
     world_lines.poll()
-    out = analyse(case, world_lines.rows, agents_rows, snap0, snap1, args.warmup, launch, mem, single)
+    out = analyse(case, world_lines.rows, agents_rows, snaps, args.warmup, launch, mem, single)
     out["result"] = {k: v for k, v in result.items() if k not in ("positions", "actions")}
     out["actions"] = np.asarray(result["actions"], dtype=np.int64).reshape(-1, case.agents)
     out["domain"] = launch.env.get("ROS_DOMAIN_ID")
@@ -339,7 +340,7 @@ def snapshot(procs: list[psutil.Process]) -> dict:
     return {"t": (t0 + time.monotonic()) / 2, "cpu": cpu}
 
 
-def analyse(case, world_rows, agent_rows, snap0, snap1, warmup, launch, mem, single) -> dict:
+def analyse(case, world_rows, agent_rows, snaps, warmup, launch, mem, single) -> dict:
     n = case.agents
     ticks = {r["t"]: r for r in world_rows if r.get("e") == 0}
     per_tick: dict[int, list[dict]] = {}
@@ -367,19 +368,28 @@ def analyse(case, world_rows, agent_rows, snap0, snap1, warmup, launch, mem, sin
         for p, a, b in zip(PHASES, stamps[:-1], stamps[1:], strict=True):
             phases[p].append(b - a)
         tick_s.append(stamps[-1] - stamps[0])
+    calls = [
+        (1 + r.get("inbox", 0) + r.get("wait_timer", 0) + r.get("ready", 0), r.get("wait_timer", 0))
+        for t in measured
+        for r in per_tick.get(t, [])
+    ]
     times = [ticks[t]["resolve"] for t in resolved]
     span = ticks[measured[-1]]["resolve"] - ticks[measured[0] - 1]["resolve"] if measured and warmup > 0 else None
     cpu_ticks = None
     cpu = {}
-    # A snapshot after the final resolve (the episode was solved early) would count idle time as ticks.
-    if snap0 and snap1 and len(times) >= 2 and snap1["t"] <= times[-1]:
+    # A snapshot after the final resolve would count the world's wind-down as ticks.
+    inside = [sn for sn in snaps if times and sn["t"] <= times[-1]]
+    if len(inside) >= 2 and len(times) >= 2:
+        snap0, snap1 = inside[0], inside[-1]
         # Fractional ticks between the two snapshots, interpolated between resolve times.
         index = np.arange(len(times), dtype=float)
         cpu_ticks = float(np.interp(snap1["t"], times, index) - np.interp(snap0["t"], times, index))
         world_pid = launch.world.pid
         for role in ("world", "agents"):
             pids = [p for p in snap1["cpu"] if (p == world_pid) == (role == "world")]
-            cpu[role] = sum(snap1["cpu"][p] - snap0["cpu"].get(p, 0.0) for p in pids)
+            for k, name in enumerate(("user", "sys")):
+                cpu[f"{role}_{name}"] = sum(snap1["cpu"][p][k] - snap0["cpu"].get(p, (0.0, 0.0))[k] for p in pids)
+            cpu[role] = cpu[f"{role}_user"] + cpu[f"{role}_sys"]
     agent_mem = [m for name, m in mem.items() if name != "world" and m]
     return {
         "ticks_measured": len(measured),
@@ -387,6 +397,8 @@ def analyse(case, world_rows, agent_rows, snap0, snap1, warmup, launch, mem, sin
         "tick_s": tick_s,
         "phases_s": phases,
         "ticks_without_split": incomplete,
+        "callbacks_per_agent_tick": statistics.mean(c for c, _ in calls) if calls else None,
+        "wait_timer_per_agent_tick": statistics.mean(w for _, w in calls) if calls else None,
         "cpu_ticks": cpu_ticks,
         "cpu_s": cpu,
         "world_mem": mem.get("world"),
@@ -471,10 +483,17 @@ def row_resources(case: Case, mode: str, r: dict, floor: dict, agrees: str) -> s
         f"{mib(wm.get('rss'))} / {mib(wm.get('pss'))}",
         cpu_txt,
         f"{1e3 * floor_cpu:.1f}",
+        _calls_text(r),
         f"{sum(res['msg_timeouts'])} / {sum(res['action_timeouts'])}",
         agrees,
     ]
     return "| " + " | ".join(cells) + " |"
+
+
+def _calls_text(r: dict) -> str:
+    if r["callbacks_per_agent_tick"] is None:
+        return "n/a"
+    return f"{r['callbacks_per_agent_tick']:.1f} ({r['wait_timer_per_agent_tick']:.1f})"
 
 
 TIMING_HEADER = (
@@ -485,8 +504,9 @@ TIMING_HEADER = (
 RESOURCE_HEADER = (
     "| agents (map) | hosting | msgs received / agent / tick | comm msgs / agent / round | all-to-all / round (n-1) "
     "| relay deliveries / tick | RSS / agent MiB | PSS / agent MiB | world RSS / PSS MiB "
-    "| CPU ms / tick (world + agents) | centralized CPU ms / step | msg / action timeouts | trace = centralized |\n"
-    "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    "| CPU ms / tick (world + agents) | centralized CPU ms / step | agent callbacks / tick (wait timer) "
+    "| msg / action timeouts | trace = centralized |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 )
 
 NOTES = """\
@@ -506,6 +526,8 @@ comm msgs / round = (received - 1) / 2, beside n-1, what every agent would recei
 heard all. RSS / PSS: per agent process at the last measured tick (mean and max over processes);
 single process: the process's total / n. PSS from /proc/PID/smaps_rollup. CPU / tick: user + sys CPU
 of every process of the run (world + agents) between the two measurement points / ticks between them.
+agent callbacks / tick: executor callbacks an agent node ran per tick (sensing + inbox messages + wait
+timer + readiness timer), mean over agents; in brackets the wait timer's share (50 Hz while it waits).
 msg / action timeouts: neighbour messages skipped / actions missed over the episode (0 when nothing
 was late). trace = centralized: the ROS run's actions equal the centralized runner's, tick for tick."""
 
@@ -548,6 +570,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-timeout", type=float, default=30.0, help="world's action timeout s")
     p.add_argument("--join-timeout", type=float, default=900.0, help="world's wait for all agents to start, s")
     p.add_argument("--timeout", type=float, default=1800.0, help="give up on one run after this many seconds")
+    p.add_argument(
+        "--executor",
+        choices=["single", "events"],
+        default=None,
+        help="executor of every node (DHC_EXECUTOR; default: as set, else single)",
+    )
     p.add_argument("--no-memory-check", action="store_true", help="run even when free memory looks too small")
     p.add_argument("--json", default=None, help="also write the measurements here")
     p.add_argument("--keep", action="store_true", help="keep each run's logs and time stamps (paths on stderr)")
@@ -571,6 +599,8 @@ def main(argv: list[str] | None = None) -> int:
         checkpoint = DEFAULT_CHECKPOINT if os.path.exists(DEFAULT_CHECKPOINT) else ""
     if checkpoint:
         checkpoint = os.path.abspath(checkpoint)
+    if args.executor:
+        os.environ["DHC_EXECUTOR"] = args.executor  # read by dhc_ros.ros_env.make_executor in every child
     torch.set_num_threads(1)
     from dhc_ros.agent_node import load_policy  # the agents' own loader: same weights, same refusals
 
@@ -636,7 +666,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{load_text()} at end.  "
     )
     print(
-        f"Network: {net}. {args.ticks} measured ticks after {args.warmup} warm-up per run; "
+        f"Network: {net}. Executor: {os.environ.get('DHC_EXECUTOR', 'single')}. "
+        f"{args.ticks} measured ticks after {args.warmup} warm-up per run; "
         f"ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, a private ROS_DOMAIN_ID per run; torch threads 1 everywhere.\n"
     )
     print("Timing (ms, p50 / p99 over the measured ticks):\n")
@@ -671,6 +702,8 @@ def _record(case: Case, mode: str, r: dict, floor: dict, agrees: str) -> dict:
         "tick": stats(r["tick_s"]),
         "phases": {p: stats(v) for p, v in r["phases_s"].items()},
         "ticks_without_split": r["ticks_without_split"],
+        "callbacks_per_agent_tick": r["callbacks_per_agent_tick"],
+        "wait_timer_per_agent_tick": r["wait_timer_per_agent_tick"],
         "cpu_ticks": r["cpu_ticks"],
         "cpu_s": r["cpu_s"],
         "world_mem": r["world_mem"],

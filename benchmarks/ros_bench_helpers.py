@@ -7,21 +7,23 @@ Run as a script in place of the stock modules:
 
 The stock `main()` runs unchanged with its node class swapped for a subclass that only
 records `time.monotonic()` (CLOCK_MONOTONIC, comparable across processes on one host) at
-the points of a tick and appends one JSON line per tick to `$DHC_BENCH_STAMPS/<who>.jsonl`:
+the points of a tick, counts callbacks, and appends one JSON line per tick to
+`$DHC_BENCH_STAMPS/<who>.jsonl`:
 
 - world (`world.jsonl`), per resolved tick: `pub0`/`pub1` before/after it published that
   tick's sensings, `r1`/`r2` the arrival of the last round-1/round-2 comm message the relay
   got for the tick, `act` the arrival of the last action, `resolve` the `now` the world
   resolved the tick with, `begin` the `now` it began the tick with;
 - agent (`agent_<i>.jsonl`), per action sent: `s` the entry of the sensing callback that
-  started the tick, `p1`/`p2`
-  after round 1/2 was published, `pa` after the action was published.
+  started the tick, `p1`/`p2` after round 1/2 was published, `pa` after the action was
+  published; `inbox`, `wait_timer`, `ready`: how often the node's inbox, wait-timer and
+  readiness (link timer) callbacks ran since its previous action, to explain the CPU per tick.
 
 The hooks add a clock read per event and one line written per tick; they change no
 decision of the nodes. They rely on these names of the stock nodes (a rename breaks the
 benchmark, loudly): `WorldNode._emit`, `WorldNode.core`, `WorldCore._begin_tick`,
 `WorldCore._resolve`, `WorldCore.on_comm`, `WorldCore.on_action`, `AgentNode._on_sensing`,
-`AgentNode._publish`.
+`AgentNode._on_inbox`, `AgentNode._on_wait_timer`, `AgentNode._publish_ready`, `AgentNode._publish`.
 """
 
 from __future__ import annotations
@@ -123,10 +125,23 @@ def stamped_agent_node_class():
 
         def __init__(self, agent_id=None, **kwargs):
             super().__init__(agent_id, **kwargs)
-            _require(self, "core", "_on_sensing", "_publish")
+            _require(self, "core", "_on_sensing", "_on_inbox", "_on_wait_timer", "_publish_ready", "_publish")
             self._bench_out = _stamp_file(f"agent_{self.agent_id}.jsonl")
             self._bench_sensed = 0.0
             self._bench_pub: dict[str, float] = {}
+            self._bench_calls = {"inbox": 0, "wait_timer": 0, "ready": 0}  # executor callbacks since the last action
+
+        def _on_inbox(self, msg) -> None:
+            self._bench_calls["inbox"] += 1
+            super()._on_inbox(msg)
+
+        def _on_wait_timer(self) -> None:
+            self._bench_calls["wait_timer"] += 1
+            super()._on_wait_timer()
+
+        def _publish_ready(self) -> None:
+            self._bench_calls["ready"] += 1
+            super()._publish_ready()
 
         def _on_sensing(self, msg) -> None:
             # Set before the stock callback runs: an agent without neighbours publishes its action inside it.
@@ -143,8 +158,9 @@ def stamped_agent_node_class():
                     self._bench_pub[f"p{m.round}"] = done
                 elif isinstance(m, ActionMessage):
                     line = {"a": self.agent_id, "e": m.episode, "t": m.tick}
-                    line.update(self._bench_pub, pa=done)
+                    line.update(self._bench_pub, pa=done, **self._bench_calls)
                     self._bench_pub = {}
+                    self._bench_calls = dict.fromkeys(self._bench_calls, 0)
                     self._bench_out.write(json.dumps(line) + "\n")
             if not outputs:
                 super()._publish(outputs)
