@@ -117,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("give a TOPIC or --list")
     setup_ros_env()
     import rclpy
+    from rclpy.executors import ExternalShutdownException
 
     rclpy.init()
     node = rclpy.create_node("dhc_echo")
@@ -152,8 +153,8 @@ def main(argv: list[str] | None = None) -> int:
         while rclpy.ok() and (ns.count <= 0 or seen < ns.count):
             rclpy.spin_once(node, timeout_sec=0.1)
         return 0
-    except KeyboardInterrupt:
-        return 130
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
