@@ -208,3 +208,18 @@ def test_header_values_must_fit():
         codecs.encode_comm(_comm(tick=-1))
     dim = MultiArrayDimension(label="episode", size=1, stride=0)
     assert dim.size == 1
+
+
+def test_echo_formats_messages_readably():
+    from dhc_ros import echo
+
+    text = echo.format_sensing(_sensing())
+    lines = text.splitlines()
+    assert lines[0] == "episode 1 tick 4 agent 2 at (row 7, col 3)"
+    assert lines[1] == "  #########" and lines[5][6] == "@" and lines[5][8] == "A"
+    assert "0@(+0,+2)" in lines[-1] and "6@(-5,+5)" in lines[-1]
+    assert "round 2 sender 5" in echo.format_comm(_comm())
+    action = codecs.ActionMessage(episode=0, tick=3, agent=1, action=4)
+    assert "agent 1: right" in echo.format_action(action)
+    with pytest.raises(ValueError, match="not a dhc topic"):
+        echo.handler_for("/chatter")
