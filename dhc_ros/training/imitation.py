@@ -290,6 +290,8 @@ class Trainer:
         self.opt = torch.optim.Adam(self.net.parameters(), lr=config.lr)
         if resume:
             self._restore()
+        elif config.init_from:
+            self._init_from(config.init_from)
         with open(os.path.join(config.run_dir, "config.json"), "w") as f:
             json.dump(dataclasses.asdict(config), f, indent=2)
         self.buffer: collections.deque[Demo] = collections.deque()
