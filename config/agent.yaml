@@ -1,0 +1,7 @@
+# Defaults of dhc-agent; `/**` applies to every agent node (dhc_agent_0, dhc_agent_1, ...).
+#   dhc-agent --ros-args --params-file config/agent.yaml -p agent_id:=3
+/**:
+  ros__parameters:
+    checkpoint: ""         # '' = untrained network, seed 0
+    msg_timeout: 2.0       # skip a neighbour's message not come within this (counted)
+    suspect_grace: 0.05    # wait for a neighbour that timed out before only this long

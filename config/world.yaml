@@ -1,0 +1,23 @@
+# Defaults of dhc-world (sim_world/world_core.py WorldConfig has every field's help text).
+#   dhc-world --ros-args --params-file config/world.yaml -p instances:=SET.npz
+dhc_world:
+  ros__parameters:
+    instances: ""          # test-set .npz; or map + scen; or random_seed >= 0
+    index: 0
+    count: 1               # -1: to the end of the .npz
+    map: ""
+    scen: ""
+    random_seed: -1
+    agents: 8
+    size: 20
+    density: 0.3
+    max_steps: 256
+    action_timeout: 10.0   # a missing action after this is `stay`, counted; the agent is then "lost"
+    join_timeout: 120.0    # wait this long for every agent to be ready before an episode
+    tick_rate: 0.0         # 0: as fast as the agents answer
+    result_path: ""
+    trace: true
+    comm_range: 4          # Chebyshev radio range of the relay (neighbours are always within 4)
+    drop_probability: 0.0  # lossy-link test hook
+    drop_seed: 0
+    progress: true
