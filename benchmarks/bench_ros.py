@@ -270,6 +270,7 @@ def run_ros(case: Case, single: bool, checkpoint: str, args, registry: list, pro
     world_lines = JsonLines(os.path.join(stamps, "world.jsonl"))
     started = time.monotonic()
     snaps: list[dict] = []
+    keep = args.keep
     mem = {}
     try:
         launch.start()
@@ -301,20 +302,23 @@ def run_ros(case: Case, single: bool, checkpoint: str, args, registry: list, pro
             raise RunFailed(f"the world ended with code {code}{_tail(launch, None)}")
         with open(result_path) as f:
             result = json.load(f)["episodes"][0]
+        agents_rows = []
+        for name in os.listdir(stamps):
+            if name.startswith("agent_"):
+                agents_rows.extend(read_lines(os.path.join(stamps, name)))
+        world_lines.poll()
+    except RunFailed:
+        keep = True  # the logs are what tells why
+        raise
     finally:
         launch.stop()
-    agents_rows = []
-    for name in os.listdir(stamps):
-        if name.startswith("agent_"):
-            agents_rows.extend(read_lines(os.path.join(stamps, name)))
-    world_lines.poll()
+        if not keep:
+            shutil.rmtree(tmp, ignore_errors=True)
     out = analyse(case, world_lines.rows, agents_rows, snaps, args.warmup, launch, mem, single)
     out["result"] = {k: v for k, v in result.items() if k not in ("positions", "actions")}
     out["actions"] = np.asarray(result["actions"], dtype=np.int64).reshape(-1, case.agents)
     out["domain"] = launch.env.get("ROS_DOMAIN_ID")
-    if not args.keep:
-        shutil.rmtree(tmp, ignore_errors=True)
-    else:
+    if args.keep:
         out["dir"] = tmp
     return out
 
@@ -603,8 +607,13 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["DHC_EXECUTOR"] = args.executor  # read by dhc_ros.ros_env.make_executor in every child
     torch.set_num_threads(1)
     from dhc_ros.agent_node import load_policy  # the agents' own loader: same weights, same refusals
+    from dhc_ros.checkpoint import CheckpointError
 
-    policy = load_policy(checkpoint, cache=False)
+    try:
+        policy = load_policy(checkpoint, cache=False)
+    except CheckpointError as err:
+        print(f"bench_ros: {err}", file=sys.stderr)
+        return 2
     params_count = sum(p.numel() for p in policy.net.parameters())
     net = f"{checkpoint or 'untrained (seed 0)'}, {params_count:,} parameters"
 
