@@ -354,6 +354,7 @@ def analyse(case, world_rows, agent_rows, snaps, warmup, launch, mem, single) ->
     resolved = sorted(ticks)
     measured = [t for t in resolved if t >= warmup]
     phases = {p: [] for p in PHASES}
+    publish_s = [ticks[t]["pub1"] - ticks[t]["pub0"] for t in measured if "pub0" in ticks[t] and "pub1" in ticks[t]]
     tick_s = []
     incomplete = 0
     for t in measured:
@@ -400,6 +401,7 @@ def analyse(case, world_rows, agent_rows, snaps, warmup, launch, mem, single) ->
         "ticks_per_s": len(measured) / span if span else None,
         "tick_s": tick_s,
         "phases_s": phases,
+        "world_publish_s": publish_s,
         "ticks_without_split": incomplete,
         "callbacks_per_agent_tick": statistics.mean(c for c, _ in calls) if calls else None,
         "wait_timer_per_agent_tick": statistics.mean(w for _, w in calls) if calls else None,
@@ -710,6 +712,7 @@ def _record(case: Case, mode: str, r: dict, floor: dict, agrees: str) -> dict:
         "ticks_per_s": r["ticks_per_s"],
         "tick": stats(r["tick_s"]),
         "phases": {p: stats(v) for p, v in r["phases_s"].items()},
+        "world_sensing_publish_loop": stats(r["world_publish_s"]),  # part of the sensing phase
         "ticks_without_split": r["ticks_without_split"],
         "callbacks_per_agent_tick": r["callbacks_per_agent_tick"],
         "wait_timer_per_agent_tick": r["wait_timer_per_agent_tick"],
