@@ -77,6 +77,11 @@ class ImitationConfig:
     td_weight: float = _f(0.1, "weight of the Huber term on Q(s, a_demo) vs the demo's return")
     batch_agents: int = _f(32, "agents per batch (episodes are added until this many)")
     chunk: int = _f(16, "ticks per gradient step (truncated BPTT length)")
+    step_per_batch: int = _f(
+        0,
+        "1: one optimizer step per batch, every labelled agent-tick weighted alike (gradients of its "
+        "chunks accumulate); 0: one step per chunk, each chunk weighted alike",
+    )
     # data
     buffer_samples: int = _f(150000, "agent-ticks of demonstrations kept for sampling (oldest dropped)")
     reuse: float = _f(2.0, "trained agent-ticks per generated agent-tick (new data keeps this ratio)")
@@ -159,7 +164,13 @@ def block_mask(masks: list[np.ndarray]) -> np.ndarray:
 def train_batch(
     net: DHCNet, opt: torch.optim.Optimizer, demos: list[Demo], config: ImitationConfig
 ) -> dict[str, float]:
-    """Run `demos` together through time, one optimizer step per chunk. Returns mean metrics."""
+    """Run `demos` together through time, one optimizer step per chunk (or per batch with
+    `config.step_per_batch`). Returns mean metrics."""
+    per_batch = bool(config.step_per_batch)
+    labelled = sum(int((d.labels != NO_LABEL).sum()) for d in demos)
+    td_labelled = sum(int(((d.labels != NO_LABEL) & np.isfinite(d.returns)).sum()) for d in demos)
+    if per_batch:
+        opt.zero_grad(set_to_none=True)
     sizes = [d.num_agents for d in demos]
     hidden = [torch.zeros(n, config.hidden_dim) for n in sizes]
     longest = max(d.length for d in demos)
@@ -197,10 +208,13 @@ def train_batch(
             ce = ce_sum / count
             td = td_sum / max(td_count, 1)
             loss = ce + config.td_weight * td
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
-            opt.step()
+            if per_batch:
+                (ce_sum / max(labelled, 1) + config.td_weight * td_sum / max(td_labelled, 1)).backward()
+            else:
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
+                opt.step()
             totals["loss"] += float(loss.detach()) * count
             totals["ce"] += float(ce.detach()) * count
             totals["td"] += float(td.detach()) * count
@@ -212,6 +226,10 @@ def train_batch(
         for i in active:
             hidden[i] = h[o : o + sizes[i]]
             o += sizes[i]
+    if per_batch and totals["count"]:
+        torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
+        opt.step()
+        totals["steps"] = 1
     c = max(totals["count"], 1)
     return {
         "loss": totals["loss"] / c,
