@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls, prefix: str = "", skip: 
         kind = _kind(f)
         flag = "--" + prefix + f.name.replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else None
-        help_text = f"{f.metadata.get('help', '')} (default: {default!r})"
+        help_text = f.metadata.get("help", "")  # callers use ArgumentDefaultsHelpFormatter for the default
         if kind is bool:
             parser.add_argument(
                 flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_text
