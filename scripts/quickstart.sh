@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Fresh machine with Python 3.11 -> .venv with everything installed -> the main job.
+# Fresh machine with Python 3.11 -> .venv with everything installed -> the main job: the world
+# node and 8 agent nodes (one process each) solving a shipped 40x40 instance over ROS 2.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-SETS=${DHC_TESTSETS:-../shared/data/dhc_testsets}
-if [ -f models/dhc_default.pt ]; then POLICY=(--checkpoint models/dhc_default.pt); else POLICY=(--untrained 0); fi
-.venv/bin/dhc-eval "${POLICY[@]}" --instances "$SETS/40x40_8agents_0.3density.npz" --limit 20
+# Discovery stays on this machine; dhc-launch picks a free private ROS_DOMAIN_ID itself.
+export ROS_AUTOMATIC_DISCOVERY_RANGE=${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}
+CHECKPOINT=models/dhc_default.pt
+[ -f "$CHECKPOINT" ] || CHECKPOINT=""  # '' = an untrained network, until a model is shipped
+.venv/bin/dhc-launch --instances data/quickstart_40x40_8agents.npz --index 0 --checkpoint "$CHECKPOINT" "$@"
