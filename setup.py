@@ -32,6 +32,7 @@ setup(
             "dhc-agent = dhc_ros.agent_node:main",
             "dhc-launch = dhc_ros.launch:main",
             "dhc-echo = dhc_ros.echo:main",
+            "dhc-swap-checkpoint = dhc_ros.swap_checkpoint:main",
             "dhc-train = dhc_ros.training.cli:main",
             "dhc-plot-training = dhc_ros.training.plot:main",
             "dhc-record = dhc_ros.record:main",
