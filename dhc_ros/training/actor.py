@@ -161,10 +161,25 @@ class RolloutActor:
         return summaries
 
 
-def evaluate_greedy(net: DHCNet, instances: list[Instance], max_steps: int) -> float:
-    """Success rate of the greedy policy (no exploration) on fixed instances."""
-    from dhc_ros.policy import DHCPolicy
-    from dhc_ros.runner import run_episode
-
-    policy = DHCPolicy(net)
-    return float(np.mean([run_episode(policy, inst, max_steps).success for inst in instances]))
+def evaluate(net: DHCNet, instances: list[Instance], max_steps: int, epsilon: float = 0.0, seed: int = 0) -> float:
+    """Success rate on fixed instances: greedy (`epsilon = 0`) or every agent epsilon-greedy
+    with a seeded generator (which breaks the loops an undertrained greedy policy gets stuck in)."""
+    rng = np.random.default_rng(seed)
+    cfg = net.config
+    net.eval()
+    solved = []
+    with torch.inference_mode():
+        for inst in instances:
+            world = World(inst, max_steps)
+            n = world.num_agents
+            hidden = torch.zeros(n, cfg.hidden_dim)
+            eye = np.eye(n, dtype=bool)
+            while not world.finished:
+                nbr = neighbour_mask(world.positions, cfg.max_neighbours, cfg.fov_radius)
+                q, hidden = net(torch.from_numpy(world.observe(cfg.fov_radius)), hidden, torch.from_numpy(nbr | eye))
+                act = q.argmax(-1).numpy()
+                explore = rng.random(n) < epsilon
+                act[explore] = rng.integers(0, q.shape[-1], int(explore.sum()))
+                world.step(act)
+            solved.append(world.solved)
+    return float(np.mean(solved))

@@ -1,0 +1,122 @@
+"""`dhc-plot-training RUN_DIR`: training curves of a `dhc-train` run as PNG files.
+
+Reads `RUN_DIR/metrics.csv` and writes `loss.png`, `mean_q.png`, `success.png` (one line
+per curriculum task) and `throughput.png` (actor env steps/s, learner updates/s) into
+`RUN_DIR/plots/` (or `--out`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import sys
+
+PLOTS = ("loss", "mean_q", "success", "throughput")
+
+
+class PlotError(ValueError):
+    """A run folder without usable metrics; the message names the file."""
+
+
+def read_metrics(path: str) -> dict[str, list[float]]:
+    """Columns of `metrics.csv` as float lists (empty cells are NaN)."""
+    if not os.path.isfile(path):
+        raise PlotError(f"{path}: no such file (is this a dhc-train run folder?)")
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.DictReader(f)
+        if not reader.fieldnames or "learner_step" not in reader.fieldnames:
+            raise PlotError(f"{path}: no 'learner_step' column; not a dhc-train metrics file")
+        rows = list(reader)
+    if not rows:
+        raise PlotError(f"{path}: no rows yet (the run has not logged anything)")
+    cols: dict[str, list[float]] = {}
+    for name in reader.fieldnames:
+        values = []
+        for r in rows:
+            try:
+                values.append(float(r.get(name) or "nan"))
+            except ValueError:
+                values.append(math.nan)  # text columns such as hardest_task
+        cols[name] = values
+    return cols
+
+
+def task_label(column: str) -> str:
+    """`success_4a_20` -> `4 agents, 20x20`."""
+    agents, _, size = column.removeprefix("success_").partition("a_")
+    return f"{agents} agent{'s' if agents != '1' else ''}, {size}x{size}"
+
+
+def plot_run(run_dir: str, out_dir: str | None = None, x_axis: str = "learner_step") -> list[str]:
+    """Write the PNG curves; returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    cols = read_metrics(os.path.join(run_dir, "metrics.csv"))
+    if x_axis not in cols:
+        raise PlotError(f"{run_dir}/metrics.csv: no column '{x_axis}' for the x axis")
+    out_dir = out_dir or os.path.join(run_dir, "plots")
+    os.makedirs(out_dir, exist_ok=True)
+    x = cols[x_axis]
+    xlabel = {"learner_step": "learner step", "wall_time_s": "wall time (s)", "env_steps": "env steps"}.get(
+        x_axis, x_axis
+    )
+    title = os.path.basename(os.path.normpath(run_dir))
+
+    def figure(name: str, series: list[tuple[str, list[float]]], ylabel: str, **kw) -> str:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for label, ys in series:
+            pts = [(a, b) for a, b in zip(x, ys, strict=True) if not (math.isnan(a) or math.isnan(b))]
+            if pts:
+                ax.plot(*zip(*pts, strict=True), label=label, **kw)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{title}: {name}")
+        ax.grid(alpha=0.3)
+        if len(series) > 1:
+            ax.legend(fontsize="small", ncol=2 if len(series) > 6 else 1)
+        path = os.path.join(out_dir, f"{name}.png")
+        fig.tight_layout()
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        return path
+
+    success = [(task_label(c), v) for c, v in cols.items() if c.startswith("success_")]
+    paths = [
+        figure("loss", [("Huber TD loss", cols.get("loss", []))], "loss"),
+        figure("mean_q", [("mean max Q", cols.get("mean_q", []))], "Q"),
+        figure("success", success, "success rate (training episodes, moving window)"),
+        figure(
+            "throughput",
+            [
+                ("actor env steps/s", cols.get("actor_steps_per_s", [])),
+                ("learner updates/s x 100", [v * 100 for v in cols.get("learner_steps_per_s", [])]),
+            ],
+            "per second",
+        ),
+    ]
+    return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="dhc-plot-training", description=__doc__.splitlines()[0])
+    p.add_argument("run_dir", metavar="RUN_DIR", help="run folder written by dhc-train")
+    p.add_argument("--out", help="folder for the PNG files (default RUN_DIR/plots)")
+    p.add_argument("--x", default="learner_step", choices=("learner_step", "wall_time_s", "env_steps"), help="x axis")
+    args = p.parse_args(argv)
+    try:
+        paths = plot_run(args.run_dir, args.out, args.x)
+    except PlotError as exc:
+        print(f"dhc-plot-training: {exc}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
