@@ -7,7 +7,9 @@ The episode logic is `sim_world.world_core.WorldCore`; this node adapts it to to
 (names in `dhc_msgs_py.topics`, QoS in `dhc_msgs_py.qos`) and checks discovery: an agent
 counts as ready only once this node also sees it on its four per-agent topics. The relay
 runs on the same executor because it needs each tick's positions, which only the world
-has. Exits 0 when every episode ran (solved or not), 2 on a bad configuration.
+has. Each status also goes out on the standard visualisation topics (PoseArray, MarkerArray
+in `map`, see `sim_world.visualization`) for RViz2 and Foxglove. Exits 0 when every episode
+ran (solved or not), 2 on a bad configuration.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from dhc_msgs_py import codecs, params, qos, topics
 from dhc_msgs_py.codecs import MessageError
 from dhc_ros.ros_env import make_executor, setup_ros_env
 from sim_world.instances import InstanceError
+from sim_world.visualization import VizPublisher
 from sim_world.world_core import WorldConfig, WorldCore, load_instances, totals
 
 RESULT_PREFIX = "DHC_RESULT "  # machine-readable line per episode on stdout (no trace)
@@ -45,6 +48,7 @@ class WorldNode(Node):
         self.pub_episode = self.create_publisher(Int32MultiArray, topics.EPISODE, qos.LATCHED)
         self.pub_status = self.create_publisher(Int32MultiArray, topics.STATUS, qos.STATUS)
         self.pub_result = self.create_publisher(String, topics.RESULT, qos.LATCHED)
+        self.viz = VizPublisher(self, topics.VIZ_AGENTS, topics.VIZ_GOALS, topics.VIZ_MARKERS, qos.STATUS, qos.LATCHED)
         self.pub_sensing = [self.create_publisher(Int32MultiArray, topics.sensing(i), qos.TICK) for i in range(n)]
         self.pub_inbox = [self.create_publisher(Float32MultiArray, topics.inbox(i), qos.INBOX) for i in range(n)]
         self.sub_action = [
@@ -122,6 +126,7 @@ class WorldNode(Node):
                 self.pub_sensing[out[1]].publish(codecs.encode_sensing(out[2]))
             elif kind == "status":
                 self.pub_status.publish(codecs.encode_status(out[1]))
+                self._publish_viz(out[1])
                 self._progress(out[1])
             elif kind == "map":
                 self.pub_map.publish(codecs.encode_map(out[1], self.get_clock().now().to_msg()))
@@ -133,6 +138,11 @@ class WorldNode(Node):
                 self.get_logger().warning(out[1])
         if self.core.done:
             self.finished = True
+
+    def _publish_viz(self, s: codecs.Status) -> None:
+        # Goals by the status's own episode: when one episode ends, the core is already on the next.
+        goals = self.core.instances[s.episode].goals
+        self.viz.publish(s.episode, s.tick, s.positions, goals, exchanged=s.state == codecs.STATE_RUNNING)
 
     def _progress(self, s: codecs.Status) -> None:
         if not self.config.progress:
