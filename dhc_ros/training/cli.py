@@ -20,6 +20,7 @@ for `dhc-eval` and shipping). Replay data is never written.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import glob
 import math
@@ -291,6 +292,9 @@ class Trainer:
                     steps = min(cfg.learner_chunk, cfg.total_learner_steps - c["learner_step"])
                     train_ref = self.learner.train.remote(steps)
                 waiting = list(pending) + ([train_ref] if train_ref is not None else [])
+                if not waiting:  # every actor paused by the throttle and no update due: cannot last
+                    time.sleep(0.05)
+                    continue
                 ready, _ = ray.wait(waiting, num_returns=1, timeout=1.0)
                 for ref in ready:
                     if ref is train_ref:
@@ -327,8 +331,9 @@ class Trainer:
             stop_reason = "interrupted"
         finally:
             if train_ref is not None:
-                m = ray.get(train_ref)
-                c["learner_step"] = m["learner_step"]
+                # A dead learner (e.g. Ctrl-C reached it) leaves the last checkpoint standing.
+                with contextlib.suppress(ray.exceptions.RayError):
+                    c["learner_step"] = ray.get(train_ref)["learner_step"]
             for ref in list(pending):
                 try:
                     for s in ray.get(ref):
@@ -342,10 +347,16 @@ class Trainer:
                 self.metrics.append(
                     self._row(train_sums, train_count, time.perf_counter() - last_row_t, last_row_env, last_row_learn)
                 )
-            if c["learner_step"] != last_ckpt or not latest_checkpoint(self.run_dir):
-                self.checkpoint()
             if bar is not None:
                 bar.close()
+            if c["learner_step"] != last_ckpt or not latest_checkpoint(self.run_dir):
+                try:
+                    self.checkpoint()
+                except ray.exceptions.RayError as exc:
+                    print(
+                        f"dhc-train: final checkpoint failed ({type(exc).__name__}); the last one stands",
+                        file=sys.stderr,
+                    )
         return dict(c, stop_reason=stop_reason)
 
     def _row(self, sums: dict, count: int, dt: float, env0: int, learn0: int) -> dict:
