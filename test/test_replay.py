@@ -9,7 +9,7 @@ from dhc_ros.network import DHCNet, NetConfig
 from dhc_ros.policy import DHCPolicy
 from dhc_ros.training.actor import RolloutActor, neighbour_ids
 from dhc_ros.training.config import TrainConfig
-from dhc_ros.training.learner import Learner, comm_masks
+from dhc_ros.training.learner import Learner, comm_masks, td_targets
 from dhc_ros.training.replay import Episode, SequenceReplay, nstep_targets, pack_obs, unpack_obs
 from sim_world.instances import random_instance
 from sim_world.world import World
@@ -223,3 +223,21 @@ def test_comm_skip_is_exact():
             h = learner.net.communicate(e, t["comm"][:, k])
             full.append(learner.net.q_values(h[:, 0]))
     torch.testing.assert_close(fast, torch.stack(full, 1))
+
+
+def test_td_targets_double_and_plain_by_hand():
+    # One window, 2 loss steps, 3 unrolled steps, 2 actions.
+    q_online = torch.tensor([[[0.0, 0.0], [5.0, 1.0], [0.0, 9.0]]])
+    q_target = torch.tensor([[[0.0, 0.0], [2.0, 7.0], [4.0, 3.0]]])
+    boot = torch.tensor([[1, 2]])
+    returns = torch.tensor([[1.0, -1.0]])
+    discounts = torch.tensor([[0.5, 0.0]])
+    double = td_targets(q_online, q_target, boot, returns, discounts, double=True)
+    plain = td_targets(q_online, q_target, boot, returns, discounts, double=False)
+    torch.testing.assert_close(double, torch.tensor([[1.0 + 0.5 * 2.0, -1.0]]))  # online argmax 0 -> target 2
+    torch.testing.assert_close(plain, torch.tensor([[1.0 + 0.5 * 7.0, -1.0]]))  # target max 7
+
+
+def test_learning_rate_halves_at_milestones():
+    learner = Learner(TrainConfig(net=TINY, lr=1e-3, lr_milestones=(10, 30), lr_decay=0.5))
+    assert [learner.lr_at(s) for s in (0, 9, 10, 29, 30, 10**6)] == [1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4]

@@ -145,9 +145,12 @@ def test_resume_restores_counters_exactly(tmp_path, ray_local):
         learning_starts=200,
         learner_chunk=10,
         log_interval_s=0.0,
-        max_agents=2,
-        success_window=5,
-        success_threshold=0.0,  # grow the curriculum at once, so there is state to restore
+        start_size=3,  # 1 agent on 3x3 succeeds often even untrained: the curriculum grows at once,
+        size_step=1,  # so there is curriculum state to restore
+        max_size=6,
+        max_agents=1,
+        success_window=3,
+        success_threshold=0.0,
     )
     first = Trainer(cfg)
     try:

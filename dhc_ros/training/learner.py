@@ -51,6 +51,27 @@ def comm_masks(neighbours: torch.Tensor, agent_valid: torch.Tensor) -> torch.Ten
     return mask | (eye & agent_valid[:, None, :, None])
 
 
+def td_targets(
+    q_online: torch.Tensor,
+    q_target: torch.Tensor,
+    boot: torch.Tensor,
+    returns: torch.Tensor,
+    discounts: torch.Tensor,
+    double: bool,
+) -> torch.Tensor:
+    """n-step targets `(B, S)` from unrolled `q_online`, `q_target (B, L, A)`, bootstrap steps
+    `boot (B, S)`, returns and discounts `(B, S)`. Double DQN evaluates the online argmax
+    with the target network; plain DQN takes the target network's max."""
+    index = boot[..., None].expand(-1, -1, q_target.shape[-1])
+    q_boot = q_target.gather(1, index)  # (B, S, A) at each step's bootstrap state
+    if double:
+        best = q_online.gather(1, index).argmax(-1, keepdim=True)
+        v_boot = q_boot.gather(-1, best).squeeze(-1)
+    else:
+        v_boot = q_boot.max(-1).values
+    return returns + discounts * v_boot
+
+
 class Learner:
     """Online and target networks, Adam, and the update step."""
 
@@ -115,7 +136,8 @@ class Learner:
     def device_name(self) -> str:
         if self.device.type == "cuda":
             return f"cuda ({torch.cuda.get_device_name(self.device)})"
-        return f"cpu ({torch.get_num_threads()} threads)"
+        n = torch.get_num_threads()
+        return f"cpu ({n} torch thread{'s' if n != 1 else ''})"
 
     # ------------------------------------------------------------------ the update
 
@@ -164,14 +186,7 @@ class Learner:
         q_taken = q_online[:, :s_len].gather(-1, t["actions"][..., None]).squeeze(-1)
         with torch.no_grad():
             q_target = self.unroll(self.target, t)
-            boot = t["boot"][..., None].expand(-1, -1, q_target.shape[-1])
-            q_boot = q_target.gather(1, boot)  # (B, S, 5) at each step's bootstrap state
-            if cfg.double_dqn:
-                best = q_online.detach().gather(1, boot).argmax(-1, keepdim=True)
-                v_boot = q_boot.gather(-1, best).squeeze(-1)
-            else:
-                v_boot = q_boot.max(-1).values
-            y = t["returns"] + t["discounts"] * v_boot
+            y = td_targets(q_online.detach(), q_target, t["boot"], t["returns"], t["discounts"], cfg.double_dqn)
         mask = t["loss_mask"].float()
         huber = F.huber_loss(q_taken, y, reduction="none", delta=cfg.huber_delta)
         loss = (huber * t["weights"][:, None] * mask).sum() / mask.sum().clamp(min=1)

@@ -77,7 +77,7 @@ def plot_run(run_dir: str, out_dir: str | None = None, x_axis: str = "learner_st
         ax.set_ylabel(ylabel)
         ax.set_title(f"{title}: {name}")
         ax.grid(alpha=0.3)
-        if len(series) > 1:
+        if len(series) > 1 or name == "success":
             ax.legend(fontsize="small", ncol=2 if len(series) > 6 else 1)
         path = os.path.join(out_dir, f"{name}.png")
         fig.tight_layout()
