@@ -3,6 +3,8 @@
     dhc-launch --instances /work/shared/data/dhc_testsets/40x40_8agents_0.3density.npz --index 0
     dhc-launch --random-seed 1 --agents 8 --size 20 --checkpoint models/dhc_default.pt
     dhc-launch ... --single-process      # all agent nodes (one rclpy node each) in one process
+    dhc-launch ... --record run.mcap     # also record every project topic (dhc-record) to MCAP
+    dhc-launch ... --view                # draw the grid live in this terminal (dhc_ros.terminal_view)
 
 Each child runs in its own process group (and dies with the launcher via
 PR_SET_PDEATHSIG), and every exit path (the world done, a failure, Ctrl-C, SIGTERM, a
@@ -29,6 +31,7 @@ from collections.abc import Callable
 
 from dhc_msgs_py import params
 from dhc_ros.agent_core import AgentConfig
+from dhc_ros.record import LINKED_LINE, READY_LINE
 from dhc_ros.ros_env import describe_env, setup_ros_env
 from sim_world.instances import InstanceError
 from sim_world.world_core import WorldConfig, load_instances
@@ -56,6 +59,8 @@ class Launch:
         echo: bool = True,
         on_result: Callable[[dict], None] | None = None,
         env: dict | None = None,
+        record: str = "",
+        view: bool = False,
     ):
         self.world_config = world
         self.num_agents = load_instances(world)[0].num_agents  # refuses a bad source before any process starts
@@ -63,6 +68,7 @@ class Launch:
         self.single_process = single_process
         self.agent_config = agent or AgentConfig()
         self.log_dir = log_dir or tempfile.mkdtemp(prefix="dhc_launch_")
+        os.makedirs(self.log_dir, exist_ok=True)
         self.echo = echo
         self.on_result = on_result
         self.env = setup_ros_env(fresh_domain=True, env=dict(os.environ if env is None else env))
@@ -72,6 +78,10 @@ class Launch:
         self.results: list[dict] = []
         self.dead_agents: list[tuple[str, int]] = []
         self._reader: threading.Thread | None = None
+        self.record = os.path.abspath(record) if record else ""
+        self.view = view
+        # Observers: started before the world so they see tick 0, stopped after it so they see the end.
+        self.observers: dict[str, subprocess.Popen] = {}
 
     # ------------------------------------------------------------------ processes
 
@@ -90,7 +100,36 @@ class Launch:
             preexec_fn=_die_with_parent,  # noqa: PLW1509
         )
 
+    def _start_observers(self) -> None:
+        py = sys.executable
+        if self.record:
+            cmd = [py, "-m", "dhc_ros.record", self.record, "--until-done", "--expect-agents", str(self.num_agents)]
+            self.observers["record"] = self._spawn(cmd, "record")
+            self._wait_for_line("record", READY_LINE, 60.0)
+        if self.view:
+            # The view draws on the launcher's own stdout (its terminal), not into a log.
+            self.observers["view"] = self._spawn([py, "-m", "dhc_ros.terminal_view"], None, stdout=sys.stdout)
+
+    def _wait_for_line(self, name: str, text: str, timeout: float, required: bool = True) -> bool:
+        """Until an observer's log holds `text`; False if an agent died or (not `required`) time ran out."""
+        path, proc = os.path.join(self.log_dir, f"{name}.log"), self.observers[name]
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            with contextlib.suppress(OSError), open(path) as f:
+                if text in f.read():
+                    return True
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with code {proc.returncode}{self._log_tail(name)}")
+            if any(p.poll() is not None for p in self.agents.values()):
+                return False  # wait() reports it
+            time.sleep(0.05)
+        if required:
+            raise RuntimeError(f"{name} did not start within {timeout:.0f} s{self._log_tail(name)}")
+        self._say(f"dhc-launch: {name} has not seen every agent after {timeout:.0f} s; starting the world anyway")
+        return False
+
     def start(self) -> None:
+        self._start_observers()
         py = sys.executable
         agent_args = ["-p", f"checkpoint:={self._quote(self.checkpoint)}", *params.to_ros_args(self.agent_config)]
         if self.single_process:
@@ -102,7 +141,14 @@ class Launch:
             for i in range(self.num_agents):
                 cmd = [py, "-m", "dhc_ros.agent_node", "--ros-args", "-p", f"agent_id:={i}", *agent_args]
                 self.agents[f"agent_{i}"] = self._spawn(cmd, f"agent_{i}")
+        if self.record:
+            # The world starts ticking once the agents and it see each other; by starting it only once the
+            # recorder sees every agent, and (observers) holding tick 0 until the recorder and the view
+            # listen to the world, the recording has every tick from 0.
+            self._wait_for_line("record", LINKED_LINE, 60.0, required=False)
         world_cmd = [py, "-m", "sim_world.world_node", "--ros-args", *params.to_ros_args(self.world_config)]
+        if self.observers:
+            world_cmd += ["-p", f"observers:={len(self.observers)}"]
         self.world = self._spawn(world_cmd, None, stdout=subprocess.PIPE)
         self._reader = threading.Thread(target=self._read_world, daemon=True)
         self._reader.start()
@@ -159,7 +205,7 @@ class Launch:
         print(text, file=sys.stderr, flush=True)
 
     def pids(self) -> list[int]:
-        procs = ([self.world] if self.world else []) + list(self.agents.values())
+        procs = ([self.world] if self.world else []) + list(self.agents.values()) + list(self.observers.values())
         return [p.pid for p in procs]
 
     def stop(self, grace: float = 5.0) -> None:
@@ -177,6 +223,27 @@ class Launch:
                 p.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 self._say(f"dhc-launch: process {p.pid} did not die")
+        self._stop_observers(grace)
+
+    def _stop_observers(self, grace: float) -> None:
+        """The recorder and the view end by themselves once the world says all done; else SIGTERM
+        (the recorder then closes its file properly), SIGKILL after `grace`."""
+        end = time.monotonic() + 3.0
+        for p in self.observers.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=max(0.0, end - time.monotonic()))
+        for p in self.observers.values():
+            self._signal_group(p, signal.SIGTERM)
+        end = time.monotonic() + grace
+        for p in self.observers.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=max(0.0, end - time.monotonic()))
+        for name, p in self.observers.items():
+            self._signal_group(p, signal.SIGKILL)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=5)
+            if p.returncode not in (0, None, -signal.SIGTERM):
+                self._say(f"dhc-launch: {name} exited with code {p.returncode}{self._log_tail(name)}")
 
     @staticmethod
     def _signal_group(p: subprocess.Popen, sig: int) -> None:
@@ -206,6 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--single-process", action="store_true", help="host all agent nodes in one process")
     parser.add_argument("--log-dir", default=None, help="where the children's logs go (default: a temp dir)")
     parser.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
+    parser.add_argument("--record", default="", metavar="OUT.mcap", help="record every project topic to this MCAP file")
+    parser.add_argument("--view", action="store_true", help="draw the grid live in this terminal")
     params.add_arguments(parser, WorldConfig)
     params.add_arguments(parser, AgentConfig)
     return parser
@@ -218,7 +287,12 @@ def main(argv: list[str] | None = None) -> int:
     if world.result_path:
         world.result_path = os.path.abspath(world.result_path)
     try:
-        launch = Launch(world, ns.checkpoint, ns.single_process, agent, ns.log_dir)
+        if ns.record and not ns.record.endswith(".mcap"):
+            raise ValueError(f"--record {ns.record}: the recording must be a .mcap file")
+        # With the view on, the world's progress lines would scroll the frame away: they stay in world.log.
+        launch = Launch(
+            world, ns.checkpoint, ns.single_process, agent, ns.log_dir, echo=not ns.view, record=ns.record, view=ns.view
+        )
     except (ValueError, InstanceError) as err:
         print(f"dhc-launch: {err}", file=sys.stderr)
         return 2
@@ -233,12 +307,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         launch.start()
         code = launch.wait(ns.timeout)
+    except RuntimeError as err:  # an observer (recorder) that could not start
+        print(f"dhc-launch: {err}", file=sys.stderr, flush=True)
+        code = 2
     except KeyboardInterrupt:
         print("dhc-launch: interrupted, stopping every process", file=sys.stderr, flush=True)
         code = 130
     finally:
         launch.stop()
     solved = sum(r["success"] for r in launch.results)
+    if launch.record and os.path.exists(launch.record):
+        print(f"dhc-launch: recording in {launch.record}", flush=True)
     print(f"dhc-launch: {len(launch.results)} episode(s) ran, {solved} solved; exit {code}", flush=True)
     return code
 

@@ -2,23 +2,26 @@
 
     dhc-render TRACE.npz --instances SET.npz --index I [--out run.gif|run.mp4] [--png final.png]
                [--fps 8] [--cell PX] [--tail N]
+    dhc-render RUN.mcap [--episode E] [--out run.gif] ...
 
 A trace is what `dhc-eval --trace` writes (`positions_{i}` (T+1, n, 2), `actions_{i}` (T, n));
-the map and goals come from the test set it was run on. Each frame shows the map (obstacles
+the map and goals come from the test set it was run on. A recording is what `dhc-record`
+(or `dhc-launch --record`) writes: the map from /dhc/map, the goals from /dhc/episode and
+the positions of every tick from /dhc/status. Each frame shows the map (obstacles
 dark), every goal as a hollow square and every agent as a disc in the agent's colour (its id on
 the disc when cells are large enough), each agent's path so far as a thin line, agents standing
 on their goal on a filled goal square, and the message links of that tick (pairs that are
 neighbours by the spec's rule) as faint lines.
 
 Frames are drawn from a `Run` (map, goals, positions per tick, links per tick), so any source
-of runs can be rendered: `load_trace` builds one from a trace; a recording loader only has to
-build the same object.
+of runs can be rendered: `load_trace` builds one from a trace, `load_recording` from an MCAP
+recording; both compute the links from the positions with the spec's rule, so a run renders
+the same from either.
 """
 
 from __future__ import annotations
 
 import argparse
-import colorsys
 import dataclasses
 import importlib.util
 import os
@@ -31,6 +34,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from dhc_ros.neighbours import neighbour_mask
 from sim_world.instances import InstanceError, load_npz
+from sim_world.visualization import agent_palette
 
 TARGET_PX = 800  # automatic cell size aims the map's longer side at about this many pixels
 MIN_CELL, MAX_CELL = 3, 40
@@ -143,18 +147,75 @@ def load_trace(trace_path: str, instances_path: str, index: int = 0) -> Run:
 
 
 def agent_colours(n: int) -> np.ndarray:
-    """`(n, 3)` uint8 colours, neighbours in id far apart in hue.
+    """`(n, 3)` uint8 colours by id: `sim_world.visualization.agent_palette`, the one palette of
+    the GIFs, the RViz/Foxglove markers and the terminal view."""
+    return agent_palette(n)
 
-    Hues step by the golden angle; brightness and saturation cycle through three levels
-    on their own period, so 64 agents still get distinct colours and none is as dark as
-    an obstacle or as pale as a free cell."""
-    levels = ((0.92, 0.95), (0.70, 0.80), (0.82, 0.55))  # (value, saturation)
-    out = np.empty((n, 3), dtype=np.uint8)
-    for i in range(n):
-        v, s = levels[i % 3]
-        r, g, b = colorsys.hsv_to_rgb((0.03 + i * 0.381966) % 1.0, s, v)
-        out[i] = (round(r * 255), round(g * 255), round(b * 255))
-    return out
+
+def load_recording(path: str, episode: int | None = None) -> Run:
+    """A `Run` of one episode (default: the first) of an MCAP recording of the world's topics.
+
+    Needs /dhc/map, /dhc/episode and /dhc/status; every tick 0..T of the episode must have a
+    status (a recorder that joined late or dropped one is refused, naming the missing ticks)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+    from nav_msgs.msg import OccupancyGrid
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Int32MultiArray, String
+
+    from dhc_msgs_py import codecs, topics
+
+    wanted = {topics.MAP: OccupancyGrid, topics.EPISODE: Int32MultiArray, topics.STATUS: Int32MultiArray}
+    wanted[topics.RESULT] = String
+    maps: dict[int, np.ndarray] = {}
+    episodes: dict[int, codecs.EpisodeInfo] = {}
+    positions: dict[int, dict[int, np.ndarray]] = {}  # episode -> tick -> (n, 2)
+    names: dict[int, str] = {}
+    try:
+        with open(path, "rb") as f:
+            for _schema, channel, message in make_reader(f).iter_messages(topics=list(wanted)):
+                try:
+                    msg = deserialize_message(message.data, wanted[channel.topic])
+                    if channel.topic == topics.MAP:
+                        grid = codecs.decode_map(msg)
+                        maps[codecs.map_crc32(grid)] = grid
+                    elif channel.topic == topics.EPISODE:
+                        info = codecs.decode_episode(msg)
+                        episodes[info.episode] = info
+                    elif channel.topic == topics.STATUS:
+                        s = codecs.decode_status(msg)
+                        positions.setdefault(s.episode, {})[s.tick] = s.positions
+                    else:
+                        r = codecs.decode_result(msg)
+                        names[int(r.get("episode", -1))] = str(r.get("instance", ""))
+                except codecs.MessageError as exc:
+                    raise RenderError(f"{path}: a message on {channel.topic} is malformed: {exc}") from None
+    except FileNotFoundError:
+        raise RenderError(f"{path}: no such file") from None
+    except (McapError, OSError, ValueError, EOFError) as exc:
+        raise RenderError(f"{path}: not a readable MCAP recording ({type(exc).__name__}: {exc})") from None
+    if not positions:
+        raise RenderError(f"{path}: no messages on {topics.STATUS}; was it recorded?")
+    e = min(positions) if episode is None else episode
+    if e not in positions:
+        raise RenderError(f"{path}: no episode {e}; the recording has episodes {sorted(positions)}")
+    info = episodes.get(e)
+    if info is None:
+        raise RenderError(f"{path}: no announcement of episode {e} on {topics.EPISODE}")
+    grid = maps.get(info.map_crc32)
+    if grid is None:
+        raise RenderError(f"{path}: no map on {topics.MAP} matching episode {e} (crc32 {info.map_crc32:08x})")
+    ticks = positions[e]
+    last = max(ticks)
+    missing = [t for t in range(last + 1) if t not in ticks]
+    if missing:
+        shown = ", ".join(map(str, missing[:10])) + (" ..." if len(missing) > 10 else "")
+        raise RenderError(f"{path}: episode {e} has no {topics.STATUS} for ticks {shown} of 0..{last}")
+    pos = np.stack([ticks[t] for t in range(last + 1)]).astype(np.int64)
+    if pos.shape[1] != info.num_agents:
+        raise RenderError(f"{path}: episode {e} status has {pos.shape[1]} agents, its announcement {info.num_agents}")
+    name = names.get(e) or f"{os.path.basename(path)} episode {e}"
+    return Run(grid, info.goals.astype(np.int64), pos, neighbour_links(pos), name).validate()
 
 
 def auto_cell(shape: tuple[int, int]) -> int:
@@ -336,9 +397,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="dhc-render", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("trace", metavar="TRACE.npz", help="trace written by dhc-eval --trace")
-    p.add_argument("--instances", required=True, metavar="SET.npz", help="the test set the trace was run on")
+    p.add_argument(
+        "trace", metavar="TRACE.npz|RUN.mcap", help="trace written by dhc-eval --trace, or a dhc-record recording"
+    )
+    p.add_argument("--instances", metavar="SET.npz", help="the test set the trace was run on (traces only)")
     p.add_argument("--index", type=int, default=0, help="instance index in the set and the trace (default 0)")
+    p.add_argument("--episode", type=int, help="episode of a recording (default: its first)")
     p.add_argument("--out", metavar="run.gif|run.mp4", help="animation to write (default TRACE_<index>.gif)")
     p.add_argument("--png", metavar="final.png", help="also write the final state as a PNG")
     p.add_argument("--fps", type=float, default=8.0, help="animation frames per second (default 8)")
@@ -351,10 +415,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.tail is not None and args.tail < 1:
         raise SystemExit("dhc-render: --tail must be >= 1")
-    out = args.out or f"{os.path.splitext(args.trace)[0]}_{args.index}.gif"
+    recording = args.trace.lower().endswith(".mcap")
+    if not recording and not args.instances:
+        raise SystemExit("dhc-render: a trace needs --instances SET.npz (the test set it was run on)")
+    suffix = ("" if args.episode is None else args.episode) if recording else args.index
+    out = args.out or f"{os.path.splitext(args.trace)[0]}{f'_{suffix}' if suffix != '' else ''}.gif"
     try:
         check_animation_path(out)  # before any loading or drawing
-        run = load_trace(args.trace, args.instances, args.index)
+        run = (
+            load_recording(args.trace, args.episode)
+            if recording
+            else load_trace(args.trace, args.instances, args.index)
+        )
         renderer = Renderer(run, args.cell, args.tail)
         t0 = time.perf_counter()
         count = write_animation(renderer, out, args.fps)

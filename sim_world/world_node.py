@@ -23,6 +23,7 @@ from functools import partial
 
 import rclpy
 from nav_msgs.msg import OccupancyGrid
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, Int32MultiArray, String
@@ -65,6 +66,14 @@ class WorldNode(Node):
         self._warned: set[tuple[str, int | None]] = set()
         self._last_progress = 0.0
         self.finished = False
+        # Observers (dhc-launch --record / --view) must see tick 0, but only the agents may stop a run:
+        # they are waited for at most half the join timeout, then the run starts without them.
+        self.observers = self.declare_parameter(
+            "observers",
+            0,
+            ParameterDescriptor(description="status subscribers (a recorder, a viewer) to wait for before tick 0"),
+        ).value
+        self._observers_until = time.monotonic() + min(30.0, self.config.join_timeout / 2)
         self.get_logger().info(
             f"{len(instances)} instance(s), {n} agents, step limit {self.config.max_steps}; waiting for agents"
         )
@@ -73,9 +82,18 @@ class WorldNode(Node):
 
     # ------------------------------------------------------------------ callbacks
 
+    def _observers_linked(self) -> bool:
+        if self.observers and self.pub_status.get_subscription_count() < self.observers:
+            if time.monotonic() < self._observers_until:
+                return False
+            self.get_logger().warning(f"{self.observers} observer(s) of {topics.STATUS} not all seen; starting anyway")
+        self.observers = 0
+        return True
+
     def _linked(self, i: int) -> bool:
         return (
-            self.pub_sensing[i].get_subscription_count() > 0
+            self._observers_linked()
+            and self.pub_sensing[i].get_subscription_count() > 0
             and self.pub_inbox[i].get_subscription_count() > 0
             and self.sub_action[i].get_publisher_count() > 0
             and self.sub_comm[i].get_publisher_count() > 0
