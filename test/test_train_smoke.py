@@ -126,7 +126,10 @@ def test_short_run_beats_its_untrained_start(tmp_path, ray_local):
     assert saved_config["init_from"] == str(init)
     for col in ("learner_step", "loss", "mean_q", "actor_steps_per_s", "learner_steps_per_s", "eps_min", "eps_max"):
         assert col in rows[0]
-    assert float(rows[-1]["learner_steps_per_s"]) > 0 and float(rows[-1]["actor_steps_per_s"]) > 0
+    assert float(rows[-1]["learner_steps_per_s"]) > 0
+    # Env steps are counted when an actor hands over a finished episode, so a short logging
+    # window can see none; over the run the actors must have delivered some.
+    assert max(float(r["actor_steps_per_s"]) for r in rows) > 0
     assert model.metadata["learner_steps"] == cfg.total_learner_steps
     assert "1a_10" in model.metadata["curriculum"] and model.config == cfg.net
     assert not [f for f in os.listdir(trainer.run_dir) if "replay" in f]
