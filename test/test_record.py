@@ -20,7 +20,7 @@ from rclpy.serialization import serialize_message
 
 from dhc_msgs_py import codecs, qos, topics
 from dhc_ros.record import McapSink, main, message_definition, qos_yaml
-from dhc_ros.render import load_recording
+from dhc_ros.render import RenderError, load_recording
 from dhc_ros.render import main as render_main
 from dhc_ros.terminal_view import render_frame
 from sim_world.instances import make_instance
@@ -83,6 +83,44 @@ def test_definitions_decode_real_cdr(tmp_path):
     ]
     markers = got["/dhc/viz/markers"][1].markers
     assert markers[0].action == 3 and {m.ns for m in markers[1:]} == {"agents", "goals", "ids", "links"}
+
+
+def _write_episode(path: str, inst, trace, skip_tick: int | None = None, episode: int = 0) -> None:
+    """A recording as dhc-record writes it, of world messages built here (map, episode, status)."""
+    sink = McapSink(path)
+    info = codecs.EpisodeInfo(episode, len(trace) - 1, codecs.map_crc32(inst.grid), inst.shape, inst.goals)
+    msgs = [(topics.MAP, "nav_msgs/msg/OccupancyGrid", codecs.encode_map(inst.grid))]
+    msgs.append((topics.EPISODE, "std_msgs/msg/Int32MultiArray", codecs.encode_episode(info)))
+    for t, pos in enumerate(trace):
+        if t != skip_tick:
+            state = codecs.STATE_RUNNING if t < len(trace) - 1 else codecs.STATE_EPISODE_DONE
+            status = codecs.Status(episode, t, len(trace) - 1, 0, state, pos)
+            msgs.append((topics.STATUS, "std_msgs/msg/Int32MultiArray", codecs.encode_status(status)))
+    for k, (topic, type_name, msg) in enumerate(msgs):
+        sink.write(sink.channel(topic, type_name, [qos.STATUS]), topic, serialize_message(msg), k, k)
+    sink.close()
+
+
+def test_load_recording_refuses_gaps_and_other_files(tmp_path):
+    grid = np.zeros((5, 5), dtype=np.uint8)
+    inst = make_instance(grid, [(0, 0), (4, 4)], [(0, 2), (4, 2)])
+    trace = np.array([[[0, 0], [4, 4]], [[0, 1], [4, 3]], [[0, 2], [4, 2]]])
+    good, gap = str(tmp_path / "good.mcap"), str(tmp_path / "gap.mcap")
+    _write_episode(good, inst, trace)
+    run = load_recording(good)
+    np.testing.assert_array_equal(run.positions, trace)
+    assert len(run.links) == 3
+    _write_episode(gap, inst, trace, skip_tick=1)
+    with pytest.raises(RenderError, match=r"no /dhc/status for ticks 1 of 0..2"):
+        load_recording(gap)
+    with pytest.raises(RenderError, match="no episode 3; the recording has episodes \\[0\\]"):
+        load_recording(good, 3)
+    other = tmp_path / "other.mcap"
+    other.write_bytes(b"not an mcap file at all")
+    with pytest.raises(RenderError, match="not a readable MCAP recording"):
+        load_recording(str(other))
+    with pytest.raises(RenderError, match="no such file"):
+        load_recording(str(tmp_path / "missing.mcap"))
 
 
 def test_definition_text_and_qos_metadata():
