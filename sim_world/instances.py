@@ -40,17 +40,32 @@ class Instance:
 
     def validate(self) -> Instance:
         """Check shapes, bounds, obstacles, duplicates and reachability; return self."""
-        validate_instance(self.grid, self.starts, self.goals, self.name)
+        self.__dict__["_distances"] = validate_instance(self.grid, self.starts, self.goals, self.name)
         return self
+
+    def distances(self) -> np.ndarray:
+        """`(n, H, W)` BFS distances to each goal (`bfs_distances`), computed once.
+
+        Validation, the lower bound and the world's heuristic channels all need them, and
+        the BFS is the costliest part of loading a test set. Treat the arrays as read-only."""
+        if "_distances" not in self.__dict__:
+            self.__dict__["_distances"] = bfs_distances(self.grid, self.goals)
+        return self.__dict__["_distances"]
+
+    def __getstate__(self) -> dict:
+        # Instances travel to worker processes: send the problem, not the (large) cache.
+        return {k: v for k, v in self.__dict__.items() if k != "_distances"}
 
     def lower_bound(self) -> int:
         """Longest single-agent shortest path: no solution can finish sooner."""
-        dist = bfs_distances(self.grid, self.goals)
+        dist = self.distances()
         return int(dist[np.arange(self.num_agents), self.starts[:, 0], self.starts[:, 1]].max())
 
 
-def validate_instance(grid, starts, goals, name: str = "instance") -> None:
-    """Raise `InstanceError` naming `name` and the agent for the first problem found."""
+def validate_instance(grid, starts, goals, name: str = "instance") -> np.ndarray:
+    """Raise `InstanceError` naming `name` and the agent for the first problem found.
+
+    Returns the BFS distances to every goal that the reachability check computed."""
     grid = np.asarray(grid)
     starts = np.asarray(starts)
     goals = np.asarray(goals)
@@ -86,6 +101,7 @@ def validate_instance(grid, starts, goals, name: str = "instance") -> None:
             f"{name}: agent {i} goal (row {goals[i, 0]}, col {goals[i, 1]}) is unreachable "
             f"from its start (row {starts[i, 0]}, col {starts[i, 1]})"
         )
+    return dist
 
 
 def make_instance(grid, starts, goals, name: str = "instance") -> Instance:
@@ -96,7 +112,7 @@ def make_instance(grid, starts, goals, name: str = "instance") -> Instance:
         np.asarray(goals).astype(np.int64),
         name,
     )
-    validate_instance(np.asarray(grid), np.asarray(starts), np.asarray(goals), name)
+    inst.__dict__["_distances"] = validate_instance(np.asarray(grid), np.asarray(starts), np.asarray(goals), name)
     return inst
 
 
@@ -173,8 +189,11 @@ def random_instance(
 NPZ_KEYS = ("maps", "starts", "goals")
 
 
-def load_npz(path: str | os.PathLike, limit: int | None = None) -> list[Instance]:
-    """Instances of a test-set `.npz` (`maps (N,H,W)`, `starts (N,n,2)`, `goals (N,n,2)`)."""
+def load_npz(path: str | os.PathLike, limit: int | None = None, start: int = 0) -> list[Instance]:
+    """Instances of a test-set `.npz` (`maps (N,H,W)`, `starts (N,n,2)`, `goals (N,n,2)`).
+
+    `start`, `limit`: only instances start .. start+limit-1 (all from `start` with limit None)
+    are built and validated; names keep their index in the file."""
     path = os.fspath(path)
     try:
         data = np.load(path, allow_pickle=False)
@@ -198,9 +217,11 @@ def load_npz(path: str | os.PathLike, limit: int | None = None) -> list[Instance
     for key, arr in (("starts", starts), ("goals", goals)):
         if arr.ndim != 3 or arr.shape[0] != maps.shape[0] or arr.shape[2] != 2:
             raise InstanceError(f"{path}: '{key}' must be (N={maps.shape[0]}, n, 2), got {arr.shape}")
-    count = maps.shape[0] if limit is None else min(limit, maps.shape[0])
+    if not 0 <= start < max(maps.shape[0], 1):
+        raise InstanceError(f"{path}: index {start} outside 0..{maps.shape[0] - 1}")
+    end = maps.shape[0] if limit is None else min(start + limit, maps.shape[0])
     stem = os.path.splitext(os.path.basename(path))[0]
-    return [make_instance(maps[i], starts[i], goals[i], f"{stem}[{i}]") for i in range(count)]
+    return [make_instance(maps[i], starts[i], goals[i], f"{stem}[{i}]") for i in range(start, end)]
 
 
 def save_npz(path: str | os.PathLike, instances: Sequence[Instance]) -> None:

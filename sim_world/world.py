@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from sim_world.collisions import TickResult, tick
-from sim_world.heuristic import heuristic_maps
+from sim_world.heuristic import heuristic_channels
 from sim_world.instances import Instance
 from sim_world.observation import FOV_RADIUS, local_sensing, observe
 
@@ -29,7 +29,7 @@ class World:
     @property
     def heuristic(self) -> np.ndarray:
         if self._heuristic is None:
-            self._heuristic = heuristic_maps(self.grid, self.goals)
+            self._heuristic = heuristic_channels(self.instance.distances())
         return self._heuristic
 
     def on_goal(self) -> np.ndarray:
