@@ -82,13 +82,12 @@ def stamped_world_node_class():
                 self._bench_out.write(json.dumps(entry) + "\n")
                 return resolve(now)
 
-            def stamped_comm(raw, m):
-                arrived = time.monotonic()
+            def stamped_comm(m, now):
                 entry = self._bench_ticks.get((m.episode, m.tick))
                 if entry is not None:
                     name = f"r{m.round}"
-                    entry[name] = max(entry.get(name, 0.0), arrived)
-                return on_comm(raw, m)
+                    entry[name] = max(entry.get(name, 0.0), now)
+                return on_comm(m, now)
 
             def stamped_action(a, now):
                 entry = self._bench_ticks.get((a.episode, a.tick))

@@ -7,7 +7,11 @@ usual row-major `size`/`stride`. Header values are unsigned (ids, ticks), so any
 that may be negative travels in `data`.
 
 Layouts (type: layout.dim header ; body dims -> data):
-- comm, inbox: Float32MultiArray: episode, tick, round, sender ; message D -> the D floats of the message.
+- comm: Float32MultiArray: episode, tick, round, sender ; message D -> the D floats of the message.
+- inbox: Float32MultiArray: episode, tick, round, sender x m (one `sender` entry per message, m >= 1) ;
+  messages m, message D -> m x D floats, row k from the k-th sender. The relay bundles the round-r
+  messages of the agents in range of one receiver into one sample. A single message in the comm
+  layout is accepted on an inbox too.
 - sensing: Int32MultiArray: episode, tick, agent, row, col ; window 2, row k, col k, others m, field 3
   -> 2*k*k window cells (channel 0 other agents, 1 obstacles; 0/1), then m rows (id, d_row, d_col).
 - action: Int32MultiArray: episode, tick, agent ; report 4 -> action, neighbour messages skipped,
@@ -23,12 +27,22 @@ Layouts (type: layout.dim header ; body dims -> data):
 Every tick message carries episode and tick (and round), so a late message is never
 used for the wrong step. Decoders raise `MessageError` naming the field; the nodes
 count those and drop the message.
+
+Fast path: the tick traffic (comm, inbox, sensing, action) can also travel serialized.
+`encode_*_raw` write the CDR bytes of the same message directly, `parse_multiarray` reads
+them into a stand-in with the message's `layout.dim` and `data`, which every decoder takes
+as it takes the message. Publishers and subscriptions created with `raw=True` then skip
+rclpy's conversion between Python objects and C structs, which costs more than the rest of
+a message's handling. `raw_supported()` checks once that the bytes equal what rclpy's own
+serializer writes (little-endian CDR), so a node can fall back to message objects if not.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import struct
 import zlib
 from collections.abc import Sequence
 
@@ -62,22 +76,39 @@ class MessageError(ValueError):
 # --------------------------------------------------------------------------- layout helpers
 
 
-def _header_dims(fields: Sequence[tuple[str, int]]) -> list[MultiArrayDimension]:
-    dims = []
+Triple = tuple[str, int, int]  # (label, size, stride) of one MultiArrayDimension
+
+
+def _header_triples(fields: Sequence[tuple[str, int]]) -> list[Triple]:
+    out = []
     for label, value in fields:
         if not 0 <= int(value) <= UINT32_MAX:
             raise ValueError(f"header field '{label}' must fit in uint32, got {value}")
-        dims.append(MultiArrayDimension(label=label, size=int(value), stride=0))
-    return dims
+        out.append((label, int(value), 0))
+    return out
+
+
+def _body_triples(fields: Sequence[tuple[str, int]]) -> list[Triple]:
+    sizes = [int(s) for _, s in fields]
+    strides = []
+    stride = 1
+    for size in reversed(sizes):
+        stride *= size
+        strides.append(stride)
+    strides.reverse()
+    return [(lab, s, st) for (lab, _), s, st in zip(fields, sizes, strides, strict=True)]
+
+
+def _dims(triples: Sequence[Triple]) -> list[MultiArrayDimension]:
+    return [MultiArrayDimension(label=lab, size=size, stride=stride) for lab, size, stride in triples]
+
+
+def _header_dims(fields: Sequence[tuple[str, int]]) -> list[MultiArrayDimension]:
+    return _dims(_header_triples(fields))
 
 
 def _body_dims(fields: Sequence[tuple[str, int]]) -> list[MultiArrayDimension]:
-    sizes = [int(s) for _, s in fields]
-    strides = [int(np.prod(sizes[i:])) for i in range(len(sizes))]
-    return [
-        MultiArrayDimension(label=lab, size=s, stride=st)
-        for (lab, _), s, st in zip(fields, sizes, strides, strict=True)
-    ]
+    return _dims(_body_triples(fields))
 
 
 def _read_layout(kind: str, msg, header: Sequence[str], body: Sequence[str]) -> tuple[list[int], list[int]]:
@@ -116,14 +147,23 @@ class CommMessage:
     vector: np.ndarray  # (D,) float32
 
 
-def encode_comm(m: CommMessage) -> Float32MultiArray:
+def _comm_layout(m: CommMessage) -> tuple[list[Triple], np.ndarray]:
     vec = np.asarray(m.vector, dtype=np.float32).reshape(-1)
+    header = _header_triples([("episode", m.episode), ("tick", m.tick), ("round", m.round), ("sender", m.sender)])
+    return header + _body_triples([("message", vec.size)]), vec
+
+
+def encode_comm(m: CommMessage) -> Float32MultiArray:
+    triples, vec = _comm_layout(m)
     msg = Float32MultiArray()
-    msg.layout.dim = _header_dims(
-        [("episode", m.episode), ("tick", m.tick), ("round", m.round), ("sender", m.sender)]
-    ) + _body_dims([("message", vec.size)])
+    msg.layout.dim = _dims(triples)
     msg.data = vec  # rclpy accepts a float32 array without a Python list in between
     return msg
+
+
+def encode_comm_raw(m: CommMessage) -> bytes:
+    """`encode_comm` as serialized bytes (for a publisher: `publish(bytes)`)."""
+    return serialize_multiarray(*_comm_layout(m), np.float32)
 
 
 def decode_comm(
@@ -152,11 +192,114 @@ def decode_comm(
 
 
 def peek_sender(msg) -> int | None:
-    """The `sender`/`agent` header value of a message, if its layout has one (for counting garbage)."""
+    """The `sender`/`agent` header value of a message (or its serialized bytes), if its layout has one
+    (for counting garbage)."""
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        try:
+            msg = parse_multiarray(msg, np.uint8)
+        except MessageError:
+            return None
     for d in msg.layout.dim:
         if d.label in ("sender", "agent"):
             return int(d.size)
     return None
+
+
+# --------------------------------------------------------------------------- inbox (the relay's bundles)
+
+
+@dataclasses.dataclass
+class InboxBundle:
+    """Round-`round` messages of tick `tick` for one receiver: row k of `vectors` is from `senders[k]`."""
+
+    episode: int
+    tick: int
+    round: int
+    senders: list[int]
+    vectors: np.ndarray  # (m, D) float32
+
+    def messages(self) -> list[CommMessage]:
+        return [
+            CommMessage(self.episode, self.tick, self.round, int(s), self.vectors[k])
+            for k, s in enumerate(self.senders)
+        ]
+
+
+def bundle(messages: Sequence[CommMessage]) -> InboxBundle:
+    """One bundle from messages of one episode, tick and round (at least one)."""
+    first = messages[0]
+    if any((m.episode, m.tick, m.round) != (first.episode, first.tick, first.round) for m in messages):
+        raise ValueError("a bundle holds messages of one episode, tick and round")
+    vectors = np.stack([np.asarray(m.vector, dtype=np.float32).reshape(-1) for m in messages])
+    return InboxBundle(first.episode, first.tick, first.round, [int(m.sender) for m in messages], vectors)
+
+
+def _inbox_layout(b: InboxBundle) -> tuple[list[Triple], np.ndarray]:
+    vectors = np.asarray(b.vectors, dtype=np.float32)
+    m = len(b.senders)
+    if m < 1 or vectors.ndim != 2 or vectors.shape[0] != m:
+        raise ValueError(f"inbox bundle: {m} senders for vectors of shape {vectors.shape}")
+    header = _header_triples(
+        [("episode", b.episode), ("tick", b.tick), ("round", b.round), *(("sender", s) for s in b.senders)]
+    )
+    return header + _body_triples([("messages", m), ("message", vectors.shape[1])]), vectors.reshape(-1)
+
+
+def encode_inbox(b: InboxBundle) -> Float32MultiArray:
+    triples, data = _inbox_layout(b)
+    msg = Float32MultiArray()
+    msg.layout.dim = _dims(triples)
+    msg.data = data
+    return msg
+
+
+def encode_inbox_raw(b: InboxBundle) -> bytes:
+    """`encode_inbox` as serialized bytes."""
+    return serialize_multiarray(*_inbox_layout(b), np.float32)
+
+
+def decode_inbox(
+    msg: Float32MultiArray,
+    dim: int | None = None,
+    num_agents: int | None = None,
+    rounds: int | None = None,
+    receiver: int | None = None,
+) -> list[CommMessage]:
+    """Validate and decode a bundle (or one message in the comm layout) into its messages.
+
+    `receiver`: the inbox's owner, which must not appear as a sender."""
+    kind = "inbox"
+    dims = list(msg.layout.dim)
+    if dims and dims[-1].label == "message" and not (len(dims) >= 2 and dims[-2].label == "messages"):
+        out = [decode_comm(msg, dim, num_agents, rounds)]
+    else:
+        fixed = ("episode", "tick", "round")
+        if len(dims) < 6 or [d.label for d in dims[:3]] != list(fixed):
+            raise MessageError(kind, "layout.dim", f"expected {list(fixed)}, 'sender' x m, 'messages', 'message'")
+        senders = [d for d in dims[3:-2]]
+        if any(d.label != "sender" for d in senders) or [d.label for d in dims[-2:]] != ["messages", "message"]:
+            raise MessageError(kind, "layout.dim", "expected 'sender' x m, then 'messages', 'message'")
+        episode, tick, rnd = (int(d.size) for d in dims[:3])
+        ids = [int(d.size) for d in senders]
+        m, size = int(dims[-2].size), int(dims[-1].size)
+        for who in ids:
+            _check_id(kind, "sender", who, num_agents)
+        if m != len(ids) or len(set(ids)) != len(ids):
+            raise MessageError(kind, "sender", f"{len(ids)} sender entries {ids} for {m} messages (distinct ids)")
+        if rounds is not None and not 1 <= rnd <= rounds:
+            raise MessageError(kind, "round", f"{rnd} outside 1..{rounds}")
+        if dim is not None and size != dim:
+            raise MessageError(kind, "message", f"declares length {size}, expected {dim}")
+        data = np.asarray(msg.data, dtype=np.float32)
+        if data.size != m * size:
+            raise MessageError(kind, "data", f"has {data.size} values, layout says {m} x {size}")
+        if not np.isfinite(data).all():
+            raise MessageError(kind, "data", "holds non-finite values")
+        vectors = data.reshape(m, size)
+        out = [CommMessage(episode, tick, rnd, who, vectors[k]) for k, who in enumerate(ids)]
+    if receiver is not None and any(c.sender == receiver for c in out):
+        raise MessageError(kind, "sender", "is this agent itself", receiver)
+    return out
 
 
 # --------------------------------------------------------------------------- sensing
@@ -174,11 +317,10 @@ class Sensing:
     others: list[tuple[int, int, int]]  # (id, d_row, d_col) within Chebyshev sensing radius
 
 
-def encode_sensing(s: Sensing) -> Int32MultiArray:
+def _sensing_layout(s: Sensing) -> tuple[list[Triple], np.ndarray]:
     window = np.asarray(s.window).astype(np.int32)
     c, k, k2 = window.shape
     others = np.asarray(s.others, dtype=np.int32).reshape(-1, 3)
-    msg = Int32MultiArray()
     header = [
         ("episode", s.episode),
         ("tick", s.tick),
@@ -186,13 +328,25 @@ def encode_sensing(s: Sensing) -> Int32MultiArray:
         ("row", s.position[0]),
         ("col", s.position[1]),
     ]
-    msg.layout.dim = [
-        *_header_dims(header),
-        *_body_dims([("window", c), ("row", k), ("col", k2)]),
-        *_body_dims([("others", len(others)), ("field", 3)]),
+    triples = [
+        *_header_triples(header),
+        *_body_triples([("window", c), ("row", k), ("col", k2)]),
+        *_body_triples([("others", len(others)), ("field", 3)]),
     ]
-    msg.data = np.concatenate([window.reshape(-1), others.reshape(-1)]).astype(np.int32)
+    return triples, np.concatenate([window.reshape(-1), others.reshape(-1)]).astype(np.int32)
+
+
+def encode_sensing(s: Sensing) -> Int32MultiArray:
+    triples, data = _sensing_layout(s)
+    msg = Int32MultiArray()
+    msg.layout.dim = _dims(triples)
+    msg.data = data
     return msg
+
+
+def encode_sensing_raw(s: Sensing) -> bytes:
+    """`encode_sensing` as serialized bytes."""
+    return serialize_multiarray(*_sensing_layout(s), np.int32)
 
 
 def decode_sensing(
@@ -221,7 +375,7 @@ def decode_sensing(
     if data.size != n_win + 3 * m:
         raise MessageError(kind, "data", f"has {data.size} values, layout says {n_win} + 3*{m}")
     win = data[:n_win].reshape(c, k, k)
-    if not np.isin(win, (0, 1)).all():
+    if n_win and (win.min() < 0 or win.max() > 1):
         raise MessageError(kind, "window", "cells must be 0 or 1")
     others = data[n_win:].reshape(m, 3)
     seen = set()
@@ -260,13 +414,25 @@ class ActionMessage:
     malformed: int = 0  # malformed messages it dropped since its last report
 
 
-def encode_action(a: ActionMessage) -> Int32MultiArray:
-    msg = Int32MultiArray()
-    msg.layout.dim = _header_dims([("episode", a.episode), ("tick", a.tick), ("agent", a.agent)]) + _body_dims(
+def _action_layout(a: ActionMessage) -> tuple[list[Triple], list[int]]:
+    triples = _header_triples([("episode", a.episode), ("tick", a.tick), ("agent", a.agent)]) + _body_triples(
         [("report", 4)]
     )
-    msg.data = [int(a.action), int(a.skipped), int(a.received), int(a.malformed)]
+    return triples, [int(a.action), int(a.skipped), int(a.received), int(a.malformed)]
+
+
+def encode_action(a: ActionMessage) -> Int32MultiArray:
+    triples, data = _action_layout(a)
+    msg = Int32MultiArray()
+    msg.layout.dim = _dims(triples)
+    msg.data = data
     return msg
+
+
+def encode_action_raw(a: ActionMessage) -> bytes:
+    """`encode_action` as serialized bytes."""
+    triples, data = _action_layout(a)
+    return serialize_multiarray(triples, np.asarray(data, dtype=np.int32), np.int32)
 
 
 def decode_action(msg: Int32MultiArray, agent: int | None = None, num_actions: int = 5) -> ActionMessage:
@@ -459,3 +625,119 @@ def decode_result(msg: String) -> dict:
     if not isinstance(value, dict):
         raise MessageError("result", "data", "expected a JSON object")
     return value
+
+
+# --------------------------------------------------------------------------- serialized (CDR) fast path
+
+CDR_LE = b"\x00\x01\x00\x00"  # encapsulation header: plain CDR, little endian
+_U32 = struct.Struct("<I")
+_DIM_TAIL = struct.Struct("<II")
+
+
+class _Dim:
+    """Stand-in for MultiArrayDimension."""
+
+    __slots__ = ("label", "size", "stride")
+
+    def __init__(self, label: str, size: int, stride: int):
+        self.label, self.size, self.stride = label, size, stride
+
+
+class _Layout:
+    __slots__ = ("data_offset", "dim")
+
+    def __init__(self, dim: list, data_offset: int):
+        self.dim, self.data_offset = dim, data_offset
+
+
+class RawMultiArray:
+    """A serialized Float32/Int32MultiArray read back: `layout.dim` and `data` (a read-only numpy view)."""
+
+    __slots__ = ("data", "layout")
+
+    def __init__(self, layout: _Layout, data: np.ndarray):
+        self.layout, self.data = layout, data
+
+
+@functools.cache
+def _little(dtype) -> np.dtype:
+    return np.dtype(dtype).newbyteorder("<")
+
+
+@functools.lru_cache(maxsize=256)
+def _label_bytes(label: str) -> bytes:
+    text = label.encode() + b"\0"
+    return _U32.pack(len(text)) + text + b"\0" * (-len(text) % 4)
+
+
+def serialize_multiarray(triples: Sequence[Triple], data, dtype) -> bytes:
+    """CDR bytes of a Float32MultiArray (`dtype` float32) or Int32MultiArray (int32) with these dims."""
+    parts = [CDR_LE, _U32.pack(len(triples))]
+    for label, size, stride in triples:
+        parts.append(_label_bytes(label))
+        parts.append(_DIM_TAIL.pack(size, stride))
+    values = np.ascontiguousarray(data, dtype=_little(dtype))
+    parts.append(_DIM_TAIL.pack(0, values.size))  # data_offset, then the sequence length
+    parts.append(values.tobytes())
+    return b"".join(parts)
+
+
+def parse_multiarray(raw: bytes, dtype, kind: str = "message") -> RawMultiArray:
+    """Read serialized Float32MultiArray / Int32MultiArray bytes; `MessageError` if they are not one."""
+    try:
+        if raw[:4] != CDR_LE:
+            raise MessageError(kind, "encoding", f"not little-endian CDR (header {bytes(raw[:4]).hex()})")
+        pos = 4
+        (n,) = _U32.unpack_from(raw, pos)
+        pos += 4
+        if n > 4096:
+            raise MessageError(kind, "layout.dim", f"{n} entries")
+        dims = []
+        for _ in range(n):
+            (length,) = _U32.unpack_from(raw, pos)
+            pos += 4
+            if length < 1 or pos + length > len(raw):
+                raise MessageError(kind, "layout.dim", "truncated label")
+            label = bytes(raw[pos : pos + length - 1]).decode()
+            pos += length + (-length % 4)
+            size, stride = _DIM_TAIL.unpack_from(raw, pos)
+            pos += 8
+            dims.append(_Dim(label, size, stride))
+        offset, count = _DIM_TAIL.unpack_from(raw, pos)
+        pos += 8
+        item = _little(dtype)
+        if pos + count * item.itemsize > len(raw):
+            raise MessageError(kind, "data", f"{count} values declared, {len(raw) - pos} bytes left")
+        data = np.frombuffer(raw, dtype=item, count=count, offset=pos)
+    except (struct.error, UnicodeDecodeError, ValueError) as err:
+        if isinstance(err, MessageError):
+            raise
+        raise MessageError(kind, "encoding", f"unreadable serialized message ({err})") from None
+    return RawMultiArray(_Layout(dims, offset), data)
+
+
+def _same_multiarray(a, b) -> bool:
+    dims_a = [(d.label, int(d.size), int(d.stride)) for d in a.layout.dim]
+    dims_b = [(d.label, int(d.size), int(d.stride)) for d in b.layout.dim]
+    return dims_a == dims_b and np.array_equal(np.asarray(a.data), np.asarray(b.data))
+
+
+@functools.cache
+def raw_supported() -> bool:
+    """Whether this middleware's serialized multi-arrays are the CDR that `serialize_multiarray` writes and
+    `parse_multiarray` reads (both ways; padding bytes may differ, they carry nothing)."""
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    comm = encode_comm(CommMessage(1, 2, 1, 3, np.array([0.5, -1.0, 3.25], dtype=np.float32)))
+    sensing = encode_sensing(Sensing(1, 2, 3, np.array([4, 5]), np.ones((2, 3, 3), np.uint8), [(0, -1, 2)]))
+    try:
+        for msg, cls, dtype in ((comm, Float32MultiArray, np.float32), (sensing, Int32MultiArray, np.int32)):
+            triples = [(d.label, d.size, d.stride) for d in msg.layout.dim]
+            ours = serialize_multiarray(triples, np.asarray(msg.data), dtype)
+            if not _same_multiarray(deserialize_message(ours, cls), msg):
+                return False
+            if not _same_multiarray(parse_multiarray(serialize_message(msg), dtype), msg):
+                return False
+    except Exception:
+        return False
+    return True

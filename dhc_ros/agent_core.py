@@ -79,13 +79,15 @@ class AgentCore:
         """Episode this agent has its map, goal and heuristic for (-1: none)."""
         return self.episode.episode if self.episode is not None and self._heuristic is not None else -1
 
-    def set_episode(self, info: EpisodeInfo, grid: np.ndarray, now: float) -> list:
+    def set_episode(self, info: EpisodeInfo, grid: np.ndarray, now: float, restart: bool = False) -> list:
         """The world announced an episode and its map arrived: compute the own heuristic.
 
-        A different episode id always wins (a restarted world numbers from 0 again)."""
+        A different announcement always wins: a restarted world numbers from 0 again, maybe with
+        another instance. `restart`: start over even if it equals the current one (the world
+        announced it anew, so it restarted: its ticks count from 0 again)."""
         if info.num_agents <= self.agent_id:
             raise ValueError(f"episode {info.episode} has {info.num_agents} agents; this is agent {self.agent_id}")
-        if self.episode is not None and info.episode == self.episode.episode and self._heuristic is not None:
+        if not restart and self._heuristic is not None and _same_episode(self.episode, info):
             return []
         self.episode = info
         self._heuristic = heuristic_maps(grid, info.goals[self.agent_id][None])[0]
@@ -134,12 +136,21 @@ class AgentCore:
 
     def on_comm(self, m: CommMessage, now: float) -> list:
         """A neighbour's message from the inbox (validated by the caller)."""
+        return self.on_comms([m], now)
+
+    def on_comms(self, messages: list[CommMessage], now: float) -> list:
+        """Several messages at once (one inbox bundle): the round goes on once, after all are in."""
+        for m in messages:
+            self._take(m)
+        return self._advance(now) if self.phase != IDLE else []
+
+    def _take(self, m: CommMessage) -> None:
         if self.episode is None or m.episode != self.episode.episode:
             self.counters["stale"] += 1
-            return []
+            return
         if self.tick is not None and (m.tick < self.tick or (m.tick == self.tick and self.phase == IDLE)):
             self.counters["stale"] += 1
-            return []
+            return
         slot = self._buffer.setdefault((m.episode, m.tick, m.round), {})
         slot.setdefault(m.sender, m.vector)  # first copy wins
         self.suspects.discard(m.sender)
@@ -149,7 +160,6 @@ class AgentCore:
             self._early[m.tick] = self._early.get(m.tick, 0) + 1
         while len(self._buffer) > 16:  # messages for ticks we will never run
             self._buffer.popitem(last=False)
-        return self._advance(now) if self.phase != IDLE else []
 
     def on_timer(self, now: float) -> list:
         return self._advance(now) if self.phase != IDLE else []
@@ -226,3 +236,12 @@ class AgentCore:
     def _drop_old_buffers(self) -> None:
         for key in [k for k in self._buffer if k[1] < (self.tick or 0)]:
             del self._buffer[key]
+
+
+def _same_episode(a: EpisodeInfo | None, b: EpisodeInfo) -> bool:
+    return (
+        a is not None
+        and (a.episode, a.max_steps, a.map_crc32) == (b.episode, b.max_steps, b.map_crc32)
+        and tuple(a.map_shape) == tuple(b.map_shape)
+        and np.array_equal(a.goals, b.goals)
+    )

@@ -21,9 +21,11 @@ import os
 import sys
 import time
 
+import numpy as np
 import rclpy
 from nav_msgs.msg import OccupancyGrid
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -38,6 +40,11 @@ from dhc_ros.policy import DHCPolicy
 from dhc_ros.ros_env import make_executor, setup_ros_env
 
 UNTRAINED_SEED = 0
+LINK_CHECK_S = 0.1  # readiness / discovery check while not linked for the announced episode
+LINK_IDLE_S = 1.0  # ... once linked: only a lost link (a world gone) is left to notice
+# Tick topics: no default QoS event handlers (each would be one more entity for the executor).
+QUIET_PUB = PublisherEventCallbacks(use_default_callbacks=False)
+QUIET_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
 _policy_cache: dict[str, DHCPolicy] = {}  # agents hosted in one process share one loaded network
 
 
@@ -77,21 +84,31 @@ class AgentNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         i = self.agent_id
-        self.pub_comm = self.create_publisher(Float32MultiArray, topics.comm(i), qos.TICK)
-        self.pub_action = self.create_publisher(Int32MultiArray, topics.action(i), qos.TICK)
+        # Tick traffic travels serialized (the codecs' CDR fast path) where this middleware allows.
+        self.raw = codecs.raw_supported()
+        self.pub_comm = self.create_publisher(Float32MultiArray, topics.comm(i), qos.TICK, event_callbacks=QUIET_PUB)
+        self.pub_action = self.create_publisher(Int32MultiArray, topics.action(i), qos.TICK, event_callbacks=QUIET_PUB)
         self.pub_ready = self.create_publisher(Int32MultiArray, topics.READY, qos.LATCHED)
         self.sub_map = self.create_subscription(OccupancyGrid, topics.MAP, self._on_map, qos.LATCHED)
         self.sub_episode = self.create_subscription(Int32MultiArray, topics.EPISODE, self._on_episode, qos.LATCHED)
-        self.sub_sensing = self.create_subscription(Int32MultiArray, topics.sensing(i), self._on_sensing, qos.TICK)
-        self.sub_inbox = self.create_subscription(Float32MultiArray, topics.inbox(i), self._on_inbox, qos.INBOX)
+        self.sub_sensing = self.create_subscription(
+            Int32MultiArray, topics.sensing(i), self._on_sensing, qos.TICK, event_callbacks=QUIET_SUB, raw=self.raw
+        )
+        self.sub_inbox = self.create_subscription(
+            Float32MultiArray, topics.inbox(i), self._on_inbox, qos.INBOX, event_callbacks=QUIET_SUB, raw=self.raw
+        )
         self._maps: dict[int, object] = {}  # crc32 -> grid, the last few
         self._info: codecs.EpisodeInfo | None = None
+        self._announced = False  # an announcement came that set_episode has not taken yet
         self._ready_sent: tuple | None = None
         self._warned: set[tuple[str, int | None]] = set()
-        # Wakes up only while a round waits for a neighbour: 64 idle 50 Hz timers would cost a core.
-        self.wait_timer = self.create_timer(0.02, self._on_wait_timer)
+        # One-shot, armed for the moment a round would give up on a missing neighbour: in a normal
+        # tick every message comes first and it never fires (64 polling timers would cost a core).
+        self.wait_timer = self.create_timer(1.0, self._on_wait_timer)
         self.wait_timer.cancel()
-        self.link_timer = self.create_timer(0.1, self._publish_ready)
+        self._wait_due: float | None = None
+        self.link_timer = self.create_timer(LINK_CHECK_S, self._on_link_timer)
+        self._link_period = LINK_CHECK_S
         self.get_logger().info(f"agent {i} up, network: {policy.metadata.get('source', self.checkpoint)}")
 
     # ------------------------------------------------------------------ parameters
@@ -145,6 +162,7 @@ class AgentNode(Node):
             )
             return
         self._info = info
+        self._announced = True  # each sample is a new announcement: latched ones come once per reader
         self._try_episode()
 
     def _try_episode(self) -> None:
@@ -154,12 +172,15 @@ class AgentNode(Node):
         grid = self._maps[info.map_crc32]
         if grid.shape != tuple(info.map_shape):
             return
-        self._publish(self.core.set_episode(info, grid, time.monotonic()))
+        restart, self._announced = self._announced, False
+        self._publish(self.core.set_episode(info, grid, time.monotonic(), restart=restart))
         self._publish_ready()
 
     def _on_sensing(self, msg) -> None:
         info = self.core.episode
         try:
+            if self.raw:
+                msg = codecs.parse_multiarray(msg, np.int32, "sensing")
             s = codecs.decode_sensing(
                 msg,
                 agent=self.agent_id,
@@ -177,18 +198,34 @@ class AgentNode(Node):
         info = self.core.episode
         cfg = self.core.policy.config
         try:
-            m = codecs.decode_comm(
-                msg, dim=cfg.hidden_dim, num_agents=info.num_agents if info else None, rounds=cfg.comm_rounds
+            if self.raw:
+                msg = codecs.parse_multiarray(msg, np.float32, "inbox")
+            messages = codecs.decode_inbox(
+                msg,
+                dim=cfg.hidden_dim,
+                num_agents=info.num_agents if info else None,
+                rounds=cfg.comm_rounds,
+                receiver=self.agent_id,
             )
-            if m.sender == self.agent_id:
-                raise MessageError("comm", "sender", "is this agent itself", m.sender)
         except MessageError as err:
             self._malformed(topics.inbox(self.agent_id), msg, err)
             return
-        self._publish(self.core.on_comm(m, time.monotonic()))
+        self._publish(self.core.on_comms(messages, time.monotonic()))
 
     def _on_wait_timer(self) -> None:
+        self.wait_timer.cancel()  # one-shot; _publish arms it again if the round still waits
+        self._wait_due = None
         self._publish(self.core.on_timer(time.monotonic()))
+
+    def _on_link_timer(self) -> None:
+        self._publish_ready()
+        if self.core.waiting:  # a safety net under the one-shot wait timer
+            self._publish(self.core.on_timer(time.monotonic()))
+        period = LINK_IDLE_S if self._ready_sent == (self.core.ready_episode, True) else LINK_CHECK_S
+        if period != self._link_period:
+            self._link_period = period
+            self.link_timer.timer_period_ns = int(period * 1e9)
+            self.link_timer.reset()
 
     def _linked(self) -> bool:
         return (
@@ -207,13 +244,23 @@ class AgentNode(Node):
     def _publish(self, outputs) -> None:
         for m in outputs:
             if isinstance(m, codecs.CommMessage):
-                self.pub_comm.publish(codecs.encode_comm(m))
+                self.pub_comm.publish(codecs.encode_comm_raw(m) if self.raw else codecs.encode_comm(m))
             else:
-                self.pub_action.publish(codecs.encode_action(m))
-        if self.core.waiting and self.wait_timer.is_canceled():
-            self.wait_timer.reset()
-        elif not self.core.waiting and not self.wait_timer.is_canceled():
-            self.wait_timer.cancel()
+                self.pub_action.publish(codecs.encode_action_raw(m) if self.raw else codecs.encode_action(m))
+        self._arm_wait_timer()
+
+    def _arm_wait_timer(self) -> None:
+        due = self.core.next_deadline()
+        if due is None:
+            if self._wait_due is not None:
+                self.wait_timer.cancel()
+                self._wait_due = None
+            return
+        if due == self._wait_due:
+            return
+        self._wait_due = due
+        self.wait_timer.timer_period_ns = max(int((due - time.monotonic()) * 1e9), 1_000_000)
+        self.wait_timer.reset()
 
 
 def _agent_id_from_args(argv: list[str] | None = None) -> str:
@@ -249,30 +296,50 @@ def main(args=None) -> int:
     parser = argparse.ArgumentParser(prog="dhc-agent", description=__doc__.split("\n\n")[0])
     parser.add_argument("--ids", help="host several agents in this process, e.g. 0-7 (default: -p agent_id)")
     ns = parser.parse_args(non_ros)
-    rclpy.init(args=argv)
+    rclpy.init(args=argv)  # installs rclpy's SIGINT/SIGTERM handlers: they shut the context down
     nodes: list[AgentNode] = []
     code = 0
     try:
+        ids = parse_ids(ns.ids) if ns.ids else [None]
         try:
-            ids = parse_ids(ns.ids) if ns.ids else [None]
-            nodes = [AgentNode(i) for i in ids]
+            for i in ids:
+                nodes.append(AgentNode(i))
         except (CheckpointError, ValueError) as err:
             who = f"agent {ids[len(nodes)]}" if ns.ids else "agent"
             print(f"dhc-agent: {who}: {err}", file=sys.stderr)
-            return 2
-        executor = make_executor()
-        for node in nodes:
-            executor.add_node(node)
-        executor.spin()
+            code = 2
+        else:
+            executor = make_executor()
+            for node in nodes:
+                executor.add_node(node)
+            # spin_once with a timeout, never spin(): EventsExecutor.spin() (rclpy 7.1) runs no callback,
+            # busy-loops and ignores SIGTERM; a bounded wait also ends promptly once a signal shut rclpy down.
+            while rclpy.ok():
+                executor.spin_once(timeout_sec=0.5)
+            code = 1  # shut down from outside (a signal): as ExternalShutdownException says
     except KeyboardInterrupt:
         code = 130
     except ExternalShutdownException:
         code = 1
+    except Exception:
+        if rclpy.ok():
+            raise
+        code = 1  # a signal arrived while the nodes were being built
     finally:
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
+    if args is None:
+        _exit_now(code)
     return code
+
+
+def _exit_now(code: int) -> None:
+    """Leave without the interpreter's teardown: with torch loaded it took seconds per process on a busy
+    host, which is how stopped agents lingered. Nothing is left to flush but stdout and stderr."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":

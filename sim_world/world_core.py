@@ -74,6 +74,13 @@ class WorldConfig:
         default=0.0, metadata={"help": "relay drops each delivery with this probability (fault test)"}
     )
     drop_seed: int = dataclasses.field(default=0, metadata={"help": "seed of the relay's drops"})
+    bundle_wait: float = dataclasses.field(
+        default=0.05,
+        metadata={
+            "help": "seconds the relay holds a receiver's round bundle for a silent sender in range "
+            "(then sends what came; later messages follow alone); 0: every message alone"
+        },
+    )
     progress: bool = dataclasses.field(default=True, metadata={"help": "print progress lines"})
 
     def validate(self) -> WorldConfig:
@@ -88,8 +95,9 @@ class WorldConfig:
         for name in ("action_timeout", "join_timeout"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.tick_rate < 0:
-            raise ValueError(f"tick_rate must be >= 0, got {self.tick_rate}")
+        for name in ("tick_rate", "bundle_wait"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         return self
 
 
@@ -97,11 +105,8 @@ def load_instances(config: WorldConfig) -> list[Instance]:
     """The instances a config names; all must have the same number of agents."""
     config.validate()
     if config.instances:
-        every = load_npz(config.instances)
-        if not 0 <= config.index < len(every):
-            raise InstanceError(f"{config.instances}: index {config.index} outside 0..{len(every) - 1}")
-        end = len(every) if config.count < 0 else config.index + config.count
-        chosen = every[config.index : end]
+        # Only the instances run are built and validated (a 200-instance set took seconds for one).
+        chosen = load_npz(config.instances, None if config.count < 0 else config.count, start=config.index)
     elif config.map:
         chosen = [load_movingai(config.map, config.scen, config.agents)]
     else:
@@ -145,6 +150,7 @@ class EpisodeStats:
         self.agent_malformed = [0] * n  # malformed messages the agent dropped (it reports them)
         self.received = [0] * n  # messages the agent received (sensing + inbox), summed over ticks
         self.reports = [0] * n  # actions received in time (ticks the agent reported)
+        self.first_tick: float | None = None  # when tick 0 began (every agent ready, or the join timeout)
         self.absent_at_start: list[int] = []
         self.malformed: dict[str, int] = {}  # topic -> malformed messages the world dropped
         self.relay_start = {}
@@ -154,7 +160,7 @@ class EpisodeStats:
 
 class WorldCore:
     """The episode loop. Outputs are tuples: ("map", grid), ("episode", EpisodeInfo),
-    ("sensing", agent, Sensing), ("inbox", receiver, raw message), ("status", Status),
+    ("sensing", agent, Sensing), ("inbox", receiver, InboxBundle), ("status", Status),
     ("result", summary dict), ("log", text)."""
 
     def __init__(self, instances: list[Instance], config: WorldConfig, linked: Callable[[int], bool] | None = None):
@@ -164,7 +170,7 @@ class WorldCore:
         self.config = config
         self.num_agents = instances[0].num_agents
         self.linked = linked or (lambda _i: True)
-        self.relay = CommRelay(config.comm_range, config.drop_probability, config.drop_seed)
+        self.relay = CommRelay(config.comm_range, config.drop_probability, config.drop_seed, config.bundle_wait)
         self.ready: dict[int, Ready] = {}
         self.lost = [False] * self.num_agents
         self.results: list[dict] = []
@@ -193,9 +199,9 @@ class WorldCore:
     def on_malformed(self, topic: str) -> None:
         self._stats.malformed[topic] = self._stats.malformed.get(topic, 0) + 1
 
-    def on_comm(self, raw, m: CommMessage) -> list:
-        """Relay one agent's round message to the inboxes of the agents in range."""
-        return [("inbox", j, raw) for j in self.relay.route(m)]
+    def on_comm(self, m: CommMessage, now: float) -> list:
+        """Relay one agent's round message to the inboxes of the agents in range (bundled, see CommRelay)."""
+        return [("inbox", j, b) for j, b in self.relay.route(m, now)]
 
     def on_action(self, a: ActionMessage, now: float) -> list:
         if self.world is None or a.episode != self.episode or a.agent >= self.num_agents:
@@ -242,7 +248,21 @@ class WorldCore:
                 return []
             if now - self._phase_start >= self.config.action_timeout:
                 return self._resolve(now)
+            return [("inbox", j, b) for j, b in self.relay.flush(now)]
         return []
+
+    def next_deadline(self) -> float | None:
+        """The next time `poll` has something to do without a new event (None: only on events)."""
+        if self.done:
+            return None
+        if self.state == STATE_JOINING:
+            return self._phase_start + self.config.join_timeout
+        if self.state == STATE_RUNNING:
+            if self._next_tick_at is not None:
+                return self._next_tick_at
+            due = [self._phase_start + self.config.action_timeout, self.relay.next_deadline()]
+            return min(d for d in due if d is not None)
+        return None
 
     def waiting_on(self) -> list[int]:
         """Agents whose action of the current tick is still awaited."""
@@ -291,7 +311,10 @@ class WorldCore:
         self._actions = {}
         self._phase_start = now
         self._last_tick_start = now
-        self.relay.set_tick(self.episode, self.world.tick, self.world.positions)
+        if self._stats.first_tick is None:
+            self._stats.first_tick = now
+        expected = np.array([not lost for lost in self.lost])
+        self.relay.set_tick(self.episode, self.world.tick, self.world.positions, expected)
         out: list = [("sensing", s.agent, s) for s in sensings(self.world, self.episode)]
         out.append(("status", self._status()))
         return out
@@ -307,6 +330,7 @@ class WorldCore:
                 if not self.lost[i]:
                     self._stats.action_timeouts[i] += 1
                     self.lost[i] = True
+        self.relay.close_tick()
         self.world.step(actions)
         self._stats.tick_times.append(now - self._phase_start)
         self._trace_actions.append(actions)
@@ -337,6 +361,8 @@ class WorldCore:
         assert self.world is not None
         st = self._stats
         wall = now - st.start
+        first = st.first_tick if st.first_tick is not None else now
+        ticking = now - first
         relay_now = dataclasses.asdict(self.relay.counters)
         relay = {k: relay_now[k] - st.relay_start.get(k, 0) for k in relay_now}
         reports = sum(st.reports)
@@ -349,7 +375,8 @@ class WorldCore:
             "steps": int(ticks),
             "max_steps": self.config.max_steps,
             "wall_s": round(wall, 4),
-            "ticks_per_s": round(ticks / wall, 3) if wall > 0 else None,
+            "join_s": round(first - st.start, 4),  # announcement -> tick 0 (agents starting, discovery)
+            "ticks_per_s": round(ticks / ticking, 3) if ticking > 0 else None,  # from tick 0 on
             "tick_s_p50": round(float(np.percentile(st.tick_times, 50)), 5) if st.tick_times else None,
             "tick_s_p99": round(float(np.percentile(st.tick_times, 99)), 5) if st.tick_times else None,
             "action_timeouts": st.action_timeouts,

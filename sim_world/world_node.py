@@ -21,9 +21,11 @@ import sys
 import time
 from functools import partial
 
+import numpy as np
 import rclpy
 from nav_msgs.msg import OccupancyGrid
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, Int32MultiArray, String
@@ -34,6 +36,12 @@ from dhc_ros.ros_env import make_executor, setup_ros_env
 from sim_world.instances import InstanceError
 from sim_world.visualization import VizPublisher
 from sim_world.world_core import WorldConfig, WorldCore, load_instances, totals
+
+# The per-agent tick topics carry most of the traffic: they travel serialized (codecs' CDR fast
+# path, when this middleware's CDR is the one it writes) and without the default QoS event
+# handlers, each of which would otherwise sit in the executor's wait set.
+QUIET_PUB = PublisherEventCallbacks(use_default_callbacks=False)
+QUIET_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
 
 RESULT_PREFIX = "DHC_RESULT "  # machine-readable line per episode on stdout (no trace)
 
@@ -50,14 +58,35 @@ class WorldNode(Node):
         self.pub_status = self.create_publisher(Int32MultiArray, topics.STATUS, qos.STATUS)
         self.pub_result = self.create_publisher(String, topics.RESULT, qos.LATCHED)
         self.viz = VizPublisher(self, topics.VIZ_AGENTS, topics.VIZ_GOALS, topics.VIZ_MARKERS, qos.STATUS, qos.LATCHED)
-        self.pub_sensing = [self.create_publisher(Int32MultiArray, topics.sensing(i), qos.TICK) for i in range(n)]
-        self.pub_inbox = [self.create_publisher(Float32MultiArray, topics.inbox(i), qos.INBOX) for i in range(n)]
+        self.raw = codecs.raw_supported()
+        self.pub_sensing = [
+            self.create_publisher(Int32MultiArray, topics.sensing(i), qos.TICK, event_callbacks=QUIET_PUB)
+            for i in range(n)
+        ]
+        self.pub_inbox = [
+            self.create_publisher(Float32MultiArray, topics.inbox(i), qos.INBOX, event_callbacks=QUIET_PUB)
+            for i in range(n)
+        ]
         self.sub_action = [
-            self.create_subscription(Int32MultiArray, topics.action(i), partial(self._on_action, i), qos.TICK)
+            self.create_subscription(
+                Int32MultiArray,
+                topics.action(i),
+                partial(self._on_action, i),
+                qos.TICK,
+                event_callbacks=QUIET_SUB,
+                raw=self.raw,
+            )
             for i in range(n)
         ]
         self.sub_comm = [
-            self.create_subscription(Float32MultiArray, topics.comm(i), partial(self._on_comm, i), qos.TICK)
+            self.create_subscription(
+                Float32MultiArray,
+                topics.comm(i),
+                partial(self._on_comm, i),
+                qos.TICK,
+                event_callbacks=QUIET_SUB,
+                raw=self.raw,
+            )
             for i in range(n)
         ]
         self.sub_ready = self.create_subscription(
@@ -116,6 +145,8 @@ class WorldNode(Node):
 
     def _on_action(self, i: int, msg) -> None:
         try:
+            if self.raw:
+                msg = codecs.parse_multiarray(msg, np.int32, "action")
             a = codecs.decode_action(msg, agent=i)
         except MessageError as err:
             self._malformed(topics.action(i), msg, err)
@@ -124,11 +155,13 @@ class WorldNode(Node):
 
     def _on_comm(self, i: int, msg) -> None:
         try:
+            if self.raw:
+                msg = codecs.parse_multiarray(msg, np.float32, "comm")
             m = codecs.decode_comm(msg, num_agents=self.core.num_agents, sender=i)
         except MessageError as err:
             self._malformed(topics.comm(i), msg, err)
             return
-        self._emit(self.core.on_comm(msg, m))
+        self._emit(self.core.on_comm(m, time.monotonic()))
 
     def _on_timer(self) -> None:
         self._emit(self.core.poll(time.monotonic()))
@@ -139,9 +172,11 @@ class WorldNode(Node):
         for out in outputs:
             kind = out[0]
             if kind == "inbox":
-                self.pub_inbox[out[1]].publish(out[2])
+                encode = codecs.encode_inbox_raw if self.raw else codecs.encode_inbox
+                self.pub_inbox[out[1]].publish(encode(out[2]))
             elif kind == "sensing":
-                self.pub_sensing[out[1]].publish(codecs.encode_sensing(out[2]))
+                encode = codecs.encode_sensing_raw if self.raw else codecs.encode_sensing
+                self.pub_sensing[out[1]].publish(encode(out[2]))
             elif kind == "status":
                 self.pub_status.publish(codecs.encode_status(out[1]))
                 self._publish_viz(out[1])

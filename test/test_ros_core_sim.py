@@ -40,13 +40,13 @@ class MemoryBus:
             elif kind == "sensing":
                 self.queue.append(("agent_sensing", self.agents[out[1]], out[2]))
             elif kind == "inbox":
-                self.queue.append(("agent_comm", self.agents[out[1]], out[2]))
+                self.queue.append(("agent_comm", self.agents[out[1]], out[2].messages()))
 
     def emit_agent(self, outputs):
         for m in outputs:
             if isinstance(m, codecs.CommMessage):
                 if not self.drop("comm", m):
-                    self.emit_world(self.world.on_comm(m, m))
+                    self.emit_world(self.world.on_comm(m, self.now))
             else:
                 self.queue.append(("world_action", m))
 
@@ -71,7 +71,7 @@ class MemoryBus:
             elif ev[0] == "agent_sensing":
                 self.emit_agent(ev[1].on_sensing(ev[2], self.now))
             elif ev[0] == "agent_comm":
-                self.emit_agent(ev[1].on_comm(ev[2], self.now))
+                self.emit_agent(ev[1].on_comms(ev[2], self.now))
             elif ev[0] == "world_action":
                 self.emit_world(self.world.on_action(ev[1], self.now))
         raise AssertionError("simulation did not finish")
