@@ -7,9 +7,15 @@
   sample would stall a tick until a timeout; the lossy-link test hook lives in the relay,
   where drops are deliberate and counted. Volatile because a late joiner must not be fed
   old ticks.
-- Inbox: like tick traffic but deeper. The relay writes one sample per in-range sender
-  and round into one receiver's inbox in a burst; KEEP_LAST must hold the whole burst
-  or the oldest would be overwritten before the reader took it.
+- Inbox: like tick traffic but deeper. The relay writes one bundle per receiver and round,
+  but a late sender's message follows alone, and a relay without bundling writes one sample
+  per in-range sender in a burst; KEEP_LAST must hold a whole burst or the oldest would be
+  overwritten before the reader took it.
+- The tick topics' publishers and subscriptions are created without rclpy's default QoS
+  event handlers (the nodes pass `use_default_callbacks=False`): the profiles here are the
+  only ones the stack uses, so an incompatibility cannot arise among its own nodes, and each
+  handler is one more entity for the executor to watch (two per endpoint, hundreds at 64
+  agents). The latched and status topics, where outside tools connect, keep them.
 """
 
 from __future__ import annotations

@@ -89,8 +89,10 @@ def handler_for(topic: str):
     parsed = topics.parse_agent_topic(topic)
     if parsed is not None:
         kind = parsed[1]
-        if kind in ("comm", "inbox"):
+        if kind == "comm":
             return Float32MultiArray, qos.INBOX, lambda m: format_comm(codecs.decode_comm(m))
+        if kind == "inbox":  # the relay's bundle: one line per message in it
+            return Float32MultiArray, qos.INBOX, lambda m: "\n".join(map(format_comm, codecs.decode_inbox(m)))
         if kind == "sensing":
             return Int32MultiArray, qos.TICK, lambda m: format_sensing(codecs.decode_sensing(m))
         return Int32MultiArray, qos.TICK, lambda m: format_action(codecs.decode_action(m))

@@ -427,7 +427,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     code = 0
     try:
         recorder = Recorder(node, sink, args.topics, max(0, args.expect_agents))
-        executor = make_executor()
+        executor = make_executor(message_info=True)  # _on_message takes the MessageInfo (timestamps)
         executor.add_node(node)
         print(f"{READY_LINE} {args.out} ({describe_env()})", flush=True)
         end = None if args.duration is None else time.monotonic() + args.duration

@@ -62,16 +62,19 @@ def describe_env(env: dict | None = None) -> str:
     return f"{DOMAIN_ENV}={env.get(DOMAIN_ENV)} {RANGE_ENV}={env.get(RANGE_ENV)}"
 
 
-def make_executor(context=None):
-    """The SingleThreadedExecutor, or `rclpy.experimental.EventsExecutor` with DHC_EXECUTOR=events.
+def make_executor(context=None, message_info: bool = False):
+    """`rclpy.experimental.EventsExecutor`, or the SingleThreadedExecutor with DHC_EXECUTOR=single.
 
-    EventsExecutor is faster at fan-out, but with it (rclpy 7.1.6) an agent node stopped
-    receiving its sensing after start-up (a timer cancelled while idle is our suspect),
-    and it did not leave spin() on SIGTERM; so it is opt-in until that is understood."""
-    if os.environ.get("DHC_EXECUTOR", "single") == "events":
-        from rclpy.experimental import EventsExecutor
+    EventsExecutor queues events instead of rebuilding a wait set of every entity on each
+    spin, which made a 64-agent world spend most of its time in the executor. Drive it with
+    `spin_once(timeout_sec=...)` only: its `spin()` and a `spin_once()` without a timeout
+    (rclpy 7.1.6) run no callback, busy-loop and ignore SIGTERM. `message_info`: the node has
+    subscription callbacks that take a MessageInfo, which EventsExecutor cannot pass (its
+    spin_once raises SystemError): such a node gets the SingleThreadedExecutor."""
+    if message_info or os.environ.get("DHC_EXECUTOR", "events") == "single":
+        from rclpy.executors import SingleThreadedExecutor
 
-        return EventsExecutor(context=context)
-    from rclpy.executors import SingleThreadedExecutor
+        return SingleThreadedExecutor(context=context)
+    from rclpy.experimental import EventsExecutor
 
-    return SingleThreadedExecutor(context=context)
+    return EventsExecutor(context=context)

@@ -287,6 +287,7 @@ class WorldCore:
         self._phase_start = now
         self._next_tick_at = None
         self._stats = EpisodeStats(self.num_agents)
+        self._stats.start = now  # the caller's clock, as every other time of the core
         self._stats.relay_start = dataclasses.asdict(self.relay.counters)
         self._trace_positions = [self.world.positions.copy()]
         self._trace_actions = []

@@ -252,6 +252,8 @@ def main(args=None) -> int:
         executor.add_node(node)
         while rclpy.ok() and not node.finished:
             executor.spin_once(timeout_sec=0.1)
+        if not node.finished:
+            code = 1  # stopped by a signal: what ran is still written
         node.write_results()
         t_end = time.monotonic() + 0.5  # let the latched result and last status reach subscribers
         while rclpy.ok() and time.monotonic() < t_end:
@@ -260,6 +262,10 @@ def main(args=None) -> int:
         code = 130
     except ExternalShutdownException:
         code = 1
+    except Exception:
+        if rclpy.ok():
+            raise
+        code = 1  # a signal shut rclpy down inside a callback (its publish found the context gone)
     finally:
         if node is not None:
             node.destroy_node()

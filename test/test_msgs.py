@@ -223,3 +223,98 @@ def test_echo_formats_messages_readably():
     assert "agent 1: right" in echo.format_action(action)
     with pytest.raises(ValueError, match="not a dhc topic"):
         echo.handler_for("/chatter")
+
+
+# ------------------------------------------------------------------ inbox bundles
+
+
+def _bundle(senders=(1, 4), dim=8) -> codecs.InboxBundle:
+    vectors = np.arange(len(senders) * dim, dtype=np.float32).reshape(len(senders), dim) / 3
+    return codecs.InboxBundle(3, 17, 2, list(senders), vectors)
+
+
+def test_inbox_bundle_round_trip():
+    b = _bundle()
+    out = codecs.decode_inbox(codecs.encode_inbox(b), dim=8, num_agents=6, rounds=2, receiver=0)
+    assert [(m.episode, m.tick, m.round, m.sender) for m in out] == [(3, 17, 2, 1), (3, 17, 2, 4)]
+    np.testing.assert_array_equal(np.stack([m.vector for m in out]), b.vectors)
+    joined = codecs.bundle(out)
+    assert joined.senders == [1, 4] and np.array_equal(joined.vectors, b.vectors)
+    # One message in the comm layout is an inbox of one.
+    (single,) = codecs.decode_inbox(codecs.encode_comm(_comm()), dim=8)
+    assert single.sender == 5 and np.array_equal(single.vector, _comm().vector)
+
+
+def test_inbox_errors():
+    msg = codecs.encode_inbox(_bundle())
+    assert _err(codecs.decode_inbox, msg, receiver=4).field == "sender"
+    assert _err(codecs.decode_inbox, msg, num_agents=3).field == "sender"
+    assert _err(codecs.decode_inbox, msg, dim=16).field == "message"
+    assert _err(codecs.decode_inbox, codecs.encode_inbox(_bundle()), rounds=1).field == "round"
+    twice = codecs.encode_inbox(_bundle(senders=(2, 2)))
+    assert "distinct" in str(_err(codecs.decode_inbox, twice))
+    count = codecs.encode_inbox(_bundle())
+    count.layout.dim[-2].size = 3
+    assert _err(codecs.decode_inbox, count).field == "sender"
+    nan = codecs.encode_inbox(_bundle())
+    nan.data = [math.nan] * 16
+    assert "non-finite" in str(_err(codecs.decode_inbox, nan))
+    short = codecs.encode_inbox(_bundle())
+    short.data = [1.0] * 15
+    assert _err(codecs.decode_inbox, short).field == "data"
+    assert _err(codecs.decode_inbox, Float32MultiArray(data=[1.0])).field == "layout.dim"
+    with pytest.raises(ValueError, match="one episode, tick and round"):
+        codecs.bundle([_comm(), _comm(round=1)])
+
+
+# ------------------------------------------------------------------ serialized fast path
+
+
+def _same(a, b) -> None:
+    assert [(d.label, d.size, d.stride) for d in a.layout.dim] == [(d.label, d.size, d.stride) for d in b.layout.dim]
+    np.testing.assert_array_equal(np.asarray(a.data), np.asarray(b.data))
+
+
+def test_raw_bytes_are_rclpys_cdr_both_ways():
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    assert codecs.raw_supported()
+    cases = [
+        (codecs.encode_comm(_comm()), codecs.encode_comm_raw(_comm()), Float32MultiArray, np.float32),
+        (codecs.encode_inbox(_bundle()), codecs.encode_inbox_raw(_bundle()), Float32MultiArray, np.float32),
+        (codecs.encode_sensing(_sensing()), codecs.encode_sensing_raw(_sensing()), Int32MultiArray, np.int32),
+        (
+            codecs.encode_sensing(_sensing(others=[])),
+            codecs.encode_sensing_raw(_sensing(others=[])),
+            Int32MultiArray,
+            np.int32,
+        ),
+    ]
+    action = codecs.ActionMessage(2, 9, 4, 3, 1, 7, 2)
+    cases.append((codecs.encode_action(action), codecs.encode_action_raw(action), Int32MultiArray, np.int32))
+    for msg, raw, cls, dtype in cases:
+        _same(deserialize_message(raw, cls), msg)  # our bytes read by rclpy
+        _same(codecs.parse_multiarray(serialize_message(msg), dtype), msg)  # rclpy's bytes read by us
+
+
+def test_decoders_take_parsed_bytes():
+    comm = codecs.decode_comm(codecs.parse_multiarray(codecs.encode_comm_raw(_comm()), np.float32), dim=8, sender=5)
+    np.testing.assert_array_equal(comm.vector, _comm().vector)
+    s = codecs.decode_sensing(codecs.parse_multiarray(codecs.encode_sensing_raw(_sensing()), np.int32), agent=2)
+    assert s.others == [(0, 0, 2), (6, -5, 5)] and s.window.dtype == np.uint8
+    action = codecs.ActionMessage(2, 9, 4, 3, 1, 7, 2)
+    assert codecs.decode_action(codecs.parse_multiarray(codecs.encode_action_raw(action), np.int32)) == action
+    inbox = codecs.decode_inbox(codecs.parse_multiarray(codecs.encode_inbox_raw(_bundle()), np.float32))
+    assert [m.sender for m in inbox] == [1, 4]
+    assert codecs.peek_sender(codecs.encode_comm_raw(_comm())) == 5
+    assert codecs.peek_sender(b"junk") is None
+
+
+def test_unreadable_bytes_are_message_errors():
+    raw = codecs.encode_comm_raw(_comm())
+    assert _err(codecs.parse_multiarray, b"\x00\x00\x00\x00" + raw[4:], np.float32).field == "encoding"
+    for cut in (6, 20, len(raw) - 3):
+        assert isinstance(_err(codecs.parse_multiarray, raw[:cut], np.float32), MessageError)
+    bad_label = bytearray(raw)
+    bad_label[12] = 0xFF  # inside the first label: not UTF-8
+    assert _err(codecs.parse_multiarray, bytes(bad_label), np.float32).field == "encoding"

@@ -50,8 +50,10 @@ class MemoryBus:
             else:
                 self.queue.append(("world_action", m))
 
-    def run(self, max_events=10**7):
+    def run(self, max_events=10**7, join_delay=0.0, event_cost=0.0):
+        """`join_delay`: seconds between the announcement and the agents' start; `event_cost`: time each event takes."""
         self.emit_world(self.world.start(self.now))
+        self.now += join_delay
         for a in self.agents:
             self.world.on_ready(codecs.Ready(a.agent_id, -1, True), self.now)
         for _ in range(max_events):
@@ -64,6 +66,7 @@ class MemoryBus:
                 self.emit_world(self.world.poll(self.now))
                 continue
             ev = self.queue.popleft()
+            self.now += event_cost
             if ev[0] == "agent_episode":
                 a = ev[1]
                 self.emit_agent(a.set_episode(ev[2], ev[3], self.now))
@@ -127,3 +130,116 @@ def test_dead_agent_stays_and_is_waited_for_once(policy):
     assert res["missing_actions"] == [0, 0, 8, 0]
     assert all(a[2] == 0 for a in res["actions"])
     assert all(p[2] == res["positions"][0][2] for p in res["positions"])
+
+
+# ------------------------------------------------------------------ the relay's bundles
+
+
+def _msg(sender, rnd=1, tick=0, episode=0, dim=4):
+    return codecs.CommMessage(episode, tick, rnd, sender, np.full(dim, sender, dtype=np.float32))
+
+
+# Agents 0, 1, 2 within range of each other, agent 3 far away.
+POSITIONS = np.array([[0, 0], [0, 2], [3, 3], [20, 20]])
+
+
+def test_relay_sends_one_bundle_per_receiver_and_round_when_complete():
+    from sim_world.comm_relay import CommRelay
+
+    relay = CommRelay(comm_range=4, bundle_wait=1.0)
+    relay.set_tick(0, 0, POSITIONS)
+    assert relay.route(_msg(0), 0.0) == []  # 1 and 2 still wait for the others in their range
+    out = dict(relay.route(_msg(1), 0.1))
+    assert list(out) == [2] and out[2].senders == [0, 1]  # 2 has all in its range; 0 and 1 wait for 2
+    out = dict(relay.route(_msg(2), 0.2))
+    assert sorted(out) == [0, 1]
+    assert out[0].senders == [1, 2] and out[1].senders == [0, 2]
+    np.testing.assert_array_equal(out[0].vectors[:, 0], [1, 2])
+    assert relay.route(_msg(3), 0.3) == []  # nobody in range
+    assert relay.counters.bundles == 3 and relay.counters.forwarded == 6 and relay.counters.partial == 0
+    # Round 2 is a bundle of its own.
+    assert dict(relay.route(_msg(0, rnd=2), 0.4)) == {}
+    assert relay.flush(0.5) == []
+
+
+def test_relay_waits_no_longer_than_bundle_wait_and_not_at_all_for_lost_senders():
+    from sim_world.comm_relay import CommRelay
+
+    relay = CommRelay(comm_range=4, bundle_wait=0.5)
+    relay.set_tick(0, 0, POSITIONS)
+    relay.route(_msg(0), 1.0)
+    assert relay.next_deadline() == 1.5
+    assert relay.flush(1.4) == []
+    flushed = dict(relay.flush(1.5))  # agent 2 stayed silent: 1 gets what came
+    assert flushed[1].senders == [0] and relay.counters.partial >= 1
+    late = dict(relay.route(_msg(2), 2.0))  # ...and 2's message after it, alone
+    assert late[1].senders == [2] and relay.counters.stragglers == 1
+    # Next tick agent 2 is lost: nobody's bundle waits for it.
+    relay.close_tick()
+    relay.set_tick(0, 1, POSITIONS, expected=np.array([True, True, False, True]))
+    assert dict(relay.route(_msg(0, tick=1), 3.0))[1].senders == [0]
+    assert relay.next_deadline() is not None  # 2's bundle (from 0) still waits for 1
+
+
+def test_relay_counts_late_apart_from_stale_and_drops_by_delivery():
+    from sim_world.comm_relay import CommRelay
+
+    relay = CommRelay(comm_range=4, bundle_wait=0.0)
+    relay.set_tick(0, 5, POSITIONS)
+    assert sorted(j for j, _ in relay.route(_msg(0, tick=5), 0.0)) == [1, 2]  # no bundling: alone, at once
+    relay.close_tick()
+    relay.route(_msg(1, tick=5), 0.1)  # its tick was resolved: late, harmless
+    relay.route(_msg(1, tick=4), 0.1)
+    relay.route(_msg(1, tick=9), 0.1)  # a tick not begun: stale
+    relay.route(_msg(1, episode=3), 0.1)  # another episode: stale
+    relay.route(_msg(7, tick=5), 0.1)  # no such agent: stale
+    assert (relay.counters.late, relay.counters.stale) == (2, 3)
+
+    def deliveries(order):
+        r = CommRelay(comm_range=40, drop_probability=0.5, seed=3, bundle_wait=0.0)
+        r.set_tick(0, 0, POSITIONS)
+        got = set()
+        for s in order:
+            got |= {(s, j) for j, _ in r.route(_msg(s), 0.0)}
+        return got, r.counters.dropped
+
+    first, dropped = deliveries([0, 1, 2, 3])
+    assert 0 < dropped < 12 and len(first) == 12 - dropped
+    assert deliveries([3, 1, 0, 2])[0] == first  # the same deliveries whatever the arrival order
+
+
+def test_world_reports_tick_rate_from_tick_zero_and_join_time_apart(policy):
+    instances = _instances(3, count=1, size=8)
+    world = WorldCore(instances, WorldConfig(random_seed=0, max_steps=6))
+    MemoryBus(world, [AgentCore(i, policy) for i in range(3)]).run(join_delay=10.0, event_cost=0.01)
+    (res,) = world.results
+    assert res["join_s"] == pytest.approx(10.0, abs=0.05)  # start-up is not tick time...
+    assert res["ticks_per_s"] == pytest.approx(res["steps"] / (res["wall_s"] - res["join_s"]), rel=1e-3)
+    assert res["ticks_per_s"] > 1.0  # ...which, here, is 0.01 s per event
+
+
+def test_reannounced_episode_restarts_the_agent(policy):
+    inst = _instances(2, count=1, size=8)[0]
+    info = codecs.EpisodeInfo(0, 8, codecs.map_crc32(inst.grid), inst.grid.shape, inst.goals)
+    agent = AgentCore(0, policy)
+    agent.set_episode(info, inst.grid, 0.0)
+    agent.tick = 6  # as if it had run ticks of the old world
+    assert agent.set_episode(info, inst.grid, 1.0) == [] and agent.tick == 6  # the same announcement again
+    agent.set_episode(info, inst.grid, 1.0, restart=True)  # a restarted world announced it anew
+    assert agent.tick is None and agent.counters["episodes"] == 2
+    agent.tick = 6
+    moved = codecs.EpisodeInfo(0, 8, info.map_crc32, info.map_shape, inst.goals[::-1].copy())
+    agent.set_episode(moved, inst.grid, 2.0)  # same id, other goals: a new episode
+    assert agent.tick is None and agent.counters["episodes"] == 3
+
+
+def test_world_loads_only_the_instances_it_runs(saved_instances):
+    from sim_world.instances import InstanceError
+    from sim_world.world_core import load_instances
+
+    path, every = saved_instances(3, count=5, size=10)
+    chosen = load_instances(WorldConfig(instances=path, index=2, count=2))
+    assert [i.name for i in chosen] == [every[2].name, every[3].name]
+    assert len(load_instances(WorldConfig(instances=path, index=1, count=-1))) == 4
+    with pytest.raises(InstanceError, match=r"index 5 outside 0\.\.4"):
+        load_instances(WorldConfig(instances=path, index=5))

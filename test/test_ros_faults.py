@@ -188,3 +188,28 @@ def test_sigint_of_launch_leaves_no_process(tmp_path):
     assert proc.returncode == 130, out
     _gone, alive = psutil.wait_procs(family, timeout=10)
     assert alive == [], f"left behind: {[p.pid for p in alive]}"
+
+
+def test_agents_exit_promptly_on_sigterm_after_the_world_died(tmp_path):
+    """Agents left without a world idle until told to stop, then stop at once (they used to linger)."""
+    world = WorldConfig(random_seed=1, agents=3, size=12, max_steps=500, tick_rate=5.0)
+    launch = Launch(world, "", single_process=False, log_dir=str(tmp_path), echo=False)
+    host = None
+    try:
+        launch.start()
+        # Also a process hosting several agent nodes, started the same way as --single-process does.
+        host = launch._spawn([PY, "-m", "dhc_ros.agent_node", "--ids", "3-4", "--ros-args"], "host")
+        _wait_for_tick(str(tmp_path / "world.log"), 2)
+        os.killpg(launch.world.pid, signal.SIGKILL)
+        launch.world.wait(timeout=10)
+        time.sleep(2.0)
+        agents = [*launch.agents.values(), host]
+        assert all(p.poll() is None for p in agents), "agents must outlive their world (it may come back)"
+        for p in agents:
+            os.kill(p.pid, signal.SIGTERM)  # the process only, not its group
+        for p in agents:
+            p.wait(timeout=20)  # raises TimeoutExpired if one lingers
+    finally:
+        launch.stop()
+        if host is not None and host.poll() is None:
+            host.kill()
