@@ -255,6 +255,7 @@ def run_ros(case: Case, single: bool, checkpoint: str, args, registry: list, pro
         max_steps=steps,
         action_timeout=args.action_timeout,
         join_timeout=args.join_timeout,
+        bundle_wait=args.bundle_wait,
         result_path=result_path,
         trace=True,
         progress=False,
@@ -484,7 +485,7 @@ def row_resources(case: Case, mode: str, r: dict, floor: dict, agrees: str) -> s
         recv_txt,
         per_round,
         str(n - 1),
-        f"{res['relay']['forwarded'] / steps:.0f}",
+        f"{res['relay']['forwarded'] / steps:.0f} ({res['relay'].get('bundles', 0) / steps:.0f})",
         *mem_txt,
         f"{mib(wm.get('rss'))} / {mib(wm.get('pss'))}",
         cpu_txt,
@@ -509,7 +510,7 @@ TIMING_HEADER = (
 )
 RESOURCE_HEADER = (
     "| agents (map) | hosting | msgs received / agent / tick | comm msgs / agent / round | all-to-all / round (n-1) "
-    "| relay deliveries / tick | RSS / agent MiB | PSS / agent MiB | world RSS / PSS MiB "
+    "| relay deliveries (inbox samples) / tick | RSS / agent MiB | PSS / agent MiB | world RSS / PSS MiB "
     "| CPU ms / tick (world + agents) | centralized CPU ms / step | agent callbacks / tick (wait timer) "
     "| msg / action timeouts | trace = centralized |\n"
     "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
@@ -529,7 +530,9 @@ World.step in this process, one torch thread, same instance, weights and ticks, 
 CPU (resources table) medians; ratio = ROS tick p50 / centralized step p50. msgs received: sensing +
 inbox messages per agent per tick as the agents report them (mean over agents, and the busiest agent);
 comm msgs / round = (received - 1) / 2, beside n-1, what every agent would receive per round if all
-heard all. RSS / PSS: per agent process at the last measured tick (mean and max over processes);
+heard all. relay deliveries: messages the relay delivered (one message to one receiver) per tick; in
+brackets the inbox samples that carried them (one bundle per receiver and round; --bundle-wait 0: one per
+delivery). RSS / PSS: per agent process at the last measured tick (mean and max over processes);
 single process: the process's total / n. PSS from /proc/PID/smaps_rollup. CPU / tick: user + sys CPU
 of every process of the run (world + agents) between the two measurement points / ticks between them.
 agent callbacks / tick: executor callbacks an agent node ran per tick (sensing + inbox messages + wait
@@ -575,12 +578,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--msg-timeout", type=float, default=AgentConfig.msg_timeout, help="agents' neighbour timeout s")
     p.add_argument("--action-timeout", type=float, default=30.0, help="world's action timeout s")
     p.add_argument("--join-timeout", type=float, default=900.0, help="world's wait for all agents to start, s")
+    p.add_argument(
+        "--bundle-wait",
+        type=float,
+        default=WorldConfig.bundle_wait,
+        help="relay's bundle deadline s (0: every message in an inbox sample of its own)",
+    )
     p.add_argument("--timeout", type=float, default=1800.0, help="give up on one run after this many seconds")
     p.add_argument(
         "--executor",
         choices=["single", "events"],
         default=None,
-        help="executor of every node (DHC_EXECUTOR; default: as set, else single)",
+        help="executor of every node (DHC_EXECUTOR; default: as set, else events)",
     )
     p.add_argument("--no-memory-check", action="store_true", help="run even when free memory looks too small")
     p.add_argument("--json", default=None, help="also write the measurements here")
@@ -677,7 +686,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{load_text()} at end.  "
     )
     print(
-        f"Network: {net}. Executor: {os.environ.get('DHC_EXECUTOR', 'single')}. "
+        f"Network: {net}. Executor: {os.environ.get('DHC_EXECUTOR', 'events')}. Relay bundle wait: "
+        f"{args.bundle_wait} s. "
         f"{args.ticks} measured ticks after {args.warmup} warm-up per run; "
         f"ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, a private ROS_DOMAIN_ID per run; torch threads 1 everywhere.\n"
     )
@@ -694,7 +704,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nInstances: {'; '.join(f'{c.agents} agents: {c.source}' for c in cases)}. Cleanup: {check}.")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"machine": machine(), "network": net, "runs": records, "skipped": skipped}, f, indent=1)
+            setup = {"executor": os.environ.get("DHC_EXECUTOR", "events"), "bundle_wait": args.bundle_wait}
+            json.dump({"machine": machine(), "network": net, **setup, "runs": records, "skipped": skipped}, f, indent=1)
     return code
 
 

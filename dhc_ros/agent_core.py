@@ -30,7 +30,7 @@ from dhc_msgs_py.codecs import ActionMessage, CommMessage, EpisodeInfo, Sensing
 from dhc_ros.neighbours import select_neighbours
 from dhc_ros.policy import DHCPolicy
 from sim_world.heuristic import heuristic_maps
-from sim_world.observation import assemble, windows
+from sim_world.observation import assemble
 
 
 @dataclasses.dataclass
@@ -58,6 +58,7 @@ class AgentCore:
         self.pending_policy: DHCPolicy | None = None  # swapped in at the next episode
         self.episode: EpisodeInfo | None = None
         self._heuristic: np.ndarray | None = None  # (4, H, W) for this agent's goal
+        self._padded: tuple[int, np.ndarray] | None = None  # (radius, the heuristic zero-padded by it)
         self._waiting_sensing: Sensing | None = None  # a sensing that came before its announcement
         self.hidden = policy.initial_hidden(1)[0]
         self.tick: int | None = None  # tick being processed or last done
@@ -91,6 +92,7 @@ class AgentCore:
             return []
         self.episode = info
         self._heuristic = heuristic_maps(grid, info.goals[self.agent_id][None])[0]
+        self._padded = None
         self._start_episode()
         pending, self._waiting_sensing = self._waiting_sensing, None
         if pending is not None and pending.episode == info.episode:
@@ -127,8 +129,7 @@ class AgentCore:
         self._tick_counts = {"skipped": 0, "received": 1 + self._early.pop(s.tick, 0)}
         self._early = {t: c for t, c in self._early.items() if t > s.tick}
         self._drop_old_buffers()
-        assert self._heuristic is not None
-        heuristic = windows(self._heuristic, s.position[None], self.policy.config.fov_radius)[0]
+        heuristic = self._heuristic_window(s.position)
         obs = assemble(s.window, heuristic)
         self.message = self.policy.encode(obs, self.hidden)
         self.neighbours = select_neighbours(s.others, self.policy.config.max_neighbours, self.policy.config.fov_radius)
@@ -182,6 +183,15 @@ class AgentCore:
         return self._round_start + max(self._patience(j) for j in missing)
 
     # ------------------------------------------------------------------ internals
+
+    def _heuristic_window(self, position: np.ndarray) -> np.ndarray:
+        """`windows(heuristic, [position])[0]`, cut from a copy padded once per episode, not per tick."""
+        assert self._heuristic is not None
+        r = self.policy.config.fov_radius
+        if self._padded is None or self._padded[0] != r:
+            self._padded = (r, np.pad(self._heuristic, [(0, 0), (r, r), (r, r)]))
+        row, col = int(position[0]), int(position[1])
+        return self._padded[1][:, row : row + 2 * r + 1, col : col + 2 * r + 1]
 
     def _patience(self, j: int) -> float:
         return self.config.suspect_grace if j in self.suspects else self.config.msg_timeout

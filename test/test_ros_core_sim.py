@@ -243,3 +243,17 @@ def test_world_loads_only_the_instances_it_runs(saved_instances):
     assert len(load_instances(WorldConfig(instances=path, index=1, count=-1))) == 4
     with pytest.raises(InstanceError, match=r"index 5 outside 0\.\.4"):
         load_instances(WorldConfig(instances=path, index=5))
+
+
+def test_agent_heuristic_window_equals_the_cores_windows(policy):
+    from sim_world.observation import windows
+
+    inst = _instances(2, count=1, size=9)[0]
+    agent = AgentCore(1, policy)
+    agent.set_episode(codecs.EpisodeInfo(0, 5, codecs.map_crc32(inst.grid), inst.shape, inst.goals), inst.grid, 0.0)
+    r = policy.config.fov_radius
+    for row in range(9):
+        for col in range(9):
+            expected = windows(agent._heuristic, np.array([[row, col]]), r)[0]
+            got = agent._heuristic_window(np.array([row, col]))
+            assert got.dtype == expected.dtype and np.array_equal(got, expected), (row, col)
