@@ -155,7 +155,10 @@ def test_world_process_publishes_viz_topics(tmp_path, ros_context):
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(node)
     cmd = [sys.executable, "-m", "sim_world.world_node", "--ros-args", "-p", f"instances:={path}"]
-    cmd += ["-p", "max_steps:=3", "-p", "join_timeout:=3.0", "-p", "action_timeout:=0.3", "-p", "progress:=false"]
+    # observers:=1 holds tick 0 until this test's status subscription is matched: discovery of a
+    # new process can take seconds, and a tick published before that would never arrive here.
+    cmd += ["-p", "max_steps:=3", "-p", "join_timeout:=6.0", "-p", "action_timeout:=0.3", "-p", "progress:=false"]
+    cmd += ["-p", "observers:=1"]
     world = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         end = time.monotonic() + 60
