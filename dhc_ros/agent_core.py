@@ -71,7 +71,15 @@ class AgentCore:
         self._tick_counts = {"skipped": 0, "received": 0}
         self._early: dict[int, int] = {}  # tick -> messages that came before its sensing
         self.malformed_unreported = 0
-        self.counters = {"ticks": 0, "skipped": 0, "abandoned": 0, "stale": 0, "episodes": 0, "malformed": 0}
+        self.counters = {
+            "ticks": 0,
+            "skipped": 0,
+            "abandoned": 0,
+            "stale": 0,
+            "episodes": 0,
+            "restarts": 0,  # episodes started over because their world did (see on_sensing)
+            "malformed": 0,
+        }
 
     # ------------------------------------------------------------------ episode set-up
 
@@ -80,15 +88,14 @@ class AgentCore:
         """Episode this agent has its map, goal and heuristic for (-1: none)."""
         return self.episode.episode if self.episode is not None and self._heuristic is not None else -1
 
-    def set_episode(self, info: EpisodeInfo, grid: np.ndarray, now: float, restart: bool = False) -> list:
+    def set_episode(self, info: EpisodeInfo, grid: np.ndarray, now: float) -> list:
         """The world announced an episode and its map arrived: compute the own heuristic.
 
-        A different announcement always wins: a restarted world numbers from 0 again, maybe with
-        another instance. `restart`: start over even if it equals the current one (the world
-        announced it anew, so it restarted: its ticks count from 0 again)."""
+        A different announcement always wins, also one with the current id: a restarted world
+        numbers from 0 again, maybe with another instance. The same one again changes nothing."""
         if info.num_agents <= self.agent_id:
             raise ValueError(f"episode {info.episode} has {info.num_agents} agents; this is agent {self.agent_id}")
-        if not restart and self._heuristic is not None and _same_episode(self.episode, info):
+        if self._heuristic is not None and _same_episode(self.episode, info):
             return []
         self.episode = info
         self._heuristic = heuristic_maps(grid, info.goals[self.agent_id][None])[0]
@@ -98,6 +105,30 @@ class AgentCore:
         if pending is not None and pending.episode == info.episode:
             return self.on_sensing(pending, now)
         return []
+
+    def forget_episode(self) -> None:
+        """The world went away: no episode until the next `set_episode` (which starts afresh)."""
+        self.episode = None
+        self._heuristic = None
+        self._padded = None
+        self._waiting_sensing = None
+        self.tick = None
+        self.phase = IDLE
+        self.message = None
+        self._buffer.clear()
+        self._early.clear()
+
+    def _restart(self, tick: int) -> None:
+        """The episode starts over at `tick`: fresh hidden state; messages for `tick` on are kept."""
+        self.hidden = self.policy.initial_hidden(1)[0]
+        self.tick = None
+        self.phase = IDLE
+        self.message = None
+        self.suspects.clear()
+        for key in [k for k in self._buffer if k[1] < tick]:
+            del self._buffer[key]
+        self._early = {t: c for t, c in self._early.items() if t >= tick}
+        self.counters["restarts"] += 1
 
     def _start_episode(self) -> None:
         if self.pending_policy is not None:
@@ -118,9 +149,13 @@ class AgentCore:
         if self.ready_episode != s.episode:
             self._waiting_sensing = s  # its announcement or map is still on its way
             return []
-        if self.tick is not None and s.tick <= self.tick:
+        if self.tick is not None and s.tick == self.tick:
             self.counters["stale"] += 1
             return []
+        if self.tick is not None and s.tick < self.tick:
+            # One world sends its ticks in order: an earlier one comes from a world that started this
+            # episode over (restarted, and announced the same episode): start it over too.
+            self._restart(s.tick)
         if self.phase != IDLE:
             self.counters["abandoned"] += 1  # the world resolved that tick without us
             if self.message is not None:
@@ -149,9 +184,14 @@ class AgentCore:
         if self.episode is None or m.episode != self.episode.episode:
             self.counters["stale"] += 1
             return
-        if self.tick is not None and (m.tick < self.tick or (m.tick == self.tick and self.phase == IDLE)):
-            self.counters["stale"] += 1
-            return
+        if self.tick is not None:
+            if m.tick == self.tick and self.phase == IDLE:
+                self.counters["stale"] += 1
+                return  # that tick is done here
+            if m.tick < self.tick:
+                # Kept all the same (and dropped with the old ticks at the next sensing): the agents of
+                # a restarted world may send its first ticks before this agent has their sensing.
+                self.counters["stale"] += 1
         slot = self._buffer.setdefault((m.episode, m.tick, m.round), {})
         slot.setdefault(m.sender, m.vector)  # first copy wins
         self.suspects.discard(m.sender)

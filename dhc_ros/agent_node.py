@@ -99,7 +99,7 @@ class AgentNode(Node):
         )
         self._maps: dict[int, object] = {}  # crc32 -> grid, the last few
         self._info: codecs.EpisodeInfo | None = None
-        self._announced = False  # an announcement came that set_episode has not taken yet
+        self._was_linked = False
         self._ready_sent: tuple | None = None
         self._warned: set[tuple[str, int | None]] = set()
         # One-shot, armed for the moment a round would give up on a missing neighbour: in a normal
@@ -162,7 +162,6 @@ class AgentNode(Node):
             )
             return
         self._info = info
-        self._announced = True  # each sample is a new announcement: latched ones come once per reader
         self._try_episode()
 
     def _try_episode(self) -> None:
@@ -172,8 +171,7 @@ class AgentNode(Node):
         grid = self._maps[info.map_crc32]
         if grid.shape != tuple(info.map_shape):
             return
-        restart, self._announced = self._announced, False
-        self._publish(self.core.set_episode(info, grid, time.monotonic(), restart=restart))
+        self._publish(self.core.set_episode(info, grid, time.monotonic()))
         self._publish_ready()
 
     def _on_sensing(self, msg) -> None:
@@ -218,6 +216,15 @@ class AgentNode(Node):
         self._publish(self.core.on_timer(time.monotonic()))
 
     def _on_link_timer(self) -> None:
+        linked = self._linked()
+        if self._was_linked and not linked and self.core.episode is not None:
+            # The world is gone (or unreachable): its episode is over for this agent. A world that
+            # comes back, maybe restarted with the same episode id, starts it afresh from tick 0.
+            self.core.forget_episode()
+            self.get_logger().warning("lost the world's topics: episode dropped, waiting for an announcement")
+        elif linked and not self._was_linked:
+            self._try_episode()  # back: the last announcement again (or the one that just came)
+        self._was_linked = linked
         self._publish_ready()
         if self.core.waiting:  # a safety net under the one-shot wait timer
             self._publish(self.core.on_timer(time.monotonic()))

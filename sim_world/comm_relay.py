@@ -12,8 +12,13 @@ every agent in its range, sent the moment the last of them arrives. The relay ex
 only senders the world has not marked lost, so a known-dead agent delays nobody; one
 that is alive but silent holds a bundle at most `bundle_wait` seconds after its first
 message came, then the bundle goes with what came and each later message follows alone
-(the agent's own `msg_timeout` decides whether it is still of use). `bundle_wait` 0
-sends every message alone the moment it arrives. The messages are the same either way,
+(the agent's own `msg_timeout` decides whether it is still of use). The wait costs a
+normal tick nothing: the world waits for the slow sender's action anyway, and an agent
+that just died costs the world its `action_timeout` in that tick, then counts as lost.
+It only has to stay below the agents' `msg_timeout`, or a receiver could give up on a
+neighbour whose message sits in a held bundle. When all agents share one process their
+messages of a round come one encode apart (64 agents: ~0.1-0.2 s), hence 0.5 s by
+default. `bundle_wait` 0 sends every message alone the moment it arrives. The messages are the same either way,
 so the agents' decisions are too: bundling only saves samples (one per receiver and
 round instead of one per sender, receiver and round) and callbacks.
 
@@ -59,7 +64,7 @@ class _Pending:
 class CommRelay:
     """Routing and bundling decisions only; the world node does the publishing."""
 
-    def __init__(self, comm_range: int = 4, drop_probability: float = 0.0, seed: int = 0, bundle_wait: float = 0.05):
+    def __init__(self, comm_range: int = 4, drop_probability: float = 0.0, seed: int = 0, bundle_wait: float = 0.5):
         if comm_range < 0:
             raise ValueError(f"comm_range must be >= 0, got {comm_range}")
         if not 0.0 <= drop_probability <= 1.0:

@@ -75,10 +75,11 @@ class WorldConfig:
     )
     drop_seed: int = dataclasses.field(default=0, metadata={"help": "seed of the relay's drops"})
     bundle_wait: float = dataclasses.field(
-        default=0.05,
+        default=0.5,
         metadata={
             "help": "seconds the relay holds a receiver's round bundle for a silent sender in range "
-            "(then sends what came; later messages follow alone); 0: every message alone"
+            "(then sends what came; later messages follow alone); keep it below the agents' msg_timeout; "
+            "0: every message alone"
         },
     )
     progress: bool = dataclasses.field(default=True, metadata={"help": "print progress lines"})

@@ -218,15 +218,17 @@ def test_world_reports_tick_rate_from_tick_zero_and_join_time_apart(policy):
     assert res["ticks_per_s"] > 1.0  # ...which, here, is 0.01 s per event
 
 
-def test_reannounced_episode_restarts_the_agent(policy):
+def test_a_gone_world_ends_the_episode_and_a_new_announcement_wins(policy):
     inst = _instances(2, count=1, size=8)[0]
     info = codecs.EpisodeInfo(0, 8, codecs.map_crc32(inst.grid), inst.grid.shape, inst.goals)
     agent = AgentCore(0, policy)
     agent.set_episode(info, inst.grid, 0.0)
-    agent.tick = 6  # as if it had run ticks of the old world
+    agent.tick = 6  # as if it had run ticks of this world
     assert agent.set_episode(info, inst.grid, 1.0) == [] and agent.tick == 6  # the same announcement again
-    agent.set_episode(info, inst.grid, 1.0, restart=True)  # a restarted world announced it anew
-    assert agent.tick is None and agent.counters["episodes"] == 2
+    agent.forget_episode()  # the world went away
+    assert agent.ready_episode == -1 and agent.tick is None
+    agent.set_episode(info, inst.grid, 1.0)  # a restarted world announced episode 0 anew
+    assert agent.ready_episode == 0 and agent.tick is None and agent.counters["episodes"] == 2
     agent.tick = 6
     moved = codecs.EpisodeInfo(0, 8, info.map_crc32, info.map_shape, inst.goals[::-1].copy())
     agent.set_episode(moved, inst.grid, 2.0)  # same id, other goals: a new episode
@@ -257,3 +259,15 @@ def test_agent_heuristic_window_equals_the_cores_windows(policy):
             expected = windows(agent._heuristic, np.array([[row, col]]), r)[0]
             got = agent._heuristic_window(np.array([row, col]))
             assert got.dtype == expected.dtype and np.array_equal(got, expected), (row, col)
+
+
+def test_agents_start_over_with_a_world_that_restarted_the_same_episode(policy):
+    instances = _instances(4, count=1, size=10, seed=8)
+    agents = [AgentCore(i, policy) for i in range(4)]
+    first = WorldCore(instances, WorldConfig(random_seed=0, max_steps=5))
+    MemoryBus(first, agents).run()  # the agents end at tick 4, hidden state warm
+    again = WorldCore(instances, WorldConfig(random_seed=0, max_steps=5))  # the same announcement, from tick 0
+    MemoryBus(again, agents).run()
+    ref = run_episode(policy, instances[0], 5)
+    np.testing.assert_array_equal(np.array(again.results[0]["actions"]), ref.actions)
+    assert all(a.counters["restarts"] == 1 and a.counters["episodes"] == 1 for a in agents)

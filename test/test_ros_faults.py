@@ -3,6 +3,7 @@ bad checkpoints, and Ctrl-C of dhc-launch."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -190,26 +191,42 @@ def test_sigint_of_launch_leaves_no_process(tmp_path):
     assert alive == [], f"left behind: {[p.pid for p in alive]}"
 
 
-def test_agents_exit_promptly_on_sigterm_after_the_world_died(tmp_path):
-    """Agents left without a world idle until told to stop, then stop at once (they used to linger)."""
-    world = WorldConfig(random_seed=1, agents=3, size=12, max_steps=500, tick_rate=5.0)
+def test_agents_outlive_their_world_take_a_restarted_one_and_exit_promptly_on_sigterm(tmp_path):
+    """A world killed mid-episode and started again with the same episode 0: the agents begin it
+    afresh (the trace equals the centralized runner's), then stop at once on SIGTERM (they used to
+    linger for minutes)."""
+    from dhc_msgs_py import params
+
+    world = WorldConfig(random_seed=1, agents=3, size=12, max_steps=30, tick_rate=10.0)
     launch = Launch(world, "", single_process=False, log_dir=str(tmp_path), echo=False)
-    host = None
+    host = world2 = None
     try:
         launch.start()
-        # Also a process hosting several agent nodes, started the same way as --single-process does.
+        # Also a process hosting several agent nodes, as --single-process starts it (ids beyond this
+        # episode's agents: they idle).
         host = launch._spawn([PY, "-m", "dhc_ros.agent_node", "--ids", "3-4", "--ros-args"], "host")
         _wait_for_tick(str(tmp_path / "world.log"), 2)
         os.killpg(launch.world.pid, signal.SIGKILL)
         launch.world.wait(timeout=10)
-        time.sleep(2.0)
+        time.sleep(2.5)  # long enough for every agent to see its world gone
         agents = [*launch.agents.values(), host]
         assert all(p.poll() is None for p in agents), "agents must outlive their world (it may come back)"
+        again = dataclasses.replace(world, result_path=str(tmp_path / "again.json"))
+        world2 = launch._spawn([PY, "-m", "sim_world.world_node", "--ros-args", *params.to_ros_args(again)], "world2")
+        assert world2.wait(timeout=150) == 0
         for p in agents:
             os.kill(p.pid, signal.SIGTERM)  # the process only, not its group
         for p in agents:
             p.wait(timeout=20)  # raises TimeoutExpired if one lingers
     finally:
         launch.stop()
-        if host is not None and host.poll() is None:
-            host.kill()
+        for p in (host, world2):
+            if p is not None and p.poll() is None:
+                p.kill()
+    import json
+
+    with open(tmp_path / "again.json") as f:
+        (ep,) = json.load(f)["episodes"]
+    ref = run_episode(DHCPolicy.untrained(0), load_instances(world)[0], 30)
+    np.testing.assert_array_equal(np.array(ep["actions"]), ref.actions)
+    assert sum(ep["action_timeouts"]) == 0 and ep["absent_at_start"] == []
