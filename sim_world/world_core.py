@@ -252,19 +252,6 @@ class WorldCore:
             return [("inbox", j, b) for j, b in self.relay.flush(now)]
         return []
 
-    def next_deadline(self) -> float | None:
-        """The next time `poll` has something to do without a new event (None: only on events)."""
-        if self.done:
-            return None
-        if self.state == STATE_JOINING:
-            return self._phase_start + self.config.join_timeout
-        if self.state == STATE_RUNNING:
-            if self._next_tick_at is not None:
-                return self._next_tick_at
-            due = [self._phase_start + self.config.action_timeout, self.relay.next_deadline()]
-            return min(d for d in due if d is not None)
-        return None
-
     def waiting_on(self) -> list[int]:
         """Agents whose action of the current tick is still awaited."""
         return [i for i in range(self.num_agents) if i not in self._actions and not self.lost[i]]
