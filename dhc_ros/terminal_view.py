@@ -145,6 +145,7 @@ class TerminalView:
         self.frames = 0
         self._last_draw = 0.0
         self._pending: codecs.Status | None = None
+        self._backlog: list[codecs.Status] = []
         self._told_too_big = False
         self._cleared = False
         node.create_subscription(OccupancyGrid, topics.MAP, self._on_map, qos.LATCHED)
@@ -185,21 +186,34 @@ class TerminalView:
             return
         if s.state == codecs.STATE_ALL_DONE and self.done_at is None:
             self.done_at = time.monotonic()
+        if not self.tty:
+            self._backlog.append(s)
+            self.flush()
+            return
         self._pending = s
         final = s.state in (codecs.STATE_EPISODE_DONE, codecs.STATE_ALL_DONE)
-        if final or not self.tty or time.monotonic() - self._last_draw >= 1.0 / self.MAX_FPS:
+        if final or time.monotonic() - self._last_draw >= 1.0 / self.MAX_FPS:
             self.flush()
 
     def flush(self) -> None:
-        """Draw the newest status not drawn yet (the timer calls this for throttled ones)."""
-        s, self._pending = self._pending, None
-        if s is None:
+        """Draw what is due (the timer calls this for throttled statuses and late maps).
+
+        On a terminal only the newest status is drawn. Into a pipe every status is, in order:
+        one that came before its map or goals waits in the backlog instead of being replaced."""
+        if not self.tty:
+            while self._backlog and self._draw(self._backlog[0]):
+                self._backlog.pop(0)
             return
+        s, self._pending = self._pending, None
+        if s is not None and not self._draw(s):
+            self._pending = s
+
+    def _draw(self, s: codecs.Status) -> bool:
+        """Draw one status; False while its map or goals are still on the way."""
         info = self.episodes.get(s.episode)
         grid = self.maps.get(info.map_crc32) if info is not None else None
         if grid is None or info is None or len(info.goals) != len(s.positions):
-            self._pending = s  # its map or goals are still on the way
-            return
+            return False
         now = time.monotonic()
         if not fits(grid.shape, self.terminal):
             if not self._told_too_big:
@@ -214,7 +228,7 @@ class TerminalView:
             if final or now - self._last_draw >= self.PROGRESS_EVERY:
                 self._last_draw = now
                 self._write(status_line(s) + "\n")
-            return
+            return True
         self._last_draw = now
         frame = render_frame(grid, info.goals, s.positions, self.colour, status_line(s))
         footer = legend(len(s.positions)) + ("\n" + self.results[-1] if self.results else "")
@@ -225,6 +239,7 @@ class TerminalView:
         else:
             self._write(frame + "\n\n")
         self.frames += 1
+        return True
 
     def close(self) -> None:
         self.flush()
