@@ -91,7 +91,9 @@ def test_epsilons_and_curriculum_growth():
 
 def test_short_run_beats_its_untrained_start(tmp_path, ray_local):
     torch.set_num_threads(1)  # this process evaluates; 2 shared cores
-    cfg = load_config(SMOKE).replace(run_root=str(tmp_path), seed=0)
+    # 1,000 updates, not the smoke config's 600: actor/learner timing varies from run to run, and at
+    # 600 one CI-like run reached only 0.03 -> 0.17 on the 10 % random evaluation (others 0.40-0.50).
+    cfg = load_config(SMOKE).replace(run_root=str(tmp_path), seed=0, total_learner_steps=1000)
     torch.manual_seed(0)
     start = DHCNet(cfg.net)
     init = tmp_path / "untrained.pt"
