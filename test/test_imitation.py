@@ -107,3 +107,18 @@ def test_init_from_a_shipped_checkpoint(tmp_path):
     assert second.counters["samples"] == first.counters["samples"]
     for a, b in zip(first.net.state_dict().values(), second.net.state_dict().values(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_ray_workers_make_the_demonstrations(tmp_path):
+    """With workers, planning and DAgger rollouts happen in Ray actors driven by current weights."""
+    settings = {**TINY, "dagger_start": -1, "dagger_ramp_updates": 1, "dagger_frac": 0.5, "worker_ticks": 400}
+    config = ImitationConfig(run_dir=str(tmp_path / "run"), max_updates=25, workers=1, **settings)
+    trainer = Trainer(config)
+    trainer.run(eval_sets={})
+    assert trainer.counters["update"] >= 25
+    assert trainer.counters["episodes"] > 0 and trainer.generated > 0
+    assert trainer.dagger_results, "no DAgger rollout came back from the worker"
+    assert not trainer.workers and not trainer.pending  # actors gone with the run
+    import ray
+
+    assert not ray.is_initialized()

@@ -30,14 +30,9 @@ SMOKE = os.path.join(ROOT, "config", "train_smoke.yaml")
 @pytest.fixture(scope="module")
 def ray_local():
     ray = pytest.importorskip("ray")
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    ray.init(
-        num_cpus=2,
-        include_dashboard=False,
-        _node_ip_address="127.0.0.1",
-        object_store_memory=256 << 20,
-        log_to_driver=False,
-    )
+    from dhc_ros.training.ray_setup import start_ray
+
+    assert start_ray("", num_cpus=2)
     yield ray
     ray.shutdown()
 
@@ -87,6 +82,10 @@ def test_epsilons_and_curriculum_growth():
 
 
 # ---------------------------------------------------------------------- with Ray
+
+
+def test_local_ray_advertises_a_loopback_address(ray_local):
+    assert all(node["NodeManagerAddress"].startswith("127.") for node in ray_local.nodes())
 
 
 def test_short_run_beats_its_untrained_start(tmp_path, ray_local):

@@ -42,6 +42,7 @@ from dhc_ros.training.config import (
     save_config,
 )
 from dhc_ros.training.curriculum import Curriculum, CurriculumSettings, task_name
+from dhc_ros.training.ray_setup import start_ray
 
 METHOD = "Ape-X n-step double DQN with prioritized sequence replay and the DHC curriculum (dhc-train)"
 CHECKPOINT_GLOB = "step_*.pt"
@@ -51,25 +52,10 @@ CHECKPOINT_GLOB = "step_*.pt"
 
 
 def init_ray(config: TrainConfig) -> bool:
-    """Start a local Ray on loopback, or join `config.address`; returns True when this call
-    started Ray (and should shut it down)."""
-    import ray
-
-    if ray.is_initialized():
-        return False
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    if config.address:
-        ray.init(address=config.address, include_dashboard=False, log_to_driver=True)
-    else:
-        cpus = config.ray_num_cpus or (math.ceil(config.num_actors * config.actor_cpus) + 1)
-        ray.init(
-            num_cpus=cpus,
-            include_dashboard=False,
-            _node_ip_address="127.0.0.1",  # keep every Ray socket on loopback
-            object_store_memory=1 << 30,
-            log_to_driver=True,
-        )
-    return True
+    """Start a local Ray sized for the actors, or join `config.address`; returns True when this
+    call started Ray (and should shut it down)."""
+    cpus = config.ray_num_cpus or (math.ceil(config.num_actors * config.actor_cpus) + 1)
+    return start_ray(config.address, cpus)
 
 
 def required_cpus(config: TrainConfig) -> float:
