@@ -5,7 +5,7 @@ import torch
 
 from dhc_ros.checkpoint import save_checkpoint
 from dhc_ros.training.demos import NO_LABEL, InstanceSampler, dagger_demo, expert_demo
-from dhc_ros.training.imitation import ImitationConfig, Trainer, imitation_accuracy, parse_args
+from dhc_ros.training.imitation import ImitationConfig, Trainer, imitation_accuracy, load_eval_sets, parse_args
 from sim_world.collisions import tick
 
 torch.set_num_threads(1)  # 2 cores shared with other work
@@ -122,3 +122,23 @@ def test_ray_workers_make_the_demonstrations(tmp_path):
     import ray
 
     assert not ray.is_initialized()
+
+
+def test_validation_instances_are_generated_not_the_test_sets(tmp_path):
+    config = ImitationConfig(run_dir=str(tmp_path), eval_sets="4,8", eval_instances=3)
+    a, b = load_eval_sets(config), load_eval_sets(config)
+    assert sorted(a) == [4, 8] and all(len(v) == 3 for v in a.values())
+    assert all(inst.num_agents == n and inst.grid.shape == (40, 40) for n, v in a.items() for inst in v)
+    assert all((x.starts == y.starts).all() and (x.grid == y.grid).all() for x, y in zip(a[8], b[8], strict=True))
+
+
+def test_a_best_score_is_not_compared_across_evaluation_sets(tmp_path):
+    first = Trainer(ImitationConfig(run_dir=str(tmp_path / "a"), max_updates=5, **TINY))
+    first.run(eval_sets={})
+    first.counters["best_score"], first.best_figures = 0.5, {4: (0.5, 100.0)}
+    first.save(first.latest_path)
+    again, _ = parse_args(["--resume", str(tmp_path / "a")])
+    assert Trainer(again, resume=True).counters["best_score"] == 0.5
+    other, _ = parse_args(["--resume", str(tmp_path / "a"), "--eval-dir", "/some/test/sets"])
+    trainer = Trainer(other, resume=True)
+    assert trainer.counters["best_score"] == -1.0 and trainer.best_figures == {}

@@ -49,9 +49,7 @@ from dhc_ros.policy import DHCPolicy
 from dhc_ros.runner import run_episode
 from dhc_ros.training.demos import NO_LABEL, Demo, InstanceSampler, dagger_demo, expert_demo
 from dhc_ros.training.planner import PlannerConfig
-from sim_world.instances import Instance, load_npz
-
-TESTSETS = "/work/shared/data/dhc_testsets"
+from sim_world.instances import Instance, load_npz, random_instance
 
 
 def _f(default, help_text):
@@ -112,9 +110,14 @@ class ImitationConfig:
     log_seconds: float = _f(60.0, "seconds between metric rows")
     checkpoint_seconds: float = _f(300.0, "seconds between resumable checkpoints")
     eval_seconds: float = _f(900.0, "seconds between evaluations (0: never)")
-    eval_sets: str = _f("4,8,16", "agent counts of the shared 40x40 test sets to evaluate on")
-    eval_instances: int = _f(20, "instances per test set in evaluations")
-    eval_dir: str = _f(TESTSETS, "folder of the shared test sets")
+    eval_sets: str = _f("4,8,16", "agent counts of the 40x40 density-0.3 sets to evaluate on")
+    eval_instances: int = _f(20, "instances per set in evaluations")
+    eval_dir: str = _f(
+        "",
+        "empty: validation instances drawn by the test sets' recipe (seed eval_seed), so choosing the best "
+        "checkpoint never looks at the test sets; else a folder of such .npz sets (e.g. the shared test sets)",
+    )
+    eval_seed: int = _f(20261215, "seed of the generated validation instances")
     init_from: str = _f(
         "",
         "when the run folder has no latest.pt: start from these weights (e.g. models/dhc_default.pt), "
@@ -276,9 +279,22 @@ def load_eval_sets(config: ImitationConfig) -> dict[int, list[Instance]]:
     for part in config.eval_sets.split(","):
         if part.strip():
             n = int(part)
-            path = os.path.join(config.eval_dir, f"40x40_{n}agents_0.3density.npz")
-            sets[n] = load_npz(path, limit=config.eval_instances)
+            if config.eval_dir:
+                path = os.path.join(config.eval_dir, f"40x40_{n}agents_0.3density.npz")
+                sets[n] = load_npz(path, limit=config.eval_instances)
+            else:
+                rng = np.random.default_rng([config.eval_seed, n])
+                sets[n] = [
+                    random_instance(rng, 40, n, 0.3, name=f"validation_{n}agents_{i}")
+                    for i in range(config.eval_instances)
+                ]
     return sets
+
+
+def eval_key(config: ImitationConfig) -> str:
+    """What the evaluations ran on: a best score only compares with scores on the same instances."""
+    source = config.eval_dir or f"generated seed {config.eval_seed}"
+    return f"{source}; sets {config.eval_sets}; {config.eval_instances} instances"
 
 
 def evaluate(net: DHCNet, sets: dict[int, list[Instance]], max_steps: int = 256) -> dict[int, tuple[float, float]]:
@@ -381,6 +397,12 @@ class Trainer:
             self._restore()
         elif config.init_from:
             self._init_from(config.init_from)
+        key = eval_key(config)
+        if self.counters.get("eval_key") != key:
+            if self.counters["best_score"] >= 0:
+                print(f"evaluations now run on {key}: the best score starts over")
+            self.counters.update(best_score=-1.0, eval_key=key)
+            self.best_figures = {}
         with open(os.path.join(config.run_dir, "config.json"), "w") as f:
             json.dump(dataclasses.asdict(config), f, indent=2)
         self.buffer: collections.deque[Demo] = collections.deque()
@@ -500,6 +522,7 @@ class Trainer:
             "wall_hours": round(self.counters["wall_s"] / 3600, 3),
             "run_dir": c.run_dir,
             "eval": {str(k): list(v) for k, v in self.best_figures.items()},
+            "eval_on": self.counters.get("eval_key", ""),
         }
 
     def save(self, path: str) -> None:
