@@ -1,5 +1,7 @@
 """Imitation pre-training: a tiny net learns to imitate the planner, and a run resumes exactly."""
 
+import os
+
 import numpy as np
 import torch
 
@@ -142,3 +144,24 @@ def test_a_best_score_is_not_compared_across_evaluation_sets(tmp_path):
     other, _ = parse_args(["--resume", str(tmp_path / "a"), "--eval-dir", "/some/test/sets"])
     trainer = Trainer(other, resume=True)
     assert trainer.counters["best_score"] == -1.0 and trainer.best_figures == {}
+
+
+def test_plot_training_draws_an_imitation_run(tmp_path):
+    from dhc_ros.training import plot
+
+    trainer = Trainer(ImitationConfig(run_dir=str(tmp_path / "run"), **TINY))
+    rows = [
+        {"update": 10, "samples": 1000, "wall_s": 10.0, "ce": 1.2, "td": 0.5, "accuracy": 0.4},
+        {"update": 20, "samples": 2500, "wall_s": 20.0, "ce": 0.9, "td": 0.4, "accuracy": 0.6, "dagger_success": 0.2,
+         "eval_detail": "4:0.50/120.0 8:0.10/240.5"},
+        {"update": 30, "samples": 4000, "wall_s": 30.0, "ce": 0.7, "td": 0.3, "accuracy": 0.7,
+         "eval_detail": "4:0.75/90.0 8:0.20/230.0 16:0.05/250.0"},
+    ]  # fmt: skip
+    for row in rows:
+        trainer.write_row(row)
+    cols = plot.read_metrics(trainer.metrics_path)
+    assert cols["val_success_4"][1:] == [0.5, 0.75] and np.isnan(cols["val_success_4"][0])
+    assert np.isnan(cols["val_steps_16"][1]) and cols["val_steps_16"][2] == 250.0
+    paths = plot.plot_run(trainer.config.run_dir)
+    assert [os.path.basename(p) for p in paths] == ["loss.png", "accuracy.png", "validation.png", "throughput.png"]
+    assert all(os.path.getsize(p) > 1000 for p in paths)
