@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from dhc_ros import render
 from dhc_ros.eval_cli import write_trace
 from dhc_ros.render import Renderer, agent_colours, load_trace, main, mp4_available, neighbour_links
 from dhc_ros.runner import replay_episode
@@ -118,8 +119,8 @@ def test_bad_inputs_are_named(small_run, tmp_path):
         main([str(tmp_path / "missing.npz"), "--instances", str(set_path), "--out", gif])
 
 
-@pytest.mark.skipif(mp4_available(), reason="an MP4 writer is installed here")
-def test_mp4_without_ffmpeg_says_use_gif(small_run, tmp_path):
+def test_mp4_without_ffmpeg_says_use_gif(small_run, tmp_path, monkeypatch):
+    monkeypatch.setattr(render, "mp4_available", lambda: False)  # as on a machine without imageio-ffmpeg
     set_path, trace_path, _, _ = small_run
     with pytest.raises(SystemExit, match=r"ffmpeg.*--out run\.gif"):
         main([str(trace_path), "--instances", str(set_path), "--out", str(tmp_path / "x.mp4")])
