@@ -34,6 +34,7 @@ setup(
             "dhc-echo = dhc_ros.echo:main",
             "dhc-swap-checkpoint = dhc_ros.swap_checkpoint:main",
             "dhc-train = dhc_ros.training.cli:main",
+            "dhc-imitate = dhc_ros.training.imitation:main",
             "dhc-plot-training = dhc_ros.training.plot:main",
             "dhc-record = dhc_ros.record:main",
             "dhc-render = dhc_ros.render:main",

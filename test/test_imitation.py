@@ -3,6 +3,7 @@
 import os
 
 import numpy as np
+import pytest
 import torch
 
 from dhc_ros.checkpoint import save_checkpoint
@@ -165,3 +166,21 @@ def test_plot_training_draws_an_imitation_run(tmp_path):
     paths = plot.plot_run(trainer.config.run_dir)
     assert [os.path.basename(p) for p in paths] == ["loss.png", "accuracy.png", "validation.png", "throughput.png"]
     assert all(os.path.getsize(p) > 1000 for p in paths)
+
+
+def test_config_file_then_flags(tmp_path, capsys):
+    path = tmp_path / "imitation.yaml"
+    path.write_text("lr: 2.0e-4\nworkers: 1\nsizes: '10,20'\n")
+    config, resume = parse_args(["--config", str(path), "--run-dir", str(tmp_path / "r"), "--workers", "0"])
+    assert not resume and config.lr == 2e-4 and config.sizes == "10,20" and config.workers == 0
+    path.write_text("learning_rate: 0.1\n")
+    with pytest.raises(SystemExit):
+        parse_args(["--config", str(path)])
+    assert "unknown field 'learning_rate'" in capsys.readouterr().err
+    path.write_text("workers: many\n")
+    with pytest.raises(SystemExit):
+        parse_args(["--config", str(path)])
+    assert "field 'workers' must be int" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse_args(["--config", str(tmp_path / "missing.yaml")])
+    assert "no such config file" in capsys.readouterr().err

@@ -17,9 +17,9 @@ Data: a buffer of recent demonstrations, refreshed continually. New episodes are
 planner's plans (behaviour cloning) and, once `dagger_start` updates have passed, a growing
 share of DAgger episodes: the current policy drives, the planner labels every visited state.
 
-Usage:
-    python -m dhc_ros.training.imitation --run-dir runs/imitation_x [--flags]
-    python -m dhc_ros.training.imitation --resume runs/imitation_x [--max-hours H]
+Usage (`dhc-imitate` is `python -m dhc_ros.training.imitation`):
+    dhc-imitate --run-dir runs/imitation_x [--config config/imitation_cpu.yaml] [--flags]
+    dhc-imitate --resume runs/imitation_x [--max-hours H]
 A run folder holds config.json, metrics.csv, latest.pt (resumable: optimizer, counters,
 random states), best.pt (best evaluation so far) and log.txt when started detached.
 """
@@ -47,6 +47,7 @@ from dhc_ros.checkpoint import load_checkpoint, read_checkpoint_file, save_check
 from dhc_ros.network import DHCNet, NetConfig
 from dhc_ros.policy import DHCPolicy
 from dhc_ros.runner import run_episode
+from dhc_ros.training.config import ConfigError, read_config_file
 from dhc_ros.training.demos import NO_LABEL, Demo, InstanceSampler, dagger_demo, expert_demo
 from dhc_ros.training.planner import PlannerConfig
 from sim_world.instances import Instance, load_npz, random_instance
@@ -665,11 +666,26 @@ class Trainer:
 def parse_args(argv: list[str] | None = None) -> tuple[ImitationConfig, bool]:
     p = argparse.ArgumentParser(description="Imitation pre-training of DHC from planner demonstrations.")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from latest.pt")
+    p.add_argument("--config", metavar="FILE", help="YAML or JSON file of config fields (flags override it)")
     for f in dataclasses.fields(ImitationConfig):
         p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None, help=f.metadata["help"])
     args = p.parse_args(argv)
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(ImitationConfig)}
     given = {k: v for k, v in given.items() if v is not None}
+    if args.config:
+        try:
+            values = read_config_file(args.config)
+        except ConfigError as exc:
+            p.error(str(exc))
+        names = {f.name: f for f in dataclasses.fields(ImitationConfig)}
+        for key, value in values.items():
+            if key not in names:
+                p.error(f"{args.config}: unknown field '{key}'")
+            if not isinstance(value, type(names[key].default)) and not (
+                isinstance(value, int) and isinstance(names[key].default, float)
+            ):
+                p.error(f"{args.config}: field '{key}' must be {type(names[key].default).__name__}, got {value!r}")
+        given = {**values, **given}
     if args.resume:
         path = os.path.join(args.resume, "config.json")
         if not os.path.isfile(path):
