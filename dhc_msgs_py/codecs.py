@@ -473,6 +473,15 @@ def map_crc32(grid: np.ndarray) -> int:
     return zlib.crc32(np.ascontiguousarray(np.asarray(grid, dtype=np.uint8)).tobytes())
 
 
+def episode_key(info: EpisodeInfo) -> int:
+    """31-bit checksum of a whole announcement, echoed in `Ready`: a world counts readiness only
+    for what it announced itself, not a stale one for another instance under the same id (a
+    restarted world numbers its episodes from 0 again)."""
+    head = np.array([info.episode, info.max_steps, info.map_crc32, *info.map_shape], dtype=np.int64)
+    body = np.ascontiguousarray(np.asarray(info.goals, dtype=np.int64))
+    return zlib.crc32(body.tobytes(), zlib.crc32(head.tobytes())) & 0x7FFFFFFF
+
+
 def encode_episode(info: EpisodeInfo) -> Int32MultiArray:
     goals = np.asarray(info.goals, dtype=np.int32).reshape(-1, 2)
     msg = Int32MultiArray()
@@ -514,12 +523,13 @@ class Ready:
     episode: int  # the episode the agent has map + goal + heuristic for, -1 for none
     linked: bool  # it sees a peer on each of its topics (discovery done on its side)
     pid: int = 0
+    key: int = 0  # episode_key of the announcement it is ready for (0 for none)
 
 
 def encode_ready(r: Ready) -> Int32MultiArray:
     msg = Int32MultiArray()
-    msg.layout.dim = _header_dims([("agent", r.agent)]) + _body_dims([("fields", 3)])
-    msg.data = [int(r.episode), int(bool(r.linked)), int(r.pid)]
+    msg.layout.dim = _header_dims([("agent", r.agent)]) + _body_dims([("fields", 4)])
+    msg.data = [int(r.episode), int(bool(r.linked)), int(r.pid), int(r.key)]
     return msg
 
 
@@ -528,11 +538,11 @@ def decode_ready(msg: Int32MultiArray, num_agents: int | None = None) -> Ready:
     (agent,), (size,) = _read_layout(kind, msg, ("agent",), ("fields",))
     _check_id(kind, "agent", agent, num_agents)
     data = list(msg.data)
-    if size != 3 or len(data) != 3:
-        raise MessageError(kind, "fields", f"expected 3 values, got {len(data)}", agent)
-    if data[1] not in (0, 1) or data[0] < -1:
+    if size != 4 or len(data) != 4:
+        raise MessageError(kind, "fields", f"expected 4 values (episode, linked, pid, key), got {len(data)}", agent)
+    if data[1] not in (0, 1) or data[0] < -1 or data[3] < 0:
         raise MessageError(kind, "fields", f"bad values {data}", agent)
-    return Ready(agent, int(data[0]), bool(data[1]), int(data[2]))
+    return Ready(agent, int(data[0]), bool(data[1]), int(data[2]), int(data[3]))
 
 
 # --------------------------------------------------------------------------- status

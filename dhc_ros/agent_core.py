@@ -26,7 +26,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from dhc_msgs_py.codecs import ActionMessage, CommMessage, EpisodeInfo, Sensing
+from dhc_msgs_py.codecs import ActionMessage, CommMessage, EpisodeInfo, Sensing, episode_key
 from dhc_ros.neighbours import select_neighbours
 from dhc_ros.policy import DHCPolicy
 from sim_world.heuristic import heuristic_maps
@@ -87,6 +87,11 @@ class AgentCore:
     def ready_episode(self) -> int:
         """Episode this agent has its map, goal and heuristic for (-1: none)."""
         return self.episode.episode if self.episode is not None and self._heuristic is not None else -1
+
+    @property
+    def ready_key(self) -> int:
+        """`episode_key` of the announcement behind `ready_episode` (0: none)."""
+        return episode_key(self.episode) if self.ready_episode >= 0 else 0
 
     def set_episode(self, info: EpisodeInfo, grid: np.ndarray, now: float) -> list:
         """The world announced an episode and its map arrived: compute the own heuristic.

@@ -228,7 +228,9 @@ class AgentNode(Node):
         self._publish_ready()
         if self.core.waiting:  # a safety net under the one-shot wait timer
             self._publish(self.core.on_timer(time.monotonic()))
-        period = LINK_IDLE_S if self._ready_sent == (self.core.ready_episode, True) else LINK_CHECK_S
+        period = (
+            LINK_IDLE_S if self._ready_sent == (self.core.ready_episode, True, self.core.ready_key) else LINK_CHECK_S
+        )
         if period != self._link_period:
             self._link_period = period
             self.link_timer.timer_period_ns = int(period * 1e9)
@@ -243,10 +245,11 @@ class AgentNode(Node):
         )
 
     def _publish_ready(self) -> None:
-        state = (self.core.ready_episode, self._linked())
+        state = (self.core.ready_episode, self._linked(), self.core.ready_key)
         if state != self._ready_sent:
             self._ready_sent = state
-            self.pub_ready.publish(codecs.encode_ready(codecs.Ready(self.agent_id, state[0], state[1], os.getpid())))
+            ready = codecs.Ready(self.agent_id, state[0], state[1], os.getpid(), state[2])
+            self.pub_ready.publish(codecs.encode_ready(ready))
 
     def _publish(self, outputs) -> None:
         for m in outputs:

@@ -35,6 +35,7 @@ from dhc_msgs_py.codecs import (
     Ready,
     Sensing,
     Status,
+    episode_key,
     map_crc32,
 )
 from dhc_ros.neighbours import SENSING_RADIUS, sensed_agents
@@ -176,6 +177,7 @@ class WorldCore:
         self.lost = [False] * self.num_agents
         self.results: list[dict] = []
         self.episode = -1
+        self.key = 0  # episode_key of the current announcement
         self.state = STATE_JOINING
         self.world: World | None = None
         self.done = False
@@ -260,7 +262,7 @@ class WorldCore:
 
     def _is_ready(self, i: int) -> bool:
         r = self.ready.get(i)
-        return r is not None and r.episode == self.episode and r.linked and self.linked(i)
+        return r is not None and r.episode == self.episode and r.key == self.key and r.linked and self.linked(i)
 
     def _mark_alive(self, i: int) -> None:
         if self.lost[i]:
@@ -280,6 +282,7 @@ class WorldCore:
         self._trace_positions = [self.world.positions.copy()]
         self._trace_actions = []
         info = EpisodeInfo(episode, self.config.max_steps, map_crc32(inst.grid), inst.shape, inst.goals)
+        self.key = episode_key(info)
         return [("map", inst.grid), ("episode", info), ("status", self._status()), *self.poll(now)]
 
     def _status(self) -> Status:

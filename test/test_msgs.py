@@ -79,7 +79,7 @@ def test_episode_round_trip():
 
 
 def test_ready_round_trip():
-    for r in (codecs.Ready(3, -1, False, 1234), codecs.Ready(0, 12, True, 1)):
+    for r in (codecs.Ready(3, -1, False, 1234), codecs.Ready(0, 12, True, 1, key=0x7FFFFFFF)):
         assert codecs.decode_ready(codecs.encode_ready(r), num_agents=4) == r
 
 
@@ -190,8 +190,12 @@ def test_episode_ready_status_map_result_errors():
     off.data = [4, 0]
     assert _err(codecs.decode_episode, off).field == "goals"
     ready = codecs.encode_ready(codecs.Ready(1, 0, True))
-    ready.data = [0, 2, 0]
+    ready.data = [0, 2, 0, 0]
     assert _err(codecs.decode_ready, ready).field == "fields"
+    ready.data = [0, 1, 0, -5]  # a key is a 31-bit checksum
+    assert _err(codecs.decode_ready, ready).field == "fields"
+    ready.data = [0, 1, 0]  # the 3-field readiness of before episode keys
+    assert "expected 4 values" in str(_err(codecs.decode_ready, ready))
     assert _err(codecs.decode_ready, codecs.encode_ready(codecs.Ready(9, 0, True)), num_agents=4).field == "agent"
     status = codecs.encode_status(codecs.Status(0, 0, 1, 0, 9, np.zeros((1, 2))))
     assert _err(codecs.decode_status, status).field == "state"

@@ -70,7 +70,7 @@ class MemoryBus:
             if ev[0] == "agent_episode":
                 a = ev[1]
                 self.emit_agent(a.set_episode(ev[2], ev[3], self.now))
-                self.emit_world(self.world.on_ready(codecs.Ready(a.agent_id, a.ready_episode, True), self.now))
+                self.emit_world(self.world.on_ready(ready_of(a), self.now))
             elif ev[0] == "agent_sensing":
                 self.emit_agent(ev[1].on_sensing(ev[2], self.now))
             elif ev[0] == "agent_comm":
@@ -233,6 +233,30 @@ def test_a_gone_world_ends_the_episode_and_a_new_announcement_wins(policy):
     moved = codecs.EpisodeInfo(0, 8, info.map_crc32, info.map_shape, inst.goals[::-1].copy())
     agent.set_episode(moved, inst.grid, 2.0)  # same id, other goals: a new episode
     assert agent.tick is None and agent.counters["episodes"] == 3
+
+
+def ready_of(agent: AgentCore) -> codecs.Ready:
+    """What the agent node publishes for this core."""
+    return codecs.Ready(agent.agent_id, agent.ready_episode, True, key=agent.ready_key)
+
+
+def test_readiness_for_another_announcement_under_the_same_id_does_not_start_it(policy):
+    """A restarted world numbers from 0 again: the agents' latched readiness for the old episode 0
+    (another instance) must not start the new one before they have its map and goals."""
+    new, old = _instances(3, count=2, size=8, seed=4)
+    world = WorldCore([new], WorldConfig(random_seed=0, max_steps=5))
+    (announced,) = [o[1] for o in world.start(0.0) if o[0] == "episode"]
+    stale = codecs.EpisodeInfo(0, 5, codecs.map_crc32(old.grid), old.shape, old.goals)
+    assert codecs.episode_key(stale) != codecs.episode_key(announced)
+    agents = [AgentCore(i, policy) for i in range(3)]
+    for a in agents:
+        a.set_episode(stale, old.grid, 0.0)
+        assert not any(o[0] == "sensing" for o in world.on_ready(ready_of(a), 0.1))
+    out = []
+    for a in agents:
+        a.set_episode(announced, new.grid, 0.2)
+        out = world.on_ready(ready_of(a), 0.3)
+    assert sorted(o[1] for o in out if o[0] == "sensing") == [0, 1, 2]
 
 
 def test_world_loads_only_the_instances_it_runs(saved_instances):

@@ -191,10 +191,11 @@ def test_sigint_of_launch_leaves_no_process(tmp_path):
     assert alive == [], f"left behind: {[p.pid for p in alive]}"
 
 
-def test_agents_outlive_their_world_take_a_restarted_one_and_exit_promptly_on_sigterm(tmp_path):
-    """A world killed mid-episode and started again with the same episode 0: the agents begin it
-    afresh (the trace equals the centralized runner's), then stop at once on SIGTERM (they used to
-    linger for minutes)."""
+def test_agents_outlive_their_world_take_a_restarted_one_with_another_instance_and_exit_on_sigterm(tmp_path):
+    """A world killed mid-episode and started again, announcing episode 0 again but of another
+    instance: the agents' latched readiness for the old one does not count (episode keys), they
+    begin the new one afresh (the trace equals the centralized runner's), then stop at once on
+    SIGTERM (they used to linger for minutes)."""
     from dhc_msgs_py import params
 
     world = WorldConfig(random_seed=1, agents=3, size=12, max_steps=30, tick_rate=10.0)
@@ -211,7 +212,7 @@ def test_agents_outlive_their_world_take_a_restarted_one_and_exit_promptly_on_si
         time.sleep(2.5)  # long enough for every agent to see its world gone
         agents = [*launch.agents.values(), host]
         assert all(p.poll() is None for p in agents), "agents must outlive their world (it may come back)"
-        again = dataclasses.replace(world, result_path=str(tmp_path / "again.json"))
+        again = dataclasses.replace(world, random_seed=2, result_path=str(tmp_path / "again.json"))
         world2 = launch._spawn([PY, "-m", "sim_world.world_node", "--ros-args", *params.to_ros_args(again)], "world2")
         assert world2.wait(timeout=150) == 0
         for p in agents:
@@ -227,6 +228,7 @@ def test_agents_outlive_their_world_take_a_restarted_one_and_exit_promptly_on_si
 
     with open(tmp_path / "again.json") as f:
         (ep,) = json.load(f)["episodes"]
-    ref = run_episode(DHCPolicy.untrained(0), load_instances(world)[0], 30)
+    assert load_instances(again)[0].goals.tolist() != load_instances(world)[0].goals.tolist()
+    ref = run_episode(DHCPolicy.untrained(0), load_instances(again)[0], 30)
     np.testing.assert_array_equal(np.array(ep["actions"]), ref.actions)
     assert sum(ep["action_timeouts"]) == 0 and ep["absent_at_start"] == []
