@@ -184,3 +184,10 @@ def test_config_file_then_flags(tmp_path, capsys):
     with pytest.raises(SystemExit):
         parse_args(["--config", str(tmp_path / "missing.yaml")])
     assert "no such config file" in capsys.readouterr().err
+
+
+def test_shipped_imitation_configs_parse():
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for name in ("imitation_cpu.yaml", "imitation_gpu.yaml"):
+        config, _ = parse_args(["--config", os.path.join(root, "config", name)])
+        assert config.workers >= 1 and config.eval_dir == "", name

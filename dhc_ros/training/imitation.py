@@ -49,6 +49,7 @@ from dhc_ros.policy import DHCPolicy
 from dhc_ros.runner import run_episode
 from dhc_ros.training.config import ConfigError, read_config_file
 from dhc_ros.training.demos import NO_LABEL, Demo, InstanceSampler, dagger_demo, expert_demo
+from dhc_ros.training.learner import pick_device
 from dhc_ros.training.planner import PlannerConfig
 from sim_world.instances import Instance, load_npz, random_instance
 
@@ -98,6 +99,7 @@ class ImitationConfig:
     dagger_stall_ticks: int = _f(12, "end a DAgger rollout after this many ticks without any agent moving")
     planner_restarts: int = _f(10, "priority orders the planner tries")
     planner_expansions: int = _f(20000, "A* expansions per agent before the planner gives up on an order")
+    device: str = _f("cpu", "where the optimizer runs: cpu, cuda, or auto (cuda when torch sees one)")
     workers: int = _f(
         0,
         "Ray actors that make demonstrations beside the optimizer (0: the training process makes them "
@@ -184,12 +186,13 @@ def train_batch(
     """Run `demos` together through time, one optimizer step per chunk (or per batch with
     `config.step_per_batch`). Returns mean metrics."""
     per_batch = bool(config.step_per_batch)
+    device = next(net.parameters()).device
     labelled = sum(int((d.labels != NO_LABEL).sum()) for d in demos)
     td_labelled = sum(int(((d.labels != NO_LABEL) & np.isfinite(d.returns)).sum()) for d in demos)
     if per_batch:
         opt.zero_grad(set_to_none=True)
     sizes = [d.num_agents for d in demos]
-    hidden = [torch.zeros(n, config.hidden_dim) for n in sizes]
+    hidden = [torch.zeros(n, config.hidden_dim, device=device) for n in sizes]
     longest = max(d.length for d in demos)
     totals = collections.Counter()
     for start in range(0, longest, config.chunk):
@@ -207,9 +210,10 @@ def train_batch(
                 masks.append(d.comm[tt])
                 labels.append(d.labels[tt] if t < d.length else np.full(d.num_agents, NO_LABEL))
                 rets.append(d.returns[tt] if t < d.length else np.full(d.num_agents, np.nan, np.float32))
-            q, h = net(torch.from_numpy(np.concatenate(obs).astype(np.float32)), h, torch.from_numpy(block_mask(masks)))
-            lab = torch.from_numpy(np.concatenate(labels))
-            ret = torch.from_numpy(np.concatenate(rets))
+            x = torch.from_numpy(np.concatenate(obs).astype(np.float32)).to(device)
+            q, h = net(x, h, torch.from_numpy(block_mask(masks)).to(device))
+            lab = torch.from_numpy(np.concatenate(labels)).to(device)
+            ret = torch.from_numpy(np.concatenate(rets)).to(device)
             valid = lab != NO_LABEL
             if valid.any():
                 qv, lv = q[valid], lab[valid]
@@ -301,12 +305,22 @@ def eval_key(config: ImitationConfig) -> str:
 def evaluate(net: DHCNet, sets: dict[int, list[Instance]], max_steps: int = 256) -> dict[int, tuple[float, float]]:
     """Success rate and average steps (failures count as `max_steps`) per agent count."""
     net.eval()
-    policy = DHCPolicy(net)
+    policy = DHCPolicy(cpu_copy(net))  # the runner, as at test time, feeds the policy on the CPU
     out = {}
     for n, instances in sets.items():
         results = [run_episode(policy, inst, max_steps) for inst in instances]
         out[n] = (float(np.mean([r.success for r in results])), float(np.mean([r.steps for r in results])))
     net.train()
+    return out
+
+
+def cpu_copy(net: DHCNet) -> DHCNet:
+    """`net` itself when it is on the CPU, else a CPU copy (rollouts and evaluation run on the CPU)."""
+    if next(net.parameters()).device.type == "cpu":
+        return net
+    out = DHCNet(net.config)
+    out.load_state_dict({k: v.cpu() for k, v in net.state_dict().items()})
+    out.train(net.training)
     return out
 
 
@@ -392,7 +406,8 @@ class Trainer:
         self.np_rng = np.random.default_rng(config.seed)
         torch.manual_seed(config.seed)
         random.seed(config.seed)
-        self.net = DHCNet(config.net_config())
+        self.device = pick_device(config.device)
+        self.net = DHCNet(config.net_config()).to(self.device)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=config.lr)
         if resume:
             self._restore()
@@ -441,7 +456,8 @@ class Trainer:
         if self.workers:
             self._collect(block=True)
             return
-        demo, solved = make_demo(self.net, self.config, self.np_rng, self.max_agents(), self.dagger_share())
+        net = cpu_copy(self.net) if self.dagger_share() > 0 else self.net
+        demo, solved = make_demo(net, self.config, self.np_rng, self.max_agents(), self.dagger_share())
         self._add(demo, solved)
 
     def _add(self, demo: Demo | None, solved: bool | None) -> None:
@@ -474,7 +490,7 @@ class Trainer:
     def _submit(self, worker) -> None:
         weights = None
         if self.dagger_share() > 0:
-            weights = {k: v.detach().numpy().copy() for k, v in self.net.state_dict().items()}
+            weights = {k: v.detach().cpu().numpy().copy() for k, v in self.net.state_dict().items()}
         ref = worker.generate.remote(weights, self.max_agents(), self.dagger_share(), self.config.worker_ticks)
         self.pending[ref] = worker
 
