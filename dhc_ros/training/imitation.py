@@ -406,6 +406,8 @@ class Trainer:
         self.np_rng = np.random.default_rng(config.seed)
         torch.manual_seed(config.seed)
         random.seed(config.seed)
+        if config.device not in ("cpu", "cuda", "auto"):
+            raise ValueError(f"device '{config.device}': expected cpu, cuda or auto")
         self.device = pick_device(config.device)
         self.net = DHCNet(config.net_config()).to(self.device)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=config.lr)
