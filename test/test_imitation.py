@@ -180,7 +180,7 @@ def test_config_file_then_flags(tmp_path, capsys):
     path.write_text("workers: many\n")
     with pytest.raises(SystemExit):
         parse_args(["--config", str(path)])
-    assert "field 'workers' must be int" in capsys.readouterr().err
+    assert "'workers' must be an integer" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         parse_args(["--config", str(tmp_path / "missing.yaml")])
     assert "no such config file" in capsys.readouterr().err

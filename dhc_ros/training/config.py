@@ -123,17 +123,7 @@ class TrainConfig:
             if f.name == "net":
                 _check_net(value, source)
                 continue
-            kind = hints[f.name]
-            if kind is bool and not isinstance(value, bool):
-                raise ConfigError(f"{source}: '{f.name}' must be true or false, got {value!r}")
-            if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
-                raise ConfigError(f"{source}: '{f.name}' must be an integer, got {value!r}")
-            if kind is float and (isinstance(value, bool) or not isinstance(value, (int, float))):
-                raise ConfigError(f"{source}: '{f.name}' must be a number, got {value!r}")
-            if kind is float and not math.isfinite(value):
-                raise ConfigError(f"{source}: '{f.name}' must be finite, got {value!r}")
-            if kind is str and not isinstance(value, str):
-                raise ConfigError(f"{source}: '{f.name}' must be a string, got {value!r}")
+            check_scalar(f.name, hints[f.name], value, source)
             lo, hi, choices = f.metadata["min"], f.metadata["max"], f.metadata["choices"]
             if lo is not None and value < lo:
                 raise ConfigError(f"{source}: '{f.name}' = {value!r} is below its minimum {lo} ({f.metadata['help']})")
@@ -189,6 +179,21 @@ class TrainConfig:
 # ---------------------------------------------------------------------- the nested net config
 
 _NET_POSITIVE = ("obs_channels", "fov_radius", "cnn_channels", "latent_channels", "hidden_dim", "num_heads", "head_dim")
+
+
+def check_scalar(name: str, kind: type, value: Any, source: str) -> None:
+    """Raise `ConfigError` naming `source` and `name` unless `value` is a `kind` (bool, int, float
+    or str; a bool is no number, an int is a float, a float must be finite)."""
+    if kind is bool and not isinstance(value, bool):
+        raise ConfigError(f"{source}: '{name}' must be true or false, got {value!r}")
+    if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
+        raise ConfigError(f"{source}: '{name}' must be an integer, got {value!r}")
+    if kind is float and (isinstance(value, bool) or not isinstance(value, (int, float))):
+        raise ConfigError(f"{source}: '{name}' must be a number, got {value!r}")
+    if kind is float and not math.isfinite(value):
+        raise ConfigError(f"{source}: '{name}' must be finite, got {value!r}")
+    if kind is str and not isinstance(value, str):
+        raise ConfigError(f"{source}: '{name}' must be a string, got {value!r}")
 
 
 def _check_net(net: NetConfig, source: str) -> None:

@@ -47,7 +47,7 @@ from dhc_ros.checkpoint import load_checkpoint, read_checkpoint_file, save_check
 from dhc_ros.network import DHCNet, NetConfig
 from dhc_ros.policy import DHCPolicy
 from dhc_ros.runner import run_episode
-from dhc_ros.training.config import ConfigError, read_config_file
+from dhc_ros.training.config import ConfigError, check_scalar, read_config_file
 from dhc_ros.training.demos import NO_LABEL, Demo, InstanceSampler, dagger_demo, expert_demo
 from dhc_ros.training.learner import pick_device
 from dhc_ros.training.planner import PlannerConfig
@@ -699,10 +699,10 @@ def parse_args(argv: list[str] | None = None) -> tuple[ImitationConfig, bool]:
         for key, value in values.items():
             if key not in names:
                 p.error(f"{args.config}: unknown field '{key}'")
-            if not isinstance(value, type(names[key].default)) and not (
-                isinstance(value, int) and isinstance(names[key].default, float)
-            ):
-                p.error(f"{args.config}: field '{key}' must be {type(names[key].default).__name__}, got {value!r}")
+            try:
+                check_scalar(key, type(names[key].default), value, args.config)
+            except ConfigError as exc:
+                p.error(str(exc))
         given = {**values, **given}
     if args.resume:
         path = os.path.join(args.resume, "config.json")
