@@ -36,6 +36,7 @@ setup(
             "dhc-train = dhc_ros.training.cli:main",
             "dhc-imitate = dhc_ros.training.imitation:main",
             "dhc-plot-training = dhc_ros.training.plot:main",
+            "dhc-average-checkpoints = dhc_ros.training.average:main",
             "dhc-record = dhc_ros.record:main",
             "dhc-render = dhc_ros.render:main",
         ],
