@@ -17,8 +17,6 @@ import os
 import sys
 from collections.abc import Sequence
 
-import torch
-
 from dhc_ros.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from dhc_ros.network import DHCNet
 
