@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from dhc_ros.checkpoint import save_checkpoint
+from dhc_ros.checkpoint import load_checkpoint, save_checkpoint
+from dhc_ros.training.average import main as average_main
 from dhc_ros.training.demos import NO_LABEL, InstanceSampler, dagger_demo, expert_demo
 from dhc_ros.training.imitation import ImitationConfig, Trainer, imitation_accuracy, load_eval_sets, parse_args
 from sim_world.collisions import tick
@@ -110,6 +111,22 @@ def test_init_from_a_shipped_checkpoint(tmp_path):
     assert second.counters["samples"] == first.counters["samples"]
     for a, b in zip(first.net.state_dict().values(), second.net.state_dict().values(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_snapshots_are_kept_and_average(tmp_path):
+    run = tmp_path / "run"
+    trainer = Trainer(ImitationConfig(run_dir=str(run), max_updates=4, snapshot_seconds=1e-9, **TINY))
+    trainer.run(eval_sets={})
+    names = sorted(os.listdir(run / "snapshots"))
+    updates = [int(n[1:-3]) for n in names]
+    assert len(updates) >= 2 and updates == sorted(set(updates)), "a file per batch here, none overwritten"
+    final = trainer.counters["update"]
+    assert updates[-1] == final
+    paths = [str(run / "snapshots" / n) for n in names]
+    assert load_checkpoint(paths[-1]).metadata["updates"] == final
+    out = tmp_path / "mean.pt"
+    assert average_main(["--out", str(out), *paths]) == 0
+    assert load_checkpoint(out).metadata["updates"] == final
 
 
 def test_ray_workers_make_the_demonstrations(tmp_path):

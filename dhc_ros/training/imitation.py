@@ -112,6 +112,10 @@ class ImitationConfig:
     max_hours: float = _f(1e9, "stop after this many hours of this process")
     log_seconds: float = _f(60.0, "seconds between metric rows")
     checkpoint_seconds: float = _f(300.0, "seconds between resumable checkpoints")
+    snapshot_seconds: float = _f(
+        0.0,
+        "seconds between weights-only snapshots snapshots/u<update>.pt, inputs for dhc-average-checkpoints (0: none)",
+    )
     eval_seconds: float = _f(900.0, "seconds between evaluations (0: never)")
     eval_sets: str = _f("4,8,16", "agent counts of the 40x40 density-0.3 sets to evaluate on")
     eval_instances: int = _f(20, "instances per set in evaluations")
@@ -556,6 +560,14 @@ class Trainer:
             torch_rng=torch.get_rng_state(),
         )
 
+    def snapshot(self) -> str:
+        """Weights and metadata of this update under snapshots/, kept (latest.pt is overwritten)."""
+        folder = os.path.join(self.config.run_dir, "snapshots")
+        os.makedirs(folder, exist_ok=True)
+        path = os.path.join(folder, f"u{self.counters['update']:07d}.pt")
+        save_checkpoint(path, self.net, self._metadata())
+        return path
+
     def _restore(self) -> None:
         if not os.path.isfile(self.latest_path) and self.config.init_from:
             self._init_from(self.config.init_from)
@@ -612,7 +624,7 @@ class Trainer:
             eval_sets = load_eval_sets(c) if c.eval_seconds > 0 else {}
         began = time.time()
         wall0 = self.counters["wall_s"]
-        last_log = last_ckpt = last_eval = time.time()
+        last_log = last_ckpt = last_eval = last_snap = time.time()
         window = collections.Counter()
         last = {}
         while self.buffer_size < min(c.warmup_samples, c.buffer_samples):
@@ -674,6 +686,9 @@ class Trainer:
             if time.time() - last_ckpt >= c.checkpoint_seconds:
                 self.save(self.latest_path)
                 last_ckpt = time.time()
+            if c.snapshot_seconds > 0 and time.time() - last_snap >= c.snapshot_seconds:
+                self.snapshot()
+                last_snap = time.time()
         self.save(self.latest_path)
         return last
 
