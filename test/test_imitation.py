@@ -55,12 +55,13 @@ def test_expert_demo_matches_its_plan():
     assert np.isfinite(demo.returns).all()
 
 
-def test_dagger_labels_come_from_the_planner(tmp_path):
+@pytest.mark.parametrize("resolve_blocks", [False, True])
+def test_dagger_labels_come_from_the_planner(tmp_path, resolve_blocks):
     torch.manual_seed(0)
     trainer = Trainer(ImitationConfig(run_dir=str(tmp_path), **TINY))
     rng = np.random.default_rng(5)
-    inst = InstanceSampler(sizes=(10,), size_weights=(1,)).sample(rng, 3)
-    demo, _solved, steps = dagger_demo(trainer.net, inst, rng, max_steps=30)
+    inst = InstanceSampler(sizes=(10,), size_weights=(1,)).sample(rng, 6)
+    demo, _solved, steps = dagger_demo(trainer.net, inst, rng, max_steps=30, resolve_blocks=resolve_blocks)
     assert demo is not None and demo.length == steps
     assert demo.source == "dagger"
     # the first label is the first action of a valid plan: following it never collides

@@ -4,7 +4,7 @@ reach every goal, and match the BFS lower bound where nothing interferes."""
 import numpy as np
 import pytest
 
-from dhc_ros.training.planner import PlannerConfig, plan
+from dhc_ros.training.planner import PlannerConfig, blocked_pairs, plan, plan_resolving
 from sim_world.collisions import tick
 from sim_world.heuristic import bfs_distances
 from sim_world.instances import make_instance, random_instance
@@ -80,3 +80,26 @@ def test_parked_agent_goal_is_not_crossed():
     assert sol is not None
     trace = execute(inst, sol.actions)
     np.testing.assert_array_equal(trace[-1], inst.goals)
+
+
+def test_blocked_pairs_are_the_agents_pushing_into_others():
+    positions = np.array([[1, 1], [1, 2], [3, 3], [5, 5], [0, 0]])
+    actions = np.array([4, 3, 4, 0, 3])  # 0 and 1 head-on, 2 moves freely, 3 stays, 4 into the wall
+    new_positions = np.array([[1, 1], [1, 2], [3, 4], [5, 5], [0, 0]])
+    assert blocked_pairs(positions, actions, new_positions) == [(0, 1), (1, 0)]
+
+
+def test_a_head_on_block_is_resolved_by_the_cheaper_agent_giving_way():
+    # A corridor with a pocket at each end. Agent 0 (5 from its goal) and agent 1 (4 from its
+    # goal) meet head-on. Longest distance first lets 0 pass and sends 1 to the far pocket
+    # (sum of costs 17); letting 1 pass sends 0 to the near pocket (15).
+    grid = np.ones((3, 9), dtype=np.uint8)
+    grid[1, :] = 0
+    grid[2, 1] = grid[2, 7] = 0
+    inst = make_instance(grid, [[1, 3], [1, 4]], [[1, 8], [1, 0]], "pockets")
+    default = plan(inst.grid, inst.starts, inst.goals)
+    resolved = plan_resolving(inst.grid, inst.starts, inst.goals, [(0, 1), (1, 0)])
+    assert (default.sum_of_costs, resolved.sum_of_costs) == (17, 15)
+    np.testing.assert_array_equal(execute(inst, resolved.actions)[-1], inst.goals)
+    assert resolved.actions[0].tolist() == [3, 3], "agent 0 backs off, agent 1 follows"
+    assert plan_resolving(inst.grid, inst.starts, inst.goals, []).sum_of_costs == 17, "no pair: the default order"

@@ -20,7 +20,7 @@ import torch
 from dhc_ros.neighbours import neighbour_mask
 from dhc_ros.network import DHCNet
 from dhc_ros.policy import greedy
-from dhc_ros.training.planner import Plan, PlannerConfig, plan
+from dhc_ros.training.planner import Plan, PlannerConfig, blocked_pairs, plan, plan_resolving
 from sim_world.collisions import tick
 from sim_world.heuristic import bfs_distances, heuristic_channels
 from sim_world.instances import Instance, InstanceError, random_instance
@@ -125,6 +125,7 @@ def dagger_demo(
     max_steps: int = 256,
     epsilon: float = 0.0,
     stall_ticks: int = 0,
+    resolve_blocks: bool = False,
 ) -> tuple[Demo | None, bool, int]:
     """Roll out the greedy policy (each agent random with prob. `epsilon`) and label every state
     with the planner's next action from there. Returns (demo, solved, steps).
@@ -132,7 +133,9 @@ def dagger_demo(
     The plan is only recomputed when the agents left it: while they follow it, its rest is
     still a valid plan from the current state. With `stall_ticks` > 0 the rollout ends once no
     agent has moved for that many ticks: a deadlock's states are labelled a few times, not
-    until the tick limit.
+    until the tick limit. With `resolve_blocks`, a replan after a tick in which agents pushed
+    into each other takes the cheapest of the orders that let either agent of each pair go
+    first (`plan_resolving`).
     """
     planner = planner or PlannerConfig()
     grid, goals = instance.grid, instance.goals
@@ -147,13 +150,17 @@ def dagger_demo(
     solved = False
     steps = 0
     stalled = 0
+    pairs: list[tuple[int, int]] = []
     for t in range(max_steps):
         if (positions == goals).all():
             solved = True
             break
         if current is None or offset >= current.makespan or not (current.positions[offset] == positions).all():
             remaining = PlannerConfig(max(1, max_steps - t), planner.restarts, planner.max_expansions)
-            current = plan(grid, positions, goals, remaining, rng, dist=dist)
+            if resolve_blocks and pairs:
+                current = plan_resolving(grid, positions, goals, pairs, remaining, rng, dist=dist)
+            else:
+                current = plan(grid, positions, goals, remaining, rng, dist=dist)
             offset = 0
         label = current.actions[offset] if current is not None and current.makespan > 0 else None
         obs = observe(grid, positions, heur)
@@ -167,6 +174,7 @@ def dagger_demo(
         comm_l.append(comm)
         labels_l.append(label if label is not None else np.full(n, NO_LABEL, dtype=np.int64))
         new_positions = tick(grid, positions, act, goals).positions
+        pairs = blocked_pairs(positions, act, new_positions) if resolve_blocks else []
         stalled = 0 if (new_positions != positions).any() else stalled + 1
         positions = new_positions
         offset += 1

@@ -97,6 +97,11 @@ class ImitationConfig:
     dagger_epsilon: float = _f(0.02, "per-agent random-action probability in DAgger rollouts")
     dagger_max_steps: int = _f(200, "tick limit of DAgger rollouts")
     dagger_stall_ticks: int = _f(12, "end a DAgger rollout after this many ticks without any agent moving")
+    dagger_resolve_blocks: int = _f(
+        0,
+        "1: after a tick where agents pushed into each other, label with the cheapest plan over the orders that "
+        "let either agent of each pair go first (0: longest distance first, the planner's default)",
+    )
     planner_restarts: int = _f(10, "priority orders the planner tries")
     planner_expansions: int = _f(20000, "A* expansions per agent before the planner gives up on an order")
     device: str = _f("cpu", "where the optimizer runs: cpu, cuda, or auto (cuda when torch sees one)")
@@ -356,6 +361,7 @@ def make_demo(
             config.dagger_max_steps,
             config.dagger_epsilon,
             config.dagger_stall_ticks,
+            bool(config.dagger_resolve_blocks),
         )
         net.train(was_training)
     else:

@@ -199,6 +199,51 @@ def plan(
     return None
 
 
+def blocked_pairs(positions: np.ndarray, actions: np.ndarray, new_positions: np.ndarray) -> list[tuple[int, int]]:
+    """(i, j) for each agent i that stayed although it tried to move into agent j's cell."""
+    positions = np.asarray(positions)
+    target = positions + ACTION_DELTAS[np.asarray(actions)]
+    stayed = (np.asarray(new_positions) == positions).all(-1) & (np.asarray(actions) != 0)
+    at = {tuple(c): j for j, c in enumerate(positions.tolist())}
+    return [(i, at[tuple(target[i])]) for i in np.flatnonzero(stayed).tolist() if tuple(target[i]) in at]
+
+
+def plan_resolving(
+    grid: np.ndarray,
+    starts: np.ndarray,
+    goals: np.ndarray,
+    pairs: list[tuple[int, int]],
+    config: PlannerConfig | None = None,
+    rng: np.random.Generator | int | None = 0,
+    dist: np.ndarray | None = None,
+) -> Plan | None:
+    """The cheapest (sum of costs, then makespan) of the plans from the default priority order and
+    from that order with each blocked pair's two agents swapped.
+
+    Why: with the longest-distance-first order the agent that gives way in a head-on block is the
+    one nearer its goal, which no agent can see (observations hold directions, not distances), so
+    such labels look like coin flips to the policy. The cheaper way out mostly depends on the
+    cells around the pair (who has a side cell or a short way back), which the agents do see.
+    """
+    if dist is None:
+        dist = bfs_distances(grid, goals)
+    starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
+    d0 = [int(dist[i][tuple(starts[i])]) for i in range(len(starts))]
+    base = sorted(range(len(starts)), key=lambda i: -d0[i])
+    orders = [base]
+    for i, j in dict.fromkeys(tuple(sorted(p)) for p in pairs):
+        order = list(base)
+        a, b = order.index(i), order.index(j)
+        order[a], order[b] = order[b], order[a]
+        orders.append(order)
+    best = None
+    for order in orders:
+        sol = plan(grid, starts, goals, config, rng, dist=dist, order=order)
+        if sol is not None and (best is None or (sol.sum_of_costs, sol.makespan) < (best.sum_of_costs, best.makespan)):
+            best = sol
+    return best
+
+
 def _parked_ok(paths, g_cells) -> bool:
     """Later agents respect earlier ones; earlier agents never saw later ones' goals, so check
     that no agent walks over the goal of an agent already parked there."""

@@ -17,6 +17,9 @@ def start_ray(address: str, num_cpus: int) -> bool:
         ray.init(address=address, include_dashboard=False, log_to_driver=True)
     else:
         ray.init(
+            # "local": always a new instance of our own; without it Ray would join a cluster named by
+            # RAY_ADDRESS or left by `ray start`, so a test could land in a training run's cluster.
+            address="local",
             num_cpus=num_cpus,
             include_dashboard=False,
             # Advertise a loopback address so every connection between Ray's processes stays on lo.
