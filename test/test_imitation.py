@@ -55,7 +55,7 @@ def test_expert_demo_matches_its_plan():
     assert np.isfinite(demo.returns).all()
 
 
-@pytest.mark.parametrize("resolve_blocks", [False, True])
+@pytest.mark.parametrize("resolve_blocks", [0, 1, 2])
 def test_dagger_labels_come_from_the_planner(tmp_path, resolve_blocks):
     torch.manual_seed(0)
     trainer = Trainer(ImitationConfig(run_dir=str(tmp_path), **TINY))
@@ -209,3 +209,9 @@ def test_shipped_imitation_configs_parse():
     for name in ("imitation_cpu.yaml", "imitation_gpu.yaml"):
         config, _ = parse_args(["--config", os.path.join(root, "config", name)])
         assert config.workers >= 1 and config.eval_dir == "", name
+
+
+def test_an_unknown_block_rule_is_refused_by_name(capsys):
+    with pytest.raises(SystemExit):
+        parse_args(["--dagger-resolve-blocks", "3"])
+    assert "dagger_resolve_blocks must be 0, 1 or 2, got 3" in capsys.readouterr().err

@@ -4,7 +4,7 @@ reach every goal, and match the BFS lower bound where nothing interferes."""
 import numpy as np
 import pytest
 
-from dhc_ros.training.planner import PlannerConfig, blocked_pairs, plan, plan_resolving
+from dhc_ros.training.planner import PlannerConfig, blocked_pairs, plan, plan_head_on_rule, plan_resolving
 from sim_world.collisions import tick
 from sim_world.heuristic import bfs_distances
 from sim_world.instances import make_instance, random_instance
@@ -103,3 +103,24 @@ def test_a_head_on_block_is_resolved_by_the_cheaper_agent_giving_way():
     np.testing.assert_array_equal(execute(inst, resolved.actions)[-1], inst.goals)
     assert resolved.actions[0].tolist() == [3, 3], "agent 0 backs off, agent 1 follows"
     assert plan_resolving(inst.grid, inst.starts, inst.goals, []).sum_of_costs == 17, "no pair: the default order"
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_in_a_head_on_block_the_agent_pushing_up_or_left_gives_way(mirrored):
+    # The pockets corridor: agent 0 pushes right, agent 1 pushes left, so agent 1 gives way (to
+    # the far pocket, although that costs more). Mirrored left-right, agent 0 pushes left and
+    # gives way instead.
+    grid = np.ones((3, 9), dtype=np.uint8)
+    grid[1, :] = 0
+    grid[2, 1] = grid[2, 7] = 0
+    starts, goals, actions = [[1, 3], [1, 4]], [[1, 8], [1, 0]], np.array([4, 3])
+    if mirrored:
+        grid = grid[:, ::-1].copy()
+        starts, goals, actions = [[1, 5], [1, 4]], [[1, 0], [1, 8]], np.array([3, 4])
+    inst = make_instance(grid, starts, goals, "pockets")
+    sol = plan_head_on_rule(inst.grid, inst.starts, inst.goals, [(0, 1), (1, 0)], actions)
+    np.testing.assert_array_equal(execute(inst, sol.actions)[-1], inst.goals)
+    gives_way = 0 if mirrored else 1
+    goes = 1 - gives_way
+    assert sol.actions[0][goes] == actions[goes], "the agent pushing down/right keeps its move"
+    assert sol.actions[0][gives_way] != actions[gives_way]

@@ -20,7 +20,7 @@ import torch
 from dhc_ros.neighbours import neighbour_mask
 from dhc_ros.network import DHCNet
 from dhc_ros.policy import greedy
-from dhc_ros.training.planner import Plan, PlannerConfig, blocked_pairs, plan, plan_resolving
+from dhc_ros.training.planner import Plan, PlannerConfig, blocked_pairs, plan, plan_head_on_rule, plan_resolving
 from sim_world.collisions import tick
 from sim_world.heuristic import bfs_distances, heuristic_channels
 from sim_world.instances import Instance, InstanceError, random_instance
@@ -125,7 +125,7 @@ def dagger_demo(
     max_steps: int = 256,
     epsilon: float = 0.0,
     stall_ticks: int = 0,
-    resolve_blocks: bool = False,
+    resolve_blocks: int = 0,
 ) -> tuple[Demo | None, bool, int]:
     """Roll out the greedy policy (each agent random with prob. `epsilon`) and label every state
     with the planner's next action from there. Returns (demo, solved, steps).
@@ -133,9 +133,9 @@ def dagger_demo(
     The plan is only recomputed when the agents left it: while they follow it, its rest is
     still a valid plan from the current state. With `stall_ticks` > 0 the rollout ends once no
     agent has moved for that many ticks: a deadlock's states are labelled a few times, not
-    until the tick limit. With `resolve_blocks`, a replan after a tick in which agents pushed
-    into each other takes the cheapest of the orders that let either agent of each pair go
-    first (`plan_resolving`).
+    until the tick limit. `resolve_blocks` sets the labels after a tick in which agents pushed
+    into each other: 0 the default order's, 1 the cheapest of the orders that let either agent
+    of each pair go first (`plan_resolving`), 2 the observable head-on rule (`plan_head_on_rule`).
     """
     planner = planner or PlannerConfig()
     grid, goals = instance.grid, instance.goals
@@ -151,13 +151,16 @@ def dagger_demo(
     steps = 0
     stalled = 0
     pairs: list[tuple[int, int]] = []
+    last_act = np.zeros(n, dtype=np.int64)
     for t in range(max_steps):
         if (positions == goals).all():
             solved = True
             break
         if current is None or offset >= current.makespan or not (current.positions[offset] == positions).all():
             remaining = PlannerConfig(max(1, max_steps - t), planner.restarts, planner.max_expansions)
-            if resolve_blocks and pairs:
+            if resolve_blocks == 2 and pairs:
+                current = plan_head_on_rule(grid, positions, goals, pairs, last_act, remaining, rng, dist=dist)
+            elif resolve_blocks and pairs:
                 current = plan_resolving(grid, positions, goals, pairs, remaining, rng, dist=dist)
             else:
                 current = plan(grid, positions, goals, remaining, rng, dist=dist)
@@ -175,6 +178,7 @@ def dagger_demo(
         labels_l.append(label if label is not None else np.full(n, NO_LABEL, dtype=np.int64))
         new_positions = tick(grid, positions, act, goals).positions
         pairs = blocked_pairs(positions, act, new_positions) if resolve_blocks else []
+        last_act = act
         stalled = 0 if (new_positions != positions).any() else stalled + 1
         positions = new_positions
         offset += 1

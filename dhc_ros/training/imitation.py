@@ -99,8 +99,9 @@ class ImitationConfig:
     dagger_stall_ticks: int = _f(12, "end a DAgger rollout after this many ticks without any agent moving")
     dagger_resolve_blocks: int = _f(
         0,
-        "1: after a tick where agents pushed into each other, label with the cheapest plan over the orders that "
-        "let either agent of each pair go first (0: longest distance first, the planner's default)",
+        "labels after a tick where agents pushed into each other: 0 the planner's default order (longest "
+        "distance first), 1 the cheapest plan over the orders letting either agent of each pair go first, "
+        "2 in each head-on pair the agent that pushed down or right goes first (observable by both)",
     )
     planner_restarts: int = _f(10, "priority orders the planner tries")
     planner_expansions: int = _f(20000, "A* expansions per agent before the planner gives up on an order")
@@ -136,6 +137,10 @@ class ImitationConfig:
         "counters from its metadata, fresh optimizer",
     )
     export_best: str = _f("", "copy the best checkpoint here as well (e.g. models/dhc_default.pt)")
+
+    def __post_init__(self):
+        if self.dagger_resolve_blocks not in (0, 1, 2):
+            raise ConfigError(f"dagger_resolve_blocks must be 0, 1 or 2, got {self.dagger_resolve_blocks!r}")
 
     def net_config(self) -> NetConfig:
         return NetConfig(
@@ -361,7 +366,7 @@ def make_demo(
             config.dagger_max_steps,
             config.dagger_epsilon,
             config.dagger_stall_ticks,
-            bool(config.dagger_resolve_blocks),
+            config.dagger_resolve_blocks,
         )
         net.train(was_training)
     else:
@@ -733,8 +738,11 @@ def parse_args(argv: list[str] | None = None) -> tuple[ImitationConfig, bool]:
             base = json.load(f)
         base.update(given)  # budgets and schedules may change on resume
         base["run_dir"] = args.resume
-        return ImitationConfig(**base), True
-    return ImitationConfig(**given), False
+        given = base
+    try:
+        return ImitationConfig(**given), bool(args.resume)
+    except ConfigError as exc:
+        p.error(str(exc))
 
 
 def main(argv: list[str] | None = None) -> int:

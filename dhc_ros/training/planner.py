@@ -178,8 +178,7 @@ def plan(
     s_cells = (starts[:, 0] * g.w + starts[:, 1]).tolist()
     g_cells = (goals[:, 0] * g.w + goals[:, 1]).tolist()
     if order is None:
-        d0 = [flat[i][s_cells[i]] for i in range(n)]
-        order = sorted(range(n), key=lambda i: -d0[i])
+        order = _default_order(np.asarray(dist), starts)
     for attempt in range(config.restarts):
         res = _Reservations(g.size)
         paths: list[list[int] | None] = [None] * n
@@ -228,8 +227,7 @@ def plan_resolving(
     if dist is None:
         dist = bfs_distances(grid, goals)
     starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
-    d0 = [int(dist[i][tuple(starts[i])]) for i in range(len(starts))]
-    base = sorted(range(len(starts)), key=lambda i: -d0[i])
+    base = _default_order(dist, starts)
     orders = [base]
     for i, j in dict.fromkeys(tuple(sorted(p)) for p in pairs):
         order = list(base)
@@ -242,6 +240,44 @@ def plan_resolving(
         if sol is not None and (best is None or (sol.sum_of_costs, sol.makespan) < (best.sum_of_costs, best.makespan)):
             best = sol
     return best
+
+
+def plan_head_on_rule(
+    grid: np.ndarray,
+    starts: np.ndarray,
+    goals: np.ndarray,
+    pairs: list[tuple[int, int]],
+    actions: np.ndarray,
+    config: PlannerConfig | None = None,
+    rng: np.random.Generator | int | None = 0,
+    dist: np.ndarray | None = None,
+) -> Plan | None:
+    """A plan in which, for each head-on pair (two agents pushing into each other), the one that
+    pushed down or right goes first and the one that pushed up or left gives way; the other
+    agents keep the default order. When no such plan is found, `plan_resolving`'s.
+
+    Why: each agent of the pair sees its own move and the other agent in front of it, so who gives
+    way is a function of what it observes, the same every time, and a decentralised policy can
+    learn it exactly. Neither distance nor the cheaper way out is visible to both agents.
+    """
+    if dist is None:
+        dist = bfs_distances(grid, goals)
+    starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
+    order = _default_order(dist, starts)
+    given = set(pairs)
+    for i, j in sorted(p for p in given if p[0] < p[1] and (p[1], p[0]) in given):
+        first, second = (i, j) if int(actions[i]) in (2, 4) else (j, i)
+        a, b = order.index(first), order.index(second)
+        if a > b:
+            order[a], order[b] = order[b], order[a]
+    sol = plan(grid, starts, goals, config, rng, dist=dist, order=order)
+    return sol if sol is not None else plan_resolving(grid, starts, goals, pairs, config, rng, dist)
+
+
+def _default_order(dist: np.ndarray, starts: np.ndarray) -> list[int]:
+    """Longest distance to the goal first."""
+    d0 = [int(dist[i][tuple(starts[i])]) for i in range(len(starts))]
+    return sorted(range(len(starts)), key=lambda i: -d0[i])
 
 
 def _parked_ok(paths, g_cells) -> bool:
