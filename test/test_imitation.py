@@ -70,6 +70,25 @@ def test_dagger_labels_come_from_the_planner(tmp_path, resolve_blocks):
         assert not tick(inst.grid, inst.starts, first, inst.goals).collided.any()
 
 
+def test_a_repeated_state_is_not_planned_again(tmp_path, monkeypatch):
+    from dhc_ros.training import demos
+    from dhc_ros.training.planner import plan as plan_real
+
+    torch.manual_seed(0)
+    net = Trainer(ImitationConfig(run_dir=str(tmp_path), **TINY)).net
+    with torch.no_grad():  # a policy that always stays: the state never changes
+        net.adv.weight.zero_()
+        net.adv.bias.copy_(torch.tensor([10.0, 0, 0, 0, 0]))
+    calls = []
+    monkeypatch.setattr(demos, "plan", lambda *a, **k: calls.append(1) or plan_real(*a, **k))
+    rng = np.random.default_rng(5)
+    inst = InstanceSampler(sizes=(10,), size_weights=(1,)).sample(rng, 4)
+    demo, solved, steps = dagger_demo(net, inst, rng, max_steps=10)
+    assert steps == 10 and not solved
+    assert len(calls) == 1, "one plan for ten ticks in the same state"
+    assert (demo.labels == demo.labels[0]).all(), "and the same labels every tick"
+
+
 def test_tiny_net_learns_to_imitate(tmp_path):
     torch.manual_seed(0)
     config = ImitationConfig(run_dir=str(tmp_path / "run"), max_updates=150, **TINY)

@@ -152,18 +152,22 @@ def dagger_demo(
     stalled = 0
     pairs: list[tuple[int, int]] = []
     last_act = np.zeros(n, dtype=np.int64)
+    planned_for = None
     for t in range(max_steps):
         if (positions == goals).all():
             solved = True
             break
         if current is None or offset >= current.makespan or not (current.positions[offset] == positions).all():
-            remaining = PlannerConfig(max(1, max_steps - t), planner.restarts, planner.max_expansions)
-            if resolve_blocks == 2 and pairs:
-                current = plan_head_on_rule(grid, positions, goals, pairs, last_act, remaining, rng, dist=dist)
-            elif resolve_blocks and pairs:
-                current = plan_resolving(grid, positions, goals, pairs, remaining, rng, dist=dist)
-            else:
-                current = plan(grid, positions, goals, remaining, rng, dist=dist)
+            key = (positions.tobytes(), tuple(pairs))
+            if key != planned_for:  # in a deadlock the state repeats: its plan (or failure) is reused
+                remaining = PlannerConfig(max(1, max_steps - t), planner.restarts, planner.max_expansions)
+                if resolve_blocks == 2 and pairs:
+                    current = plan_head_on_rule(grid, positions, goals, pairs, last_act, remaining, rng, dist=dist)
+                elif resolve_blocks and pairs:
+                    current = plan_resolving(grid, positions, goals, pairs, remaining, rng, dist=dist)
+                else:
+                    current = plan(grid, positions, goals, remaining, rng, dist=dist)
+                planned_for = key
             offset = 0
         label = current.actions[offset] if current is not None and current.makespan > 0 else None
         obs = observe(grid, positions, heur)
