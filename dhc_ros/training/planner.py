@@ -221,8 +221,8 @@ def plan_resolving(
 
     Why: with the longest-distance-first order the agent that gives way in a head-on block is the
     one nearer its goal, which no agent can see (observations hold directions, not distances), so
-    such labels look like coin flips to the policy. The cheaper way out mostly depends on the
-    cells around the pair (who has a side cell or a short way back), which the agents do see.
+    such labels look like coin flips to the policy. The cheaper way out often depends on the
+    cells around the pair (who has a side cell or a short way back), which the agents partly see.
     """
     if dist is None:
         dist = bfs_distances(grid, goals)
@@ -258,7 +258,7 @@ def plan_head_on_rule(
 
     Why: each agent of the pair sees its own move and the other agent in front of it, so who gives
     way is a function of what it observes, the same every time, and a decentralised policy can
-    learn it exactly. Neither distance nor the cheaper way out is visible to both agents.
+    learn it exactly. Distance is seen by neither, and the cheaper way out only in part.
     """
     if dist is None:
         dist = bfs_distances(grid, goals)
