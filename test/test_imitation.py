@@ -9,8 +9,17 @@ import torch
 from dhc_ros.checkpoint import load_checkpoint, save_checkpoint
 from dhc_ros.training.average import main as average_main
 from dhc_ros.training.demos import NO_LABEL, InstanceSampler, dagger_demo, expert_demo
-from dhc_ros.training.imitation import ImitationConfig, Trainer, imitation_accuracy, load_eval_sets, parse_args
+from dhc_ros.training.imitation import (
+    METRIC_FIELDS,
+    ImitationConfig,
+    Trainer,
+    imitation_accuracy,
+    load_eval_sets,
+    parse_args,
+    train_batch,
+)
 from sim_world.collisions import tick
+from sim_world.instances import make_instance
 
 torch.set_num_threads(1)  # 2 cores shared with other work
 
@@ -87,6 +96,76 @@ def test_a_repeated_state_is_not_planned_again(tmp_path, monkeypatch):
     assert steps == 10 and not solved
     assert len(calls) == 1, "one plan for ten ticks in the same state"
     assert (demo.labels == demo.labels[0]).all(), "and the same labels every tick"
+
+
+class HeuristicPusher:
+    """Stand-in policy for `dagger_demo`: always takes the first move its heuristic channels allow at
+    its own cell, so two agents meeting in a corridor push into each other for ever."""
+
+    def initial_hidden(self, n):
+        return torch.zeros(n, 1)
+
+    def __call__(self, obs, hidden, comm):
+        q = torch.zeros(obs.shape[0], 5)
+        q[:, 1:] = obs[:, 2:6, 4, 4]
+        return q, hidden
+
+
+def corridor_head_on():
+    grid = np.ones((3, 7), dtype=np.uint8)
+    grid[1, :] = 0
+    grid[2, 2:5] = 0  # a longer lane beside it: the planner's way out, one the pushers never take
+    return make_instance(grid, [[1, 2], [1, 4]], [[1, 5], [1, 1]], "corridor")
+
+
+def test_dagger_marks_the_agents_that_pushed_into_another():
+    inst = corridor_head_on()
+    demo, solved, steps = dagger_demo(HeuristicPusher(), inst, np.random.default_rng(0), max_steps=6)
+    assert not solved and steps == 6
+    # tick 0: both step towards each other, agent 0 wins the free cell (lower index): no agent was
+    # in the loser's way. From tick 1 on they push head-on, and every later state is a blocked one.
+    assert not demo.blocked[:2].any()
+    assert demo.blocked[2:].all()
+    assert not expert_demo(inst, np.random.default_rng(0)).blocked_mask().any()
+
+
+def per_tick_cross_entropy(net, demo):
+    h = net.initial_hidden(demo.num_agents)
+    out = []
+    with torch.no_grad():
+        for t in range(demo.length):
+            q, h = net(torch.from_numpy(demo.obs[t].astype(np.float32)), h, torch.from_numpy(demo.comm[t]))
+            out.append(torch.nn.functional.cross_entropy(q, torch.from_numpy(demo.labels[t]), reduction="none"))
+    return torch.stack(out).numpy()
+
+
+@pytest.mark.parametrize("weight", [0.0, 1.0, 5.0])
+def test_blocked_ticks_are_weighted_in_the_loss(tmp_path, weight):
+    torch.manual_seed(0)
+    config = ImitationConfig(run_dir=str(tmp_path), blocked_weight=weight, step_per_batch=1, **TINY)
+    net = Trainer(config).net
+    demo = held_out(1)[0]
+    demo.blocked = np.zeros(demo.labels.shape, dtype=bool)
+    demo.blocked[::3, 0] = True
+    ce = per_tick_cross_entropy(net, demo)
+    w = np.where(demo.blocked, weight, 1.0)
+    stats = train_batch(net, torch.optim.SGD(net.parameters(), lr=0.0), [demo], config)
+    assert stats["ce"] == pytest.approx(float((ce * w).sum() / w.sum()), rel=1e-4)
+    assert stats["blocked_count"] == int(demo.blocked.sum())
+
+
+def test_a_resumed_run_gets_the_new_metric_columns(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    old = [f for f in METRIC_FIELDS if f != "blocked_accuracy"]
+    (run / "metrics.csv").write_text(",".join(old) + "\n" + ",".join("7" if f == "update" else "" for f in old) + "\n")
+    trainer = Trainer(ImitationConfig(run_dir=str(run), **TINY))
+    trainer.write_row({"update": 8, "blocked_accuracy": 0.5})
+    lines = (run / "metrics.csv").read_text().splitlines()
+    assert lines[0].split(",") == METRIC_FIELDS
+    rows = [dict(zip(METRIC_FIELDS, line.split(","))) for line in lines[1:]]
+    assert [r["update"] for r in rows] == ["7", "8"]
+    assert rows[1]["blocked_accuracy"] == "0.5"
 
 
 def test_tiny_net_learns_to_imitate(tmp_path):

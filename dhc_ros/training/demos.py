@@ -34,13 +34,19 @@ GAMMA = 0.99
 class Demo:
     """One episode, all agents: `obs (T, n, 6, k, k)` uint8, `comm (T, n, n)` bool incl. diagonal,
     `labels (T, n)` int64 (`NO_LABEL` where the planner had no answer), `returns (T, n)` float32
-    discounted return of the labelled action under the spec's rewards (NaN where unknown)."""
+    discounted return of the labelled action under the spec's rewards (NaN where unknown),
+    `blocked (T, n)` bool: at the tick before, the agent tried to move into another agent's cell
+    and stayed (None: never, as in a planner's own plan)."""
 
     obs: np.ndarray
     comm: np.ndarray
     labels: np.ndarray
     returns: np.ndarray
     source: str
+    blocked: np.ndarray | None = None
+
+    def blocked_mask(self) -> np.ndarray:
+        return self.blocked if self.blocked is not None else np.zeros(self.labels.shape, dtype=bool)
 
     @property
     def length(self) -> int:
@@ -144,13 +150,14 @@ def dagger_demo(
     n = instance.num_agents
     positions = instance.starts.copy()
     hidden = net.initial_hidden(n)
-    obs_l, comm_l, labels_l = [], [], []
+    obs_l, comm_l, labels_l, blocked_l = [], [], [], []
     current: Plan | None = None
     offset = 0
     solved = False
     steps = 0
     stalled = 0
     pairs: list[tuple[int, int]] = []
+    blocked = np.zeros(n, dtype=bool)
     last_act = np.zeros(n, dtype=np.int64)
     planned_for = None
     for t in range(max_steps):
@@ -180,8 +187,12 @@ def dagger_demo(
         obs_l.append(obs.astype(np.uint8))
         comm_l.append(comm)
         labels_l.append(label if label is not None else np.full(n, NO_LABEL, dtype=np.int64))
+        blocked_l.append(blocked)
         new_positions = tick(grid, positions, act, goals).positions
-        pairs = blocked_pairs(positions, act, new_positions) if resolve_blocks else []
+        all_pairs = blocked_pairs(positions, act, new_positions)
+        blocked = np.zeros(n, dtype=bool)
+        blocked[[i for i, _ in all_pairs]] = True
+        pairs = all_pairs if resolve_blocks else []
         last_act = act
         stalled = 0 if (new_positions != positions).any() else stalled + 1
         positions = new_positions
@@ -195,7 +206,14 @@ def dagger_demo(
         return None, solved, steps
     labels = np.stack(labels_l).astype(np.int64)
     return (
-        Demo(np.stack(obs_l), np.stack(comm_l), labels, np.full(labels.shape, np.nan, np.float32), "dagger"),
+        Demo(
+            np.stack(obs_l),
+            np.stack(comm_l),
+            labels,
+            np.full(labels.shape, np.nan, np.float32),
+            "dagger",
+            np.stack(blocked_l),
+        ),
         solved,
         steps,
     )

@@ -75,6 +75,11 @@ class ImitationConfig:
     lr_decay_updates: int = _f(20000, "updates over which the learning rate decays")
     grad_clip: float = _f(40.0, "gradient norm clip")
     td_weight: float = _f(0.1, "weight of the Huber term on Q(s, a_demo) vs the demo's return")
+    blocked_weight: float = _f(
+        1.0,
+        "cross-entropy weight of an agent-tick right after the agent pushed into another agent and stayed "
+        "(the deadlock states, a few percent of DAgger ticks); 1: weighted like every other tick",
+    )
     batch_agents: int = _f(32, "agents per batch (episodes are added until this many)")
     chunk: int = _f(16, "ticks per gradient step (truncated BPTT length)")
     step_per_batch: int = _f(
@@ -169,6 +174,7 @@ METRIC_FIELDS = [
     "ce",
     "td",
     "accuracy",
+    "blocked_accuracy",
     "lr",
     "max_agents",
     "dagger_share",
@@ -201,7 +207,8 @@ def train_batch(
     `config.step_per_batch`). Returns mean metrics."""
     per_batch = bool(config.step_per_batch)
     device = next(net.parameters()).device
-    labelled = sum(int((d.labels != NO_LABEL).sum()) for d in demos)
+    weights = [np.where(d.blocked_mask(), config.blocked_weight, 1.0).astype(np.float32) for d in demos]
+    labelled = sum(float(w[d.labels != NO_LABEL].sum()) for d, w in zip(demos, weights))
     td_labelled = sum(int(((d.labels != NO_LABEL) & np.isfinite(d.returns)).sum()) for d in demos)
     if per_batch:
         opt.zero_grad(set_to_none=True)
@@ -214,9 +221,9 @@ def train_batch(
         h = torch.cat([hidden[i] for i in active])
         stop = min(start + config.chunk, longest)
         ce_sum = td_sum = torch.zeros(())
-        count = correct = td_count = 0
+        count = correct = td_count = weight_sum = 0
         for t in range(start, stop):
-            obs, masks, labels, rets = [], [], [], []
+            obs, masks, labels, rets, wts, blk = [], [], [], [], [], []
             for i in active:
                 d = demos[i]
                 tt = min(t, d.length - 1)  # an episode that ended repeats its last tick, unlabelled
@@ -224,6 +231,8 @@ def train_batch(
                 masks.append(d.comm[tt])
                 labels.append(d.labels[tt] if t < d.length else np.full(d.num_agents, NO_LABEL))
                 rets.append(d.returns[tt] if t < d.length else np.full(d.num_agents, np.nan, np.float32))
+                wts.append(weights[i][tt])
+                blk.append(d.blocked_mask()[tt])
             x = torch.from_numpy(np.concatenate(obs).astype(np.float32)).to(device)
             q, h = net(x, h, torch.from_numpy(block_mask(masks)).to(device))
             lab = torch.from_numpy(np.concatenate(labels)).to(device)
@@ -231,16 +240,22 @@ def train_batch(
             valid = lab != NO_LABEL
             if valid.any():
                 qv, lv = q[valid], lab[valid]
-                ce_sum = ce_sum + F.cross_entropy(qv, lv, reduction="sum")
-                correct += int((qv.argmax(-1) == lv).sum())
+                wv = torch.from_numpy(np.concatenate(wts)).to(device)[valid]
+                ce_sum = ce_sum + (F.cross_entropy(qv, lv, reduction="none") * wv).sum()
+                weight_sum += float(wv.sum())
+                hit = (qv.argmax(-1) == lv).cpu().numpy()
+                correct += int(hit.sum())
                 count += int(valid.sum())
+                bv = np.concatenate(blk)[valid.cpu().numpy()]
+                totals["blocked_correct"] += int(hit[bv].sum())
+                totals["blocked_count"] += int(bv.sum())
                 has_ret = torch.isfinite(ret[valid])
                 if has_ret.any():
                     q_demo = qv.gather(1, lv[:, None])[:, 0][has_ret]
                     td_sum = td_sum + F.smooth_l1_loss(q_demo, ret[valid][has_ret], reduction="sum")
                     td_count += int(has_ret.sum())
         if count:
-            ce = ce_sum / count
+            ce = ce_sum / weight_sum
             td = td_sum / max(td_count, 1)
             loss = ce + config.td_weight * td
             if per_batch:
@@ -250,9 +265,10 @@ def train_batch(
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
                 opt.step()
-            totals["loss"] += float(loss.detach()) * count
-            totals["ce"] += float(ce.detach()) * count
-            totals["td"] += float(td.detach()) * count
+            totals["ce_sum"] += float(ce_sum.detach())
+            totals["weight"] += weight_sum
+            totals["td_sum"] += float(td_sum.detach())
+            totals["td_count"] += td_count
             totals["correct"] += correct
             totals["count"] += count
             totals["steps"] += 1
@@ -266,11 +282,17 @@ def train_batch(
         opt.step()
         totals["steps"] = 1
     c = max(totals["count"], 1)
+    # over the whole batch, as the per-batch step weighs them: ce the (blocked-)weighted mean, td
+    # the mean over the ticks whose return is known
+    ce_mean = totals["ce_sum"] / max(totals["weight"], 1e-12)
+    td_mean = totals["td_sum"] / max(totals["td_count"], 1)
     return {
-        "loss": totals["loss"] / c,
-        "ce": totals["ce"] / c,
-        "td": totals["td"] / c,
+        "loss": ce_mean + config.td_weight * td_mean,
+        "ce": ce_mean,
+        "td": td_mean,
         "accuracy": totals["correct"] / c,
+        "blocked_correct": totals["blocked_correct"],
+        "blocked_count": totals["blocked_count"],
         "samples": totals["count"],
         "steps": totals["steps"],
     }
@@ -416,6 +438,7 @@ class Trainer:
         self.latest_path = os.path.join(config.run_dir, "latest.pt")
         self.best_path = os.path.join(config.run_dir, "best.pt")
         self.metrics_path = os.path.join(config.run_dir, "metrics.csv")
+        self._metrics_header_checked = False
         self.counters = {"update": 0, "samples": 0, "episodes": 0, "wall_s": 0.0, "best_score": -1.0}
         self.best_figures: dict = {}
         self.np_rng = np.random.default_rng(config.seed)
@@ -614,11 +637,29 @@ class Trainer:
 
     def write_row(self, row: dict) -> None:
         new = not os.path.exists(self.metrics_path)
+        if not new and not self._metrics_header_checked:
+            self._upgrade_metrics_header()
+        self._metrics_header_checked = True
         with open(self.metrics_path, "a", newline="") as f:
             w = csv.DictWriter(f, METRIC_FIELDS)
             if new:
                 w.writeheader()
             w.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
+
+    def _upgrade_metrics_header(self) -> None:
+        """A run resumed by a newer version gets the current columns; old rows keep their values."""
+        with open(self.metrics_path, newline="") as f:
+            reader = csv.DictReader(f)
+            if reader.fieldnames == METRIC_FIELDS:
+                return
+            rows = list(reader)
+        tmp = self.metrics_path + ".tmp"
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, METRIC_FIELDS)
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: r.get(k, "") for k in METRIC_FIELDS})
+        os.replace(tmp, self.metrics_path)
 
     def run(self, eval_sets: dict[int, list[Instance]] | None = None) -> dict:
         """Train until a budget ends (or SIGTERM); the resumable state is saved either way."""
@@ -659,6 +700,8 @@ class Trainer:
             for k in ("loss", "ce", "td"):
                 window[k] += stats[k] * stats["samples"]
             window["correct"] += stats["accuracy"] * stats["samples"]
+            window["blocked_correct"] += stats["blocked_correct"]
+            window["blocked_count"] += stats["blocked_count"]
             window["count"] += stats["samples"]
             now = time.time()
             do_eval = bool(eval_sets) and c.eval_seconds > 0 and now - last_eval >= c.eval_seconds
@@ -671,6 +714,10 @@ class Trainer:
                     "ce": round(window["ce"] / n, 4),
                     "td": round(window["td"] / n, 4),
                     "accuracy": round(window["correct"] / n, 4),
+                    # the ticks a deadlock is made of: what the overall accuracy hides
+                    "blocked_accuracy": (
+                        round(window["blocked_correct"] / window["blocked_count"], 4) if window["blocked_count"] else ""
+                    ),
                     "lr": f"{self.lr():.2e}",
                     "max_agents": self.max_agents(),
                     "dagger_share": round(self.dagger_share(), 3),
