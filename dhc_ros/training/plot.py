@@ -4,7 +4,8 @@ Reads `RUN_DIR/metrics.csv` and writes into `RUN_DIR/plots/` (or `--out`):
 - a `dhc-train` run: `loss.png`, `mean_q.png`, `success.png` (one line per curriculum task)
   and `throughput.png` (actor env steps/s, learner updates/s);
 - an imitation run (`dhc_ros.training.imitation`): `loss.png` (cross-entropy, Huber term),
-  `accuracy.png` (agreement with the planner, DAgger rollouts solved), `validation.png`
+  `accuracy.png` (agreement with the planner, overall and right after a push into another
+  agent, DAgger rollouts solved), `validation.png`
   (success and average steps per agent count at each evaluation) and `throughput.png`
   (trained agent-ticks/s).
 """
@@ -161,6 +162,7 @@ def plot_imitation(cols, x, figure, draw, save, title) -> list[str]:
             "accuracy",
             [
                 ("argmax Q = planner", cols.get("accuracy", [])),
+                ("same, right after a push into an agent", cols.get("blocked_accuracy", [])),
                 ("DAgger rollouts solved", cols.get("dagger_success", [])),
             ],
             "share",
