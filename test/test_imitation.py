@@ -243,6 +243,21 @@ def test_ray_workers_make_the_demonstrations(tmp_path):
     assert not ray.is_initialized()
 
 
+def test_sigterm_while_waiting_for_a_worker_saves_and_returns(tmp_path):
+    """A worker's batch can take minutes; SIGTERM must not wait for it (nor kill the run unsaved)."""
+    import signal
+    import threading
+
+    settings = {**TINY, "worker_ticks": 10**9}  # the worker's first batch never comes
+    trainer = Trainer(ImitationConfig(run_dir=str(tmp_path / "run"), workers=1, **settings))
+    before = signal.getsignal(signal.SIGTERM)
+    threading.Timer(8.0, os.kill, (os.getpid(), signal.SIGTERM)).start()
+    trainer.run(eval_sets={})
+    assert trainer.stop_requested and trainer.counters["update"] == 0
+    assert os.path.isfile(tmp_path / "run" / "latest.pt")
+    assert signal.getsignal(signal.SIGTERM) == before  # not ours, nor the one ray.init left
+
+
 def test_validation_instances_are_generated_not_the_test_sets(tmp_path):
     config = ImitationConfig(run_dir=str(tmp_path), eval_sets="4,8", eval_instances=3)
     a, b = load_eval_sets(config), load_eval_sets(config)

@@ -438,6 +438,7 @@ class Trainer:
         self.latest_path = os.path.join(config.run_dir, "latest.pt")
         self.best_path = os.path.join(config.run_dir, "best.pt")
         self.metrics_path = os.path.join(config.run_dir, "metrics.csv")
+        self.stop_requested: list[bool] = []  # non-empty once SIGTERM came: save and return
         self._metrics_header_checked = False
         self.counters = {"update": 0, "samples": 0, "episodes": 0, "wall_s": 0.0, "best_score": -1.0}
         self.best_figures: dict = {}
@@ -540,7 +541,8 @@ class Trainer:
         import ray
 
         ready, _ = ray.wait(list(self.pending), num_returns=1, timeout=0)
-        while block and not ready:
+        # a worker's batch can take minutes: a stop request must not wait for it
+        while block and not ready and not self.stop_requested:
             ready, _ = ray.wait(list(self.pending), num_returns=1, timeout=1.0)
         for ref in ready:
             worker = self.pending.pop(ref)
@@ -663,11 +665,19 @@ class Trainer:
 
     def run(self, eval_sets: dict[int, list[Instance]] | None = None) -> dict:
         """Train until a budget ends (or SIGTERM); the resumable state is saved either way."""
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.getsignal(signal.SIGTERM) if main else None
         if self.config.workers > 0:
             self.start_workers()
+        if main:
+            # A killed session sends SIGTERM: save the resumable state before going. After
+            # start_workers, as ray.init installs a handler that exits at once.
+            signal.signal(signal.SIGTERM, lambda *_: self.stop_requested.append(True))
         try:
             return self._run(eval_sets)
         finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
             self.stop_workers()
 
     def _run(self, eval_sets: dict[int, list[Instance]] | None) -> dict:
@@ -679,17 +689,16 @@ class Trainer:
         last_log = last_ckpt = last_eval = last_snap = time.time()
         window = collections.Counter()
         last = {}
-        while self.buffer_size < min(c.warmup_samples, c.buffer_samples):
+        stop = self.stop_requested
+        while not stop and self.buffer_size < min(c.warmup_samples, c.buffer_samples):
             self.new_demo()
-        stop = []
-        if threading.current_thread() is threading.main_thread():
-            # A killed session sends SIGTERM: save the resumable state before going.
-            signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
         while not stop and self.counters["update"] < c.max_updates and time.time() - began < c.max_hours * 3600:
             if self.workers:
                 self._collect(block=False)
-            while self.generated * c.reuse < self.trained:
+            while not stop and self.generated * c.reuse < self.trained:
                 self.new_demo()
+            if stop:
+                break
             for group in self.opt.param_groups:
                 group["lr"] = self.lr()
             stats = train_batch(self.net, self.opt, self.sample_batch(), c)
