@@ -129,6 +129,39 @@ def test_dagger_marks_the_agents_that_pushed_into_another():
     assert not expert_demo(inst, np.random.default_rng(0)).blocked_mask().any()
 
 
+class Scripted:
+    """Stand-in policy for `dagger_demo` that plays `actions[t]` at tick t, then stays."""
+
+    def __init__(self, actions):
+        self.actions, self.t = actions, 0
+
+    def initial_hidden(self, n):
+        return torch.zeros(n, 1)
+
+    def __call__(self, obs, hidden, comm):
+        q = torch.zeros(obs.shape[0], 5)
+        act = self.actions[self.t] if self.t < len(self.actions) else [0] * obs.shape[0]
+        q[torch.arange(obs.shape[0]), torch.tensor(act)] = 1.0
+        self.t += 1
+        return q, hidden
+
+
+@pytest.mark.parametrize("memory", [0, 4])
+def test_the_head_on_order_is_kept_after_the_block_with_rule_memory(memory):
+    # tick 0 both step in (agent 0 wins the cell), tick 1 they push head-on: agent 0 pushed right,
+    # so it goes first. Tick 2 both stay: no longer blocked, the plan is redone. The default order
+    # (longest distance first: agent 1, 3 cells to go) would now let agent 1 go first.
+    inst = corridor_head_on()
+    script = Scripted([[4, 3], [4, 3]])
+    demo, _, _ = dagger_demo(script, inst, np.random.default_rng(0), max_steps=12, resolve_blocks=2, rule_memory=memory)
+    after_block, after_staying = demo.labels[2], demo.labels[3]
+    assert after_block.tolist() == [4, 2]  # the rule: 0 goes on right, 1 steps down into the lane
+    if memory:
+        assert after_staying.tolist() == [4, 2]  # still the rule's order
+    else:
+        assert after_staying[1] == 3 and after_staying[0] != 4  # the default order: 1 goes first
+
+
 def per_tick_cross_entropy(net, demo):
     h = net.initial_hidden(demo.num_agents)
     out = []

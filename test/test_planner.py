@@ -4,7 +4,15 @@ reach every goal, and match the BFS lower bound where nothing interferes."""
 import numpy as np
 import pytest
 
-from dhc_ros.training.planner import PlannerConfig, blocked_pairs, plan, plan_head_on_rule, plan_resolving
+from dhc_ros.training.planner import (
+    PlannerConfig,
+    blocked_pairs,
+    head_on_precedence,
+    plan,
+    plan_head_on_rule,
+    plan_resolving,
+    precedence_order,
+)
 from sim_world.collisions import tick
 from sim_world.heuristic import bfs_distances
 from sim_world.instances import make_instance, random_instance
@@ -124,3 +132,17 @@ def test_in_a_head_on_block_the_agent_pushing_up_or_left_gives_way(mirrored):
     goes = 1 - gives_way
     assert sol.actions[0][goes] == actions[goes], "the agent pushing down/right keeps its move"
     assert sol.actions[0][gives_way] != actions[gives_way]
+
+
+def test_precedence_moves_the_first_agent_before_the_second_and_nothing_else():
+    grid = np.zeros((1, 8), dtype=np.uint8)
+    goals = np.array([[0, 7], [0, 0], [0, 6], [0, 1]])
+    starts = np.array([[0, 6], [0, 5], [0, 0], [0, 4]])  # distances 1, 5, 6, 3
+    dist = bfs_distances(grid, goals)
+    assert precedence_order(dist, starts, []) == [2, 1, 3, 0]
+    assert precedence_order(dist, starts, [(0, 1)]) == [2, 0, 3, 1]
+    assert precedence_order(dist, starts, [(2, 1)]) == [2, 1, 3, 0]  # already first: unchanged
+    # only head-on pairs count, and the one that pushed down (2) or right (4) is first
+    actions = np.array([4, 3, 1, 2])
+    assert head_on_precedence([(0, 1), (1, 0), (2, 3)], actions) == [(0, 1)]
+    assert head_on_precedence([(2, 3), (3, 2)], actions) == [(3, 2)]

@@ -20,7 +20,16 @@ import torch
 from dhc_ros.neighbours import neighbour_mask
 from dhc_ros.network import DHCNet
 from dhc_ros.policy import greedy
-from dhc_ros.training.planner import Plan, PlannerConfig, blocked_pairs, plan, plan_head_on_rule, plan_resolving
+from dhc_ros.training.planner import (
+    Plan,
+    PlannerConfig,
+    blocked_pairs,
+    head_on_precedence,
+    plan,
+    plan_head_on_rule,
+    plan_resolving,
+    precedence_order,
+)
 from sim_world.collisions import tick
 from sim_world.heuristic import bfs_distances, heuristic_channels
 from sim_world.instances import Instance, InstanceError, random_instance
@@ -132,6 +141,7 @@ def dagger_demo(
     epsilon: float = 0.0,
     stall_ticks: int = 0,
     resolve_blocks: int = 0,
+    rule_memory: int = 0,
 ) -> tuple[Demo | None, bool, int]:
     """Roll out the greedy policy (each agent random with prob. `epsilon`) and label every state
     with the planner's next action from there. Returns (demo, solved, steps).
@@ -142,6 +152,10 @@ def dagger_demo(
     until the tick limit. `resolve_blocks` sets the labels after a tick in which agents pushed
     into each other: 0 the default order's, 1 the cheapest of the orders that let either agent
     of each pair go first (`plan_resolving`), 2 the observable head-on rule (`plan_head_on_rule`).
+    With rule 2 and `rule_memory` > 0, every plan of the next `rule_memory` ticks after a head-on
+    block keeps its order: the agent that gave way is not told to go first once it has stepped
+    aside (a replan without the pair in view would use the default order, so an agent that steps
+    back too early would get labels for either side).
     """
     planner = planner or PlannerConfig()
     grid, goals = instance.grid, instance.goals
@@ -159,17 +173,24 @@ def dagger_demo(
     pairs: list[tuple[int, int]] = []
     blocked = np.zeros(n, dtype=bool)
     last_act = np.zeros(n, dtype=np.int64)
+    remembered: dict[tuple[int, int], int] = {}  # (first, second) of a head-on block -> last tick kept
     planned_for = None
     for t in range(max_steps):
         if (positions == goals).all():
             solved = True
             break
         if current is None or offset >= current.makespan or not (current.positions[offset] == positions).all():
-            key = (positions.tobytes(), tuple(pairs))
+            kept = tuple(sorted(remembered))
+            key = (positions.tobytes(), tuple(pairs), kept)
             if key != planned_for:  # in a deadlock the state repeats: its plan (or failure) is reused
                 remaining = PlannerConfig(max(1, max_steps - t), planner.restarts, planner.max_expansions)
                 if resolve_blocks == 2 and pairs:
-                    current = plan_head_on_rule(grid, positions, goals, pairs, last_act, remaining, rng, dist=dist)
+                    current = plan_head_on_rule(
+                        grid, positions, goals, pairs, last_act, remaining, rng, dist=dist, remembered=kept
+                    )
+                elif resolve_blocks == 2 and kept:
+                    order = precedence_order(dist, positions, list(kept))
+                    current = plan(grid, positions, goals, remaining, rng, dist=dist, order=order)
                 elif resolve_blocks and pairs:
                     current = plan_resolving(grid, positions, goals, pairs, remaining, rng, dist=dist)
                 else:
@@ -193,6 +214,11 @@ def dagger_demo(
         blocked = np.zeros(n, dtype=bool)
         blocked[[i for i, _ in all_pairs]] = True
         pairs = all_pairs if resolve_blocks else []
+        if resolve_blocks == 2 and rule_memory > 0:
+            remembered = {p: until for p, until in remembered.items() if until > t}
+            for first, second in head_on_precedence(pairs, act):
+                remembered.pop((second, first), None)
+                remembered[(first, second)] = t + rule_memory
         last_act = act
         stalled = 0 if (new_positions != positions).any() else stalled + 1
         positions = new_positions

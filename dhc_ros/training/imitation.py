@@ -108,6 +108,11 @@ class ImitationConfig:
         "distance first), 1 the cheapest plan over the orders letting either agent of each pair go first, "
         "2 in each head-on pair the agent that pushed down or right goes first (observable by both)",
     )
+    dagger_rule_memory: int = _f(
+        0,
+        "with dagger_resolve_blocks 2: for this many ticks after a head-on block, relabelling plans keep "
+        "its order (the agent that gave way keeps giving way after it stepped aside); 0: only while blocked",
+    )
     planner_restarts: int = _f(10, "priority orders the planner tries")
     planner_expansions: int = _f(20000, "A* expansions per agent before the planner gives up on an order")
     device: str = _f("cpu", "where the optimizer runs: cpu, cuda, or auto (cuda when torch sees one)")
@@ -146,6 +151,8 @@ class ImitationConfig:
     def __post_init__(self):
         if self.dagger_resolve_blocks not in (0, 1, 2):
             raise ConfigError(f"dagger_resolve_blocks must be 0, 1 or 2, got {self.dagger_resolve_blocks!r}")
+        if self.dagger_rule_memory < 0:
+            raise ConfigError(f"dagger_rule_memory must be 0 or more ticks, got {self.dagger_rule_memory!r}")
 
     def net_config(self) -> NetConfig:
         return NetConfig(
@@ -389,6 +396,7 @@ def make_demo(
             config.dagger_epsilon,
             config.dagger_stall_ticks,
             config.dagger_resolve_blocks,
+            config.dagger_rule_memory,
         )
         net.train(was_training)
     else:

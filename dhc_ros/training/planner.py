@@ -251,10 +251,12 @@ def plan_head_on_rule(
     config: PlannerConfig | None = None,
     rng: np.random.Generator | int | None = 0,
     dist: np.ndarray | None = None,
+    remembered: tuple[tuple[int, int], ...] = (),
 ) -> Plan | None:
     """A plan in which, for each head-on pair (two agents pushing into each other), the one that
     pushed down or right goes first and the one that pushed up or left gives way; the other
-    agents keep the default order. When no such plan is found, `plan_resolving`'s.
+    agents keep the default order. `remembered` (first, second) pairs of earlier head-on blocks are
+    kept too. When no such plan is found, `plan_resolving`'s.
 
     Why: each agent of the pair sees its own move and the other agent in front of it, so who gives
     way is a function of what it observes, the same every time, and a decentralised policy can
@@ -263,15 +265,28 @@ def plan_head_on_rule(
     if dist is None:
         dist = bfs_distances(grid, goals)
     starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
-    order = _default_order(dist, starts)
+    order = precedence_order(dist, starts, [*head_on_precedence(pairs, actions), *remembered])
+    sol = plan(grid, starts, goals, config, rng, dist=dist, order=order)
+    return sol if sol is not None else plan_resolving(grid, starts, goals, pairs, config, rng, dist)
+
+
+def head_on_precedence(pairs: list[tuple[int, int]], actions: np.ndarray) -> list[tuple[int, int]]:
+    """(first, second) for each head-on pair among `pairs`: the agent that pushed down or right first."""
     given = set(pairs)
+    out = []
     for i, j in sorted(p for p in given if p[0] < p[1] and (p[1], p[0]) in given):
-        first, second = (i, j) if int(actions[i]) in (2, 4) else (j, i)
+        out.append((i, j) if int(actions[i]) in (2, 4) else (j, i))
+    return out
+
+
+def precedence_order(dist: np.ndarray, starts: np.ndarray, precedence: list[tuple[int, int]]) -> list[int]:
+    """The default order (longest distance first) with `first` moved before `second` for each pair."""
+    order = _default_order(dist, starts)
+    for first, second in precedence:
         a, b = order.index(first), order.index(second)
         if a > b:
             order[a], order[b] = order[b], order[a]
-    sol = plan(grid, starts, goals, config, rng, dist=dist, order=order)
-    return sol if sol is not None else plan_resolving(grid, starts, goals, pairs, config, rng, dist)
+    return order
 
 
 def _default_order(dist: np.ndarray, starts: np.ndarray) -> list[int]:
