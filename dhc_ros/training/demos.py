@@ -173,7 +173,7 @@ def dagger_demo(
     pairs: list[tuple[int, int]] = []
     blocked = np.zeros(n, dtype=bool)
     last_act = np.zeros(n, dtype=np.int64)
-    remembered: dict[tuple[int, int], int] = {}  # (first, second) of a head-on block -> last tick kept
+    remembered: dict[tuple[int, int], int] = {}  # (first, second) of a head-on block -> tick it is dropped at
     planned_for = None
     for t in range(max_steps):
         if (positions == goals).all():
