@@ -214,7 +214,8 @@ def train_batch(
     `config.step_per_batch`). Returns mean metrics."""
     per_batch = bool(config.step_per_batch)
     device = next(net.parameters()).device
-    weights = [np.where(d.blocked_mask(), config.blocked_weight, 1.0).astype(np.float32) for d in demos]
+    blocked = [d.blocked_mask() for d in demos]
+    weights = [np.where(b, config.blocked_weight, 1.0).astype(np.float32) for b in blocked]
     labelled = sum(float(w[d.labels != NO_LABEL].sum()) for d, w in zip(demos, weights))
     td_labelled = sum(int(((d.labels != NO_LABEL) & np.isfinite(d.returns)).sum()) for d in demos)
     if per_batch:
@@ -239,7 +240,7 @@ def train_batch(
                 labels.append(d.labels[tt] if t < d.length else np.full(d.num_agents, NO_LABEL))
                 rets.append(d.returns[tt] if t < d.length else np.full(d.num_agents, np.nan, np.float32))
                 wts.append(weights[i][tt])
-                blk.append(d.blocked_mask()[tt])
+                blk.append(blocked[i][tt])
             x = torch.from_numpy(np.concatenate(obs).astype(np.float32)).to(device)
             q, h = net(x, h, torch.from_numpy(block_mask(masks)).to(device))
             lab = torch.from_numpy(np.concatenate(labels)).to(device)
