@@ -196,7 +196,7 @@ def test_a_resumed_run_gets_the_new_metric_columns(tmp_path):
     trainer.write_row({"update": 8, "blocked_accuracy": 0.5})
     lines = (run / "metrics.csv").read_text().splitlines()
     assert lines[0].split(",") == METRIC_FIELDS
-    rows = [dict(zip(METRIC_FIELDS, line.split(","))) for line in lines[1:]]
+    rows = [dict(zip(METRIC_FIELDS, line.split(","), strict=True)) for line in lines[1:]]
     assert [r["update"] for r in rows] == ["7", "8"]
     assert rows[1]["blocked_accuracy"] == "0.5"
 

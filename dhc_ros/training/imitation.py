@@ -216,7 +216,7 @@ def train_batch(
     device = next(net.parameters()).device
     blocked = [d.blocked_mask() for d in demos]
     weights = [np.where(b, config.blocked_weight, 1.0).astype(np.float32) for b in blocked]
-    labelled = sum(float(w[d.labels != NO_LABEL].sum()) for d, w in zip(demos, weights))
+    labelled = sum(float(w[d.labels != NO_LABEL].sum()) for d, w in zip(demos, weights, strict=True))
     td_labelled = sum(int(((d.labels != NO_LABEL) & np.isfinite(d.returns)).sum()) for d in demos)
     if per_batch:
         opt.zero_grad(set_to_none=True)
