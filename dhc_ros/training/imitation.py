@@ -215,8 +215,10 @@ def train_batch(
     per_batch = bool(config.step_per_batch)
     device = next(net.parameters()).device
     blocked = [d.blocked_mask() for d in demos]
-    weights = [np.where(b, config.blocked_weight, 1.0).astype(np.float32) for b in blocked]
-    labelled = sum(float(w[d.labels != NO_LABEL].sum()) for d, w in zip(demos, weights, strict=True))
+    labelled = sum(
+        float(np.where(b, config.blocked_weight, 1.0)[d.labels != NO_LABEL].sum())
+        for d, b in zip(demos, blocked, strict=True)
+    )
     td_labelled = sum(int(((d.labels != NO_LABEL) & np.isfinite(d.returns)).sum()) for d in demos)
     if per_batch:
         opt.zero_grad(set_to_none=True)
@@ -231,7 +233,7 @@ def train_batch(
         ce_sum = td_sum = torch.zeros(())
         count = correct = td_count = weight_sum = 0
         for t in range(start, stop):
-            obs, masks, labels, rets, wts, blk = [], [], [], [], [], []
+            obs, masks, labels, rets, blk = [], [], [], [], []
             for i in active:
                 d = demos[i]
                 tt = min(t, d.length - 1)  # an episode that ended repeats its last tick, unlabelled
@@ -239,7 +241,6 @@ def train_batch(
                 masks.append(d.comm[tt])
                 labels.append(d.labels[tt] if t < d.length else np.full(d.num_agents, NO_LABEL))
                 rets.append(d.returns[tt] if t < d.length else np.full(d.num_agents, np.nan, np.float32))
-                wts.append(weights[i][tt])
                 blk.append(blocked[i][tt])
             x = torch.from_numpy(np.concatenate(obs).astype(np.float32)).to(device)
             q, h = net(x, h, torch.from_numpy(block_mask(masks)).to(device))
@@ -248,13 +249,13 @@ def train_batch(
             valid = lab != NO_LABEL
             if valid.any():
                 qv, lv = q[valid], lab[valid]
-                wv = torch.from_numpy(np.concatenate(wts)).to(device)[valid]
+                bv = np.concatenate(blk)[valid.cpu().numpy()]
+                wv = torch.from_numpy(np.where(bv, config.blocked_weight, 1.0).astype(np.float32)).to(device)
                 ce_sum = ce_sum + (F.cross_entropy(qv, lv, reduction="none") * wv).sum()
                 weight_sum += float(wv.sum())
                 hit = (qv.argmax(-1) == lv).cpu().numpy()
                 correct += int(hit.sum())
                 count += int(valid.sum())
-                bv = np.concatenate(blk)[valid.cpu().numpy()]
                 totals["blocked_correct"] += int(hit[bv].sum())
                 totals["blocked_count"] += int(bv.sum())
                 has_ret = torch.isfinite(ret[valid])
@@ -263,7 +264,7 @@ def train_batch(
                     td_sum = td_sum + F.smooth_l1_loss(q_demo, ret[valid][has_ret], reduction="sum")
                     td_count += int(has_ret.sum())
         if count:
-            ce = ce_sum / weight_sum
+            ce = ce_sum / max(weight_sum, 1e-12)  # blocked_weight 0 on an all-blocked chunk: 0, not NaN
             td = td_sum / max(td_count, 1)
             loss = ce + config.td_weight * td
             if per_batch:
