@@ -162,6 +162,19 @@ def test_the_head_on_order_is_kept_after_the_block_with_rule_memory(memory):
         assert after_staying[1] == 3 and after_staying[0] != 4  # the default order: 1 goes first
 
 
+def test_dagger_marks_an_agent_back_where_it_was_two_ticks_before():
+    # agent 0 swings right, left, right, left in the open row; agent 1 stays on its goal all along
+    grid = np.zeros((3, 7), dtype=np.uint8)
+    inst = make_instance(grid, [[1, 1], [0, 6]], [[1, 5], [0, 6]], "open")
+    demo, _, _ = dagger_demo(Scripted([[4, 0], [3, 0], [4, 0], [3, 0]]), inst, np.random.default_rng(0), max_steps=5)
+    # positions of agent 0 per tick: col 1, 2, 1, 2, 1. Back at tick 2 and 3 (and 4), never at 0-1;
+    # agent 1, on its goal, is never marked
+    assert demo.returned[:, 0].tolist() == [False, False, True, True, True]
+    assert not demo.returned[:, 1].any()
+    assert not demo.blocked.any()
+    assert not expert_demo(inst, np.random.default_rng(0)).returned_mask().any()
+
+
 def per_tick_cross_entropy(net, demo):
     h = net.initial_hidden(demo.num_agents)
     out = []
@@ -185,6 +198,24 @@ def test_blocked_ticks_are_weighted_in_the_loss(tmp_path, weight):
     stats = train_batch(net, torch.optim.SGD(net.parameters(), lr=0.0), [demo], config)
     assert stats["ce"] == pytest.approx(float((ce * w).sum() / w.sum()), rel=1e-4)
     assert stats["blocked_count"] == int(demo.blocked.sum())
+
+
+def test_returned_ticks_are_weighted_and_a_tick_that_is_both_takes_the_larger_weight(tmp_path):
+    torch.manual_seed(0)
+    config = ImitationConfig(run_dir=str(tmp_path), blocked_weight=3.0, returned_weight=6.0, step_per_batch=1, **TINY)
+    net = Trainer(config).net
+    demo = held_out(1)[0]
+    demo.blocked = np.zeros(demo.labels.shape, dtype=bool)
+    demo.returned = np.zeros(demo.labels.shape, dtype=bool)
+    demo.blocked[::2, 0] = True
+    demo.returned[::3, 0] = True  # ticks 0, 6, ... are both
+    ce = per_tick_cross_entropy(net, demo)
+    w = np.ones(demo.labels.shape)
+    w[demo.blocked] = 3.0
+    w[demo.returned] = 6.0
+    stats = train_batch(net, torch.optim.SGD(net.parameters(), lr=0.0), [demo], config)
+    assert stats["ce"] == pytest.approx(float((ce * w).sum() / w.sum()), rel=1e-4)
+    assert stats["returned_count"] == int(demo.returned.sum())
 
 
 def test_a_resumed_run_gets_the_new_metric_columns(tmp_path):

@@ -45,7 +45,8 @@ class Demo:
     `labels (T, n)` int64 (`NO_LABEL` where the planner had no answer), `returns (T, n)` float32
     discounted return of the labelled action under the spec's rewards (NaN where unknown),
     `blocked (T, n)` bool: at the tick before, the agent tried to move into another agent's cell
-    and stayed (None: never, as in a planner's own plan)."""
+    and stayed; `returned (T, n)` bool: the agent, off its goal, is back on the cell it left two
+    ticks before (one swing of an oscillation). None: never, as in a planner's own plan."""
 
     obs: np.ndarray
     comm: np.ndarray
@@ -53,9 +54,13 @@ class Demo:
     returns: np.ndarray
     source: str
     blocked: np.ndarray | None = None
+    returned: np.ndarray | None = None
 
     def blocked_mask(self) -> np.ndarray:
         return self.blocked if self.blocked is not None else np.zeros(self.labels.shape, dtype=bool)
+
+    def returned_mask(self) -> np.ndarray:
+        return self.returned if self.returned is not None else np.zeros(self.labels.shape, dtype=bool)
 
     @property
     def length(self) -> int:
@@ -155,7 +160,10 @@ def dagger_demo(
     With rule 2 and `rule_memory` > 0, every plan of the next `rule_memory` ticks after a head-on
     block keeps its order: the agent that gave way is not told to go first once it has stepped
     aside (a replan without the pair in view would use the default order, so an agent that steps
-    back too early would get labels for either side).
+    back too early would get labels for either side). Each tick also records which agents were
+    blocked at the tick before (`Demo.blocked`) and which, off their goals, are back on the cell
+    they left two ticks before (`Demo.returned`), so the trainer can weigh deadlocks and
+    oscillations more.
     """
     planner = planner or PlannerConfig()
     grid, goals = instance.grid, instance.goals
@@ -164,7 +172,8 @@ def dagger_demo(
     n = instance.num_agents
     positions = instance.starts.copy()
     hidden = net.initial_hidden(n)
-    obs_l, comm_l, labels_l, blocked_l = [], [], [], []
+    obs_l, comm_l, labels_l, blocked_l, returned_l = [], [], [], [], []
+    before = before2 = positions  # positions one and two ticks ago
     current: Plan | None = None
     offset = 0
     solved = False
@@ -209,6 +218,7 @@ def dagger_demo(
         comm_l.append(comm)
         labels_l.append(label if label is not None else np.full(n, NO_LABEL, dtype=np.int64))
         blocked_l.append(blocked)
+        returned_l.append((positions != goals).any(1) & (positions != before).any(1) & (positions == before2).all(1))
         new_positions = tick(grid, positions, act, goals).positions
         all_pairs = blocked_pairs(positions, act, new_positions)
         blocked = np.zeros(n, dtype=bool)
@@ -221,6 +231,7 @@ def dagger_demo(
                 remembered[(first, second)] = t + rule_memory
         last_act = act
         stalled = 0 if (new_positions != positions).any() else stalled + 1
+        before2, before = before, positions
         positions = new_positions
         offset += 1
         steps = t + 1
@@ -239,6 +250,7 @@ def dagger_demo(
             np.full(labels.shape, np.nan, np.float32),
             "dagger",
             np.stack(blocked_l),
+            np.stack(returned_l),
         ),
         solved,
         steps,

@@ -80,6 +80,12 @@ class ImitationConfig:
         "cross-entropy weight of an agent-tick right after the agent pushed into another agent and stayed "
         "(the deadlock states, a few percent of DAgger ticks); 1: weighted like every other tick",
     )
+    returned_weight: float = _f(
+        1.0,
+        "cross-entropy weight of an agent-tick where the agent, off its goal, is back on the cell it left "
+        "two ticks before (an oscillation's swing, where the policy tends to swing again whatever the "
+        "label); 1: weighted like every other tick. A tick that is both takes the larger weight",
+    )
     batch_agents: int = _f(32, "agents per batch (episodes are added until this many)")
     chunk: int = _f(16, "ticks per gradient step (truncated BPTT length)")
     step_per_batch: int = _f(
@@ -182,6 +188,7 @@ METRIC_FIELDS = [
     "td",
     "accuracy",
     "blocked_accuracy",
+    "returned_accuracy",
     "lr",
     "max_agents",
     "dagger_share",
@@ -207,6 +214,16 @@ def block_mask(masks: list[np.ndarray]) -> np.ndarray:
     return out
 
 
+def tick_weights(demo: Demo, config: ImitationConfig) -> np.ndarray:
+    """`(T, n)` cross-entropy weight of each agent-tick of `demo`."""
+    blocked, returned = demo.blocked_mask(), demo.returned_mask()
+    w = np.ones(demo.labels.shape, dtype=np.float32)
+    w[blocked] = config.blocked_weight
+    w[returned] = config.returned_weight
+    w[blocked & returned] = max(config.blocked_weight, config.returned_weight)
+    return w
+
+
 def train_batch(
     net: DHCNet, opt: torch.optim.Optimizer, demos: list[Demo], config: ImitationConfig
 ) -> dict[str, float]:
@@ -215,10 +232,9 @@ def train_batch(
     per_batch = bool(config.step_per_batch)
     device = next(net.parameters()).device
     blocked = [d.blocked_mask() for d in demos]
-    labelled = sum(
-        float(np.where(b, config.blocked_weight, 1.0)[d.labels != NO_LABEL].sum())
-        for d, b in zip(demos, blocked, strict=True)
-    )
+    returned = [d.returned_mask() for d in demos]
+    weights = [tick_weights(d, config) for d in demos]
+    labelled = sum(float(w[d.labels != NO_LABEL].sum()) for d, w in zip(demos, weights, strict=True))
     td_labelled = sum(int(((d.labels != NO_LABEL) & np.isfinite(d.returns)).sum()) for d in demos)
     if per_batch:
         opt.zero_grad(set_to_none=True)
@@ -233,7 +249,7 @@ def train_batch(
         ce_sum = td_sum = torch.zeros(())
         count = correct = td_count = weight_sum = 0
         for t in range(start, stop):
-            obs, masks, labels, rets, blk = [], [], [], [], []
+            obs, masks, labels, rets, blk, ret_mark, wt = [], [], [], [], [], [], []
             for i in active:
                 d = demos[i]
                 tt = min(t, d.length - 1)  # an episode that ended repeats its last tick, unlabelled
@@ -242,6 +258,8 @@ def train_batch(
                 labels.append(d.labels[tt] if t < d.length else np.full(d.num_agents, NO_LABEL))
                 rets.append(d.returns[tt] if t < d.length else np.full(d.num_agents, np.nan, np.float32))
                 blk.append(blocked[i][tt])
+                ret_mark.append(returned[i][tt])
+                wt.append(weights[i][tt])
             x = torch.from_numpy(np.concatenate(obs).astype(np.float32)).to(device)
             q, h = net(x, h, torch.from_numpy(block_mask(masks)).to(device))
             lab = torch.from_numpy(np.concatenate(labels)).to(device)
@@ -249,8 +267,9 @@ def train_batch(
             valid = lab != NO_LABEL
             if valid.any():
                 qv, lv = q[valid], lab[valid]
-                bv = np.concatenate(blk)[valid.cpu().numpy()]
-                wv = torch.from_numpy(np.where(bv, config.blocked_weight, 1.0).astype(np.float32)).to(device)
+                vv = valid.cpu().numpy()
+                bv, rv = np.concatenate(blk)[vv], np.concatenate(ret_mark)[vv]
+                wv = torch.from_numpy(np.concatenate(wt)[vv]).to(device)
                 ce_sum = ce_sum + (F.cross_entropy(qv, lv, reduction="none") * wv).sum()
                 weight_sum += float(wv.sum())
                 hit = (qv.argmax(-1) == lv).cpu().numpy()
@@ -258,13 +277,15 @@ def train_batch(
                 count += int(valid.sum())
                 totals["blocked_correct"] += int(hit[bv].sum())
                 totals["blocked_count"] += int(bv.sum())
+                totals["returned_correct"] += int(hit[rv].sum())
+                totals["returned_count"] += int(rv.sum())
                 has_ret = torch.isfinite(ret[valid])
                 if has_ret.any():
                     q_demo = qv.gather(1, lv[:, None])[:, 0][has_ret]
                     td_sum = td_sum + F.smooth_l1_loss(q_demo, ret[valid][has_ret], reduction="sum")
                     td_count += int(has_ret.sum())
         if count:
-            ce = ce_sum / max(weight_sum, 1e-12)  # blocked_weight 0 on an all-blocked chunk: 0, not NaN
+            ce = ce_sum / max(weight_sum, 1e-12)  # weight 0 on every tick of a chunk: 0, not NaN
             td = td_sum / max(td_count, 1)
             loss = ce + config.td_weight * td
             if per_batch:
@@ -291,7 +312,7 @@ def train_batch(
         opt.step()
         totals["steps"] = 1
     c = max(totals["count"], 1)
-    # over the whole batch, as the per-batch step weighs them: ce the (blocked-)weighted mean, td
+    # over the whole batch, as the per-batch step weighs them: ce the weighted mean, td
     # the mean over the ticks whose return is known
     ce_mean = totals["ce_sum"] / max(totals["weight"], 1e-12)
     td_mean = totals["td_sum"] / max(totals["td_count"], 1)
@@ -302,6 +323,8 @@ def train_batch(
         "accuracy": totals["correct"] / c,
         "blocked_correct": totals["blocked_correct"],
         "blocked_count": totals["blocked_count"],
+        "returned_correct": totals["returned_correct"],
+        "returned_count": totals["returned_count"],
         "samples": totals["count"],
         "steps": totals["steps"],
     }
@@ -721,6 +744,8 @@ class Trainer:
             window["correct"] += stats["accuracy"] * stats["samples"]
             window["blocked_correct"] += stats["blocked_correct"]
             window["blocked_count"] += stats["blocked_count"]
+            window["returned_correct"] += stats["returned_correct"]
+            window["returned_count"] += stats["returned_count"]
             window["count"] += stats["samples"]
             now = time.time()
             do_eval = bool(eval_sets) and c.eval_seconds > 0 and now - last_eval >= c.eval_seconds
@@ -736,6 +761,11 @@ class Trainer:
                     # the ticks a deadlock is made of: what the overall accuracy hides
                     "blocked_accuracy": (
                         round(window["blocked_correct"] / window["blocked_count"], 4) if window["blocked_count"] else ""
+                    ),
+                    "returned_accuracy": (
+                        round(window["returned_correct"] / window["returned_count"], 4)
+                        if window["returned_count"]
+                        else ""
                     ),
                     "lr": f"{self.lr():.2e}",
                     "max_agents": self.max_agents(),
