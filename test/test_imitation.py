@@ -162,14 +162,24 @@ def test_the_head_on_order_is_kept_after_the_block_with_rule_memory(memory):
         assert after_staying[1] == 3 and after_staying[0] != 4  # the default order: 1 goes first
 
 
-def test_dagger_marks_an_agent_back_where_it_was_two_ticks_before():
-    # agent 0 swings right, left, right, left in the open row; agent 1 stays on its goal all along
+@pytest.mark.parametrize(
+    ("moves", "marked"),
+    [
+        # swings right, left, right, left: cols 1, 2, 1, 2, 1, back from tick 2 on
+        ([4, 3, 4, 3], [False, False, True, True, True]),
+        # right, stays a tick (as after a push), left, right: cols 1, 2, 2, 1, 2
+        ([4, 0, 3, 4], [False, False, False, True, True]),
+        # right, right, left: cols 1, 2, 3, 2 and then it stays; a step back is marked, staying is not
+        ([4, 4, 3, 0], [False, False, False, True, False]),
+    ],
+)
+def test_dagger_marks_an_agent_that_moved_back_onto_a_recent_cell(moves, marked):
+    # agent 1 stays on its goal all along and is never marked
     grid = np.zeros((3, 7), dtype=np.uint8)
     inst = make_instance(grid, [[1, 1], [0, 6]], [[1, 5], [0, 6]], "open")
-    demo, _, _ = dagger_demo(Scripted([[4, 0], [3, 0], [4, 0], [3, 0]]), inst, np.random.default_rng(0), max_steps=5)
-    # positions of agent 0 per tick: col 1, 2, 1, 2, 1. Back at tick 2 and 3 (and 4), never at 0-1;
-    # agent 1, on its goal, is never marked
-    assert demo.returned[:, 0].tolist() == [False, False, True, True, True]
+    script = Scripted([[m, 0] for m in moves])
+    demo, _, _ = dagger_demo(script, inst, np.random.default_rng(0), max_steps=5)
+    assert demo.returned[:, 0].tolist() == marked
     assert not demo.returned[:, 1].any()
     assert not demo.blocked.any()
     assert not expert_demo(inst, np.random.default_rng(0)).returned_mask().any()

@@ -12,6 +12,7 @@ agent's label, the planner's action from that state. Two sources:
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import numpy as np
@@ -36,6 +37,9 @@ from sim_world.instances import Instance, InstanceError, random_instance
 from sim_world.observation import observe
 
 NO_LABEL = -1
+# Failed test runs end in pairs of agents swinging between two cells with a period of 2 or 3
+# ticks; 4 ticks of history catch both.
+RETURN_WINDOW = 4
 GAMMA = 0.99
 
 
@@ -45,8 +49,9 @@ class Demo:
     `labels (T, n)` int64 (`NO_LABEL` where the planner had no answer), `returns (T, n)` float32
     discounted return of the labelled action under the spec's rewards (NaN where unknown),
     `blocked (T, n)` bool: at the tick before, the agent tried to move into another agent's cell
-    and stayed; `returned (T, n)` bool: the agent, off its goal, is back on the cell it left two
-    ticks before (one swing of an oscillation). None: never, as in a planner's own plan."""
+    and stayed; `returned (T, n)` bool: the agent, off its goal, just moved back onto a cell it
+    stood on in the `RETURN_WINDOW` ticks before (an oscillation: A-B-A, or A-A-B-A when it
+    pushed once in between). None: never, as in a planner's own plan."""
 
     obs: np.ndarray
     comm: np.ndarray
@@ -161,9 +166,9 @@ def dagger_demo(
     block keeps its order: the agent that gave way is not told to go first once it has stepped
     aside (a replan without the pair in view would use the default order, so an agent that steps
     back too early would get labels for either side). Each tick also records which agents were
-    blocked at the tick before (`Demo.blocked`) and which, off their goals, are back on the cell
-    they left two ticks before (`Demo.returned`), so the trainer can weigh deadlocks and
-    oscillations more.
+    blocked at the tick before (`Demo.blocked`) and which, off their goals, just moved back onto
+    a cell they stood on a few ticks before (`Demo.returned`), so the trainer can weigh deadlocks
+    and oscillations more.
     """
     planner = planner or PlannerConfig()
     grid, goals = instance.grid, instance.goals
@@ -173,7 +178,7 @@ def dagger_demo(
     positions = instance.starts.copy()
     hidden = net.initial_hidden(n)
     obs_l, comm_l, labels_l, blocked_l, returned_l = [], [], [], [], []
-    before = before2 = positions  # positions one and two ticks ago
+    history = collections.deque([positions], maxlen=RETURN_WINDOW)  # the latest last
     current: Plan | None = None
     offset = 0
     solved = False
@@ -218,7 +223,11 @@ def dagger_demo(
         comm_l.append(comm)
         labels_l.append(label if label is not None else np.full(n, NO_LABEL, dtype=np.int64))
         blocked_l.append(blocked)
-        returned_l.append((positions != goals).any(1) & (positions != before).any(1) & (positions == before2).all(1))
+        moved = (positions != history[-1]).any(1)
+        seen = np.zeros(n, dtype=bool)
+        for old in list(history)[:-1]:
+            seen |= (positions == old).all(1)
+        returned_l.append((positions != goals).any(1) & moved & seen)
         new_positions = tick(grid, positions, act, goals).positions
         all_pairs = blocked_pairs(positions, act, new_positions)
         blocked = np.zeros(n, dtype=bool)
@@ -231,7 +240,7 @@ def dagger_demo(
                 remembered[(first, second)] = t + rule_memory
         last_act = act
         stalled = 0 if (new_positions != positions).any() else stalled + 1
-        before2, before = before, positions
+        history.append(positions)
         positions = new_positions
         offset += 1
         steps = t + 1

@@ -82,9 +82,9 @@ class ImitationConfig:
     )
     returned_weight: float = _f(
         1.0,
-        "cross-entropy weight of an agent-tick where the agent, off its goal, is back on the cell it left "
-        "two ticks before (an oscillation's swing, where the policy tends to swing again whatever the "
-        "label); 1: weighted like every other tick. A tick that is both takes the larger weight",
+        "cross-entropy weight of an agent-tick where the agent, off its goal, just moved back onto a cell "
+        "it stood on in the 4 ticks before (an oscillation, where the policy tends to swing again "
+        "whatever the label); 1: weighted like every other tick. A tick that is both takes the larger weight",
     )
     batch_agents: int = _f(32, "agents per batch (episodes are added until this many)")
     chunk: int = _f(16, "ticks per gradient step (truncated BPTT length)")
