@@ -48,7 +48,7 @@ from dhc_ros.network import DHCNet, NetConfig
 from dhc_ros.policy import DHCPolicy
 from dhc_ros.runner import run_episode
 from dhc_ros.training.config import ConfigError, check_scalar, read_config_file
-from dhc_ros.training.demos import NO_LABEL, Demo, InstanceSampler, dagger_demo, expert_demo
+from dhc_ros.training.demos import NO_LABEL, RETURN_WINDOW, Demo, InstanceSampler, dagger_demo, expert_demo
 from dhc_ros.training.learner import pick_device
 from dhc_ros.training.planner import PlannerConfig
 from sim_world.instances import Instance, load_npz, random_instance
@@ -83,7 +83,7 @@ class ImitationConfig:
     returned_weight: float = _f(
         1.0,
         "cross-entropy weight of an agent-tick where the agent, off its goal, just moved back onto a cell "
-        "it stood on in the 4 ticks before (an oscillation, where the policy tends to swing again "
+        f"it stood on in the {RETURN_WINDOW} ticks before (an oscillation, where the policy tends to swing again "
         "whatever the label); 1: weighted like every other tick. A tick that is both takes the larger weight",
     )
     batch_agents: int = _f(32, "agents per batch (episodes are added until this many)")
