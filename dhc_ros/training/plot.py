@@ -163,7 +163,7 @@ def plot_imitation(cols, x, figure, draw, save, title) -> list[str]:
             [
                 ("argmax Q = planner", cols.get("accuracy", [])),
                 ("same, right after a push into an agent", cols.get("blocked_accuracy", [])),
-                ("same, just back on a cell of the 4 ticks before", cols.get("returned_accuracy", [])),
+                ("same, just back on a cell it recently left", cols.get("returned_accuracy", [])),
                 ("DAgger rollouts solved", cols.get("dagger_success", [])),
             ],
             "share",
