@@ -39,6 +39,7 @@ setup(
             "dhc-average-checkpoints = dhc_ros.training.average:main",
             "dhc-record = dhc_ros.record:main",
             "dhc-render = dhc_ros.render:main",
+            "dhc-failures = dhc_ros.failure_report:main",
         ],
     },
 )
