@@ -25,7 +25,7 @@ dagger_ramp_updates: 100
 dagger_frac: 0.7
 dagger_epsilon: 0.0
 dagger_max_steps: 200
-dagger_stall_ticks: 12
+dagger_stall_ticks: 32
 dagger_resolve_blocks: 2
 dagger_rule_memory: 16
 workers: 2
