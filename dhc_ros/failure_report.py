@@ -12,8 +12,9 @@ each such agent gets one class, read from the last ticks of the trace:
 - standing still for the whole window, by what its last action did:
   - `stays`: it chose to stay;
   - `obstacle`: it pushes into an obstacle or the map's edge;
-  - `head-on`: it pushes into an agent that pushes back into it; `corridor` counts those with
-    at most one free cell beside them, where giving way means backing up;
+  - `head-on`: it pushes into an agent that pushes back into it; each record says how many free
+    cells are beside it (`free_beside`), and the totals count those with at most one
+    (`head_on_corridor`), where giving way means backing up;
   - `queue`: it pushes into an agent off its goal that does not push back;
   - `parked`: it pushes into an agent parked on its goal;
   - `contested`: it pushes into a free cell and loses it to another agent each tick.
