@@ -86,7 +86,7 @@ def classify_agents(
             elif (target[j] == before[i]).all():
                 record["class"] = "head-on"
                 record["other"] = j
-                record["free_beside"] = _free_beside(grid, before, before[i])
+                record["free_beside"] = _free_beside(grid, occupant, before[i])
             elif (before[j] == goals[j]).all():
                 record["class"], record["other"] = "parked", j
             else:
@@ -95,9 +95,8 @@ def classify_agents(
     return records
 
 
-def _free_beside(grid: np.ndarray, positions: np.ndarray, cell: np.ndarray) -> int:
+def _free_beside(grid: np.ndarray, taken: dict, cell: np.ndarray) -> int:
     h, w = grid.shape
-    taken = {tuple(p) for p in positions.tolist()}
     free = 0
     for dr, dc in ACTION_DELTAS[1:].tolist():
         r, c = int(cell[0]) + dr, int(cell[1]) + dc
