@@ -8,7 +8,7 @@ import torch
 
 from dhc_ros.checkpoint import load_checkpoint, save_checkpoint
 from dhc_ros.training.average import main as average_main
-from dhc_ros.training.demos import NO_LABEL, InstanceSampler, dagger_demo, expert_demo
+from dhc_ros.training.demos import NO_LABEL, InstanceSampler, dagger_demo, expert_demo, remember_head_on
 from dhc_ros.training.imitation import (
     METRIC_FIELDS,
     ImitationConfig,
@@ -160,6 +160,28 @@ def test_the_head_on_order_is_kept_after_the_block_with_rule_memory(memory):
         assert after_staying.tolist() == [4, 2]  # still the rule's order
     else:
         assert after_staying[1] == 3 and after_staying[0] != 4  # the default order: 1 goes first
+
+
+@pytest.mark.parametrize("keep_order", [False, True])
+def test_a_remembered_pair_keeps_its_order_at_a_later_block_only_under_rule_3(keep_order):
+    # tick 3: 0 pushed down into 1, so 0 goes first. Tick 5: they meet again round a corner, now
+    # 1 pushes down: rule 2 hands 1 the way, rule 3 keeps 0 first (and remembers it longer).
+    memory = remember_head_on({}, [(0, 1)], 3, 16, keep_order)
+    assert memory == {(0, 1): 19}
+    memory = remember_head_on(memory, [(1, 0)], 5, 16, keep_order)
+    assert memory == ({(0, 1): 21} if keep_order else {(1, 0): 21})
+    # once forgotten, the rule decides again; other pairs are untouched
+    memory = remember_head_on({(0, 1): 8, (2, 3): 30}, [(1, 0)], 8, 16, keep_order)
+    assert memory == {(1, 0): 24, (2, 3): 30}
+
+
+@pytest.mark.parametrize("rule", [2, 3])
+def test_rule_3_labels_a_single_block_as_rule_2_does(rule):
+    inst = corridor_head_on()
+    demo, _, _ = dagger_demo(
+        Scripted([[4, 3], [4, 3]]), inst, np.random.default_rng(0), max_steps=12, resolve_blocks=rule, rule_memory=4
+    )
+    assert demo.labels[2].tolist() == [4, 2] and demo.labels[3].tolist() == [4, 2]
 
 
 @pytest.mark.parametrize(
@@ -400,5 +422,5 @@ def test_shipped_imitation_configs_parse():
 
 def test_an_unknown_block_rule_is_refused_by_name(capsys):
     with pytest.raises(SystemExit):
-        parse_args(["--dagger-resolve-blocks", "3"])
-    assert "dagger_resolve_blocks must be 0, 1 or 2, got 3" in capsys.readouterr().err
+        parse_args(["--dagger-resolve-blocks", "4"])
+    assert "dagger_resolve_blocks must be 0, 1, 2 or 3, got 4" in capsys.readouterr().err

@@ -141,6 +141,26 @@ def expert_demo(instance: Instance, rng: np.random.Generator, planner: PlannerCo
     )
 
 
+def remember_head_on(
+    remembered: dict[tuple[int, int], int],
+    blocks: list[tuple[int, int]],
+    t: int,
+    memory: int,
+    keep_order: bool,
+) -> dict[tuple[int, int], int]:
+    """The rule memory after tick `t`: (first, second) -> the tick it is dropped at. Each head-on
+    block of `blocks` (first, second by the rule) is remembered for `memory` ticks; with
+    `keep_order` a pair still remembered keeps its earlier order instead of the rule's."""
+    out = {pair: until for pair, until in remembered.items() if until > t}
+    for pair in blocks:
+        flipped = (pair[1], pair[0])
+        if keep_order and flipped in out:
+            pair, flipped = flipped, pair  # noqa: PLW2901
+        out.pop(flipped, None)
+        out[pair] = t + memory
+    return out
+
+
 @torch.no_grad()
 def dagger_demo(
     net: DHCNet,
@@ -165,7 +185,11 @@ def dagger_demo(
     With rule 2 and `rule_memory` > 0, every plan of the next `rule_memory` ticks after a head-on
     block keeps its order: the agent that gave way is not told to go first once it has stepped
     aside (a replan without the pair in view would use the default order, so an agent that steps
-    back too early would get labels for either side). Each tick also records which agents were
+    back too early would get labels for either side). Rule 3 is rule 2 applied once per
+    encounter: a pair still remembered keeps its order at a later block, whichever way the agents
+    push then. Under rule 2 the order follows the push directions of each block, and around a
+    corner these change (one agent steps aside up, comes back down and wins, the other then
+    pushes right and wins), so the labels themselves swung. Each tick also records which agents were
     blocked at the tick before (`Demo.blocked`) and which, off their goals, just moved back onto
     a cell they stood on a few ticks before (`Demo.returned`), so the trainer can weigh deadlocks
     and oscillations more.
@@ -198,11 +222,11 @@ def dagger_demo(
             key = (positions.tobytes(), tuple(pairs), kept)
             if key != planned_for:  # in a deadlock the state repeats: its plan (or failure) is reused
                 remaining = PlannerConfig(max(1, max_steps - t), planner.restarts, planner.max_expansions)
-                if resolve_blocks == 2 and pairs:
+                if resolve_blocks >= 2 and pairs:
                     current = plan_head_on_rule(
                         grid, positions, goals, pairs, last_act, remaining, rng, dist=dist, remembered=kept
                     )
-                elif resolve_blocks == 2 and kept:
+                elif resolve_blocks >= 2 and kept:
                     order = precedence_order(dist, positions, list(kept))
                     current = plan(grid, positions, goals, remaining, rng, dist=dist, order=order)
                 elif resolve_blocks and pairs:
@@ -233,11 +257,10 @@ def dagger_demo(
         blocked = np.zeros(n, dtype=bool)
         blocked[[i for i, _ in all_pairs]] = True
         pairs = all_pairs if resolve_blocks else []
-        if resolve_blocks == 2 and rule_memory > 0:
-            remembered = {p: until for p, until in remembered.items() if until > t}
-            for first, second in head_on_precedence(pairs, act):
-                remembered.pop((second, first), None)
-                remembered[(first, second)] = t + rule_memory
+        if resolve_blocks >= 2 and rule_memory > 0:
+            remembered = remember_head_on(
+                remembered, head_on_precedence(pairs, act), t, rule_memory, resolve_blocks == 3
+            )
         last_act = act
         stalled = 0 if (new_positions != positions).any() else stalled + 1
         history.append(positions)

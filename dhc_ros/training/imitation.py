@@ -112,11 +112,12 @@ class ImitationConfig:
         0,
         "labels after a tick where agents pushed into each other: 0 the planner's default order (longest "
         "distance first), 1 the cheapest plan over the orders letting either agent of each pair go first, "
-        "2 in each head-on pair the agent that pushed down or right goes first (observable by both)",
+        "2 in each head-on pair the agent that pushed down or right goes first (observable by both), "
+        "3 as 2 but once per encounter: a pair still in the rule memory keeps its order at a later block",
     )
     dagger_rule_memory: int = _f(
         0,
-        "with dagger_resolve_blocks 2: for this many ticks after a head-on block, relabelling plans keep "
+        "with dagger_resolve_blocks 2 or 3: for this many ticks after a head-on block, relabelling plans keep "
         "its order (the agent that gave way keeps giving way after it stepped aside); 0: only while blocked",
     )
     planner_restarts: int = _f(10, "priority orders the planner tries")
@@ -155,8 +156,8 @@ class ImitationConfig:
     export_best: str = _f("", "copy the best checkpoint here as well (e.g. models/dhc_default.pt)")
 
     def __post_init__(self):
-        if self.dagger_resolve_blocks not in (0, 1, 2):
-            raise ConfigError(f"dagger_resolve_blocks must be 0, 1 or 2, got {self.dagger_resolve_blocks!r}")
+        if self.dagger_resolve_blocks not in (0, 1, 2, 3):
+            raise ConfigError(f"dagger_resolve_blocks must be 0, 1, 2 or 3, got {self.dagger_resolve_blocks!r}")
         if self.dagger_rule_memory < 0:
             raise ConfigError(f"dagger_rule_memory must be 0 or more ticks, got {self.dagger_rule_memory!r}")
 
