@@ -40,6 +40,7 @@ setup(
             "dhc-record = dhc_ros.record:main",
             "dhc-render = dhc_ros.render:main",
             "dhc-failures = dhc_ros.failure_report:main",
+            "dhc-make-instances = sim_world.make_instances:main",
         ],
     },
 )
