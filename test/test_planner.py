@@ -146,3 +146,28 @@ def test_precedence_moves_the_first_agent_before_the_second_and_nothing_else():
     actions = np.array([4, 3, 1, 2])
     assert head_on_precedence([(0, 1), (1, 0), (2, 3)], actions) == [(0, 1)]
     assert head_on_precedence([(2, 3), (3, 2)], actions) == [(3, 2)]
+
+
+def swings_and_waits(sol):
+    """Off-goal A-B-A moves and off-goal waits in a plan."""
+    pos, goals = sol.positions, sol.positions[-1]
+    waits = int(((sol.actions == 0) & ~(pos[:-1] == goals).all(-1)).sum())
+    swings = sum(
+        int(((pos[t] == pos[t - 2]).all(-1) & ~(pos[t] == pos[t - 1]).all(-1) & ~(pos[t] == goals).all(-1)).sum())
+        for t in range(2, len(pos))
+    )
+    return swings, waits
+
+
+def test_fewest_moves_waits_where_plain_a_star_swings():
+    totals = {False: [0, 0], True: [0, 0]}
+    for seed in range(8):
+        inst = random_instance(np.random.default_rng([5, 16, seed]), 40, 16, 0.3)
+        sols = {fm: plan(inst.grid, inst.starts, inst.goals, PlannerConfig(fewest_moves=fm), rng=seed) for fm in totals}
+        for fm, sol in sols.items():
+            assert (execute(inst, sol.actions)[-1] == inst.goals).all()
+            totals[fm] = [a + b for a, b in zip(totals[fm], swings_and_waits(sol), strict=True)]
+        # the same arrival times: only ties between equally early paths are broken differently
+        assert sols[True].makespan == sols[False].makespan
+    (swings_plain, waits_plain), (swings_fewest, waits_fewest) = totals[False], totals[True]
+    assert swings_fewest < swings_plain / 2 and waits_fewest > 2 * waits_plain

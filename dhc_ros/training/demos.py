@@ -221,7 +221,7 @@ def dagger_demo(
             kept = tuple(sorted(remembered))
             key = (positions.tobytes(), tuple(pairs), kept)
             if key != planned_for:  # in a deadlock the state repeats: its plan (or failure) is reused
-                remaining = PlannerConfig(max(1, max_steps - t), planner.restarts, planner.max_expansions)
+                remaining = dataclasses.replace(planner, max_steps=max(1, max_steps - t))
                 if resolve_blocks >= 2 and pairs:
                     current = plan_head_on_rule(
                         grid, positions, goals, pairs, last_act, remaining, rng, dist=dist, remembered=kept

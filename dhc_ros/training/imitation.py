@@ -122,6 +122,11 @@ class ImitationConfig:
     )
     planner_restarts: int = _f(10, "priority orders the planner tries")
     planner_expansions: int = _f(20000, "A* expansions per agent before the planner gives up on an order")
+    planner_fewest_moves: int = _f(
+        0,
+        "1: among equally early paths the planner takes one with the fewest moves, so its demonstrations wait "
+        "where plain A* steps towards the goal and back (a swing); 0: plain A*",
+    )
     device: str = _f("cpu", "where the optimizer runs: cpu, cuda, or auto (cuda when torch sees one)")
     workers: int = _f(
         0,
@@ -170,7 +175,7 @@ class ImitationConfig:
         )
 
     def planner_config(self) -> PlannerConfig:
-        return PlannerConfig(256, self.planner_restarts, self.planner_expansions)
+        return PlannerConfig(256, self.planner_restarts, self.planner_expansions, bool(self.planner_fewest_moves))
 
     def instance_sampler(self) -> InstanceSampler:
         return InstanceSampler(

@@ -56,6 +56,10 @@ class PlannerConfig:
     max_expansions: int = dataclasses.field(
         default=20000, metadata={"help": "A* expansions per agent before it counts as failed"}
     )
+    fewest_moves: bool = dataclasses.field(
+        default=False,
+        metadata={"help": "among paths arriving at the same time, take one with the fewest moves (waits, not detours)"},
+    )
 
 
 class _Grid:
@@ -150,6 +154,65 @@ def space_time_astar(
     return None
 
 
+def space_time_astar_fewest_moves(
+    g: _Grid, dist: list[int], start: int, goal: int, res: _Reservations, max_steps: int, max_expansions: int
+) -> list[int] | None:
+    """As `space_time_astar`, and among the paths arriving first one with the fewest moves.
+
+    Why: with the distance heuristic, plain A* reaches a cell nearer the goal before it waits, so
+    when an agent must let another pass, its plan often steps towards the goal and back (a swing)
+    where waiting arrives as early. A decentralised policy learnt from such plans swings instead of
+    waiting. Here the cost is (arrival time, moves), both with the distance as lower bound, and a
+    node is closed only when popped, so a later path with fewer moves still replaces an earlier one.
+    """
+    earliest = res.last_visit.get(goal, -1) + 1
+    if dist[start] >= UNREACHABLE:
+        return None
+    size = g.size
+    moves = g.moves
+    open_heap = [(dist[start], dist[start], 0, start)]  # (t + d, moves + d, -t, cell)
+    fewest: dict[int, int] = {start: 0}  # key t * size + cell -> fewest moves found so far
+    parent: dict[int, int] = {start: -1}
+    closed: set[int] = set()
+    expansions = 0
+    while open_heap:
+        _f, _fm, neg_t, c = heapq.heappop(open_heap)
+        t = -neg_t
+        here = t * size + c
+        if here in closed:
+            continue  # a stale entry: this node was reached with fewer moves
+        closed.add(here)
+        if c == goal and t >= earliest:
+            path = []
+            key = here
+            while key >= 0:
+                path.append(key % size)
+                key = parent[key]
+            return path[::-1]
+        expansions += 1
+        if expansions > max_expansions:
+            return None
+        nt = t + 1
+        if nt > max_steps:
+            continue
+        base = nt * size
+        made = fewest[here]
+        for _a, v in moves[c]:
+            key = base + v
+            if key in closed or res.blocked(nt, v) or (v != c and res.swap(t, c, v)):
+                continue
+            d = dist[v]
+            if d >= UNREACHABLE or nt + d > max_steps:
+                continue
+            m = made + (v != c)
+            if fewest.get(key, NEVER) <= m:
+                continue
+            fewest[key] = m
+            parent[key] = here
+            heapq.heappush(open_heap, (nt + d, m + d, -nt, v))
+    return None
+
+
 def plan(
     grid: np.ndarray,
     starts: np.ndarray,
@@ -184,7 +247,8 @@ def plan(
         paths: list[list[int] | None] = [None] * n
         failed = None
         for i in order:
-            path = space_time_astar(g, flat[i], s_cells[i], g_cells[i], res, config.max_steps, config.max_expansions)
+            search = space_time_astar_fewest_moves if config.fewest_moves else space_time_astar
+            path = search(g, flat[i], s_cells[i], g_cells[i], res, config.max_steps, config.max_expansions)
             if path is None:
                 failed = i
                 break
