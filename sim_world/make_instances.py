@@ -44,6 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.count < 1:
         p.error(f"--count must be at least 1, got {args.count}")
+    if not 0.0 <= args.density < 1.0:
+        p.error(f"--density must be in [0, 1), got {args.density}")
     if args.size < 2:
         p.error(f"--size must be at least 2, got {args.size}")
     os.makedirs(args.out_dir, exist_ok=True)

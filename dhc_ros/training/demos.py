@@ -189,7 +189,7 @@ def dagger_demo(
     encounter: a pair still remembered keeps its order at a later block, whichever way the agents
     push then. Under rule 2 the order follows the push directions of each block, and around a
     corner these change (one agent steps aside up, comes back down and wins, the other then
-    pushes right and wins), so the labels themselves swung. Each tick also records which agents were
+    pushes right and wins), which flips the labels of a pair that swings. Each tick also records which agents were
     blocked at the tick before (`Demo.blocked`) and which, off their goals, just moved back onto
     a cell they stood on a few ticks before (`Demo.returned`), so the trainer can weigh deadlocks
     and oscillations more.

@@ -111,66 +111,34 @@ class _Reservations:
 
 
 def space_time_astar(
-    g: _Grid, dist: list[int], start: int, goal: int, res: _Reservations, max_steps: int, max_expansions: int
+    g: _Grid,
+    dist: list[int],
+    start: int,
+    goal: int,
+    res: _Reservations,
+    max_steps: int,
+    max_expansions: int,
+    fewest_moves: bool = False,
 ) -> list[int] | None:
-    """Cells of a shortest conflict-free path from t = 0 until parking on `goal`, or None."""
+    """Cells of a shortest conflict-free path from t = 0 until parking on `goal`, or None.
+
+    With `fewest_moves`, among the paths arriving first one with the fewest moves. Why: with the
+    distance heuristic, plain A* reaches a cell nearer the goal before it waits, so when an agent
+    must let another pass, its plan often steps towards the goal and back (a swing) where waiting
+    arrives as early, and a decentralised policy learnt from such plans swings instead of waiting.
+    The cost is then (arrival time, moves), both bounded below by the distance; a node is closed
+    only when popped, so a later path to it with fewer moves replaces the first one. Without it
+    every path counts 0 moves, the first path to reach a node keeps it, and the search is plain A*.
+    """
     # The agent may only park once nobody planned before it passes its goal any more.
     earliest = res.last_visit.get(goal, -1) + 1
     if dist[start] >= UNREACHABLE:
         return None
     size = g.size
     moves = g.moves
-    open_heap = [(dist[start], 0, start)]
-    parent: dict[int, int] = {start: -1}  # key t * size + cell
-    expansions = 0
-    while open_heap:
-        _f, neg_t, c = heapq.heappop(open_heap)
-        t = -neg_t
-        if c == goal and t >= earliest:
-            path = []
-            key = t * size + c
-            while key >= 0:
-                path.append(key % size)
-                key = parent[key]
-            return path[::-1]
-        expansions += 1
-        if expansions > max_expansions:
-            return None
-        nt = t + 1
-        if nt > max_steps:
-            continue
-        base = nt * size
-        here = t * size + c
-        for _a, v in moves[c]:
-            key = base + v
-            if key in parent or res.blocked(nt, v) or (v != c and res.swap(t, c, v)):
-                continue
-            d = dist[v]
-            if d >= UNREACHABLE or nt + d > max_steps:
-                continue
-            parent[key] = here
-            # Ties on f go to the deeper node (lower -t), which reaches the goal with fewer expansions.
-            heapq.heappush(open_heap, (nt + d, -nt, v))
-    return None
-
-
-def space_time_astar_fewest_moves(
-    g: _Grid, dist: list[int], start: int, goal: int, res: _Reservations, max_steps: int, max_expansions: int
-) -> list[int] | None:
-    """As `space_time_astar`, and among the paths arriving first one with the fewest moves.
-
-    Why: with the distance heuristic, plain A* reaches a cell nearer the goal before it waits, so
-    when an agent must let another pass, its plan often steps towards the goal and back (a swing)
-    where waiting arrives as early. A decentralised policy learnt from such plans swings instead of
-    waiting. Here the cost is (arrival time, moves), both with the distance as lower bound, and a
-    node is closed only when popped, so a later path with fewer moves still replaces an earlier one.
-    """
-    earliest = res.last_visit.get(goal, -1) + 1
-    if dist[start] >= UNREACHABLE:
-        return None
-    size = g.size
-    moves = g.moves
-    open_heap = [(dist[start], dist[start], 0, start)]  # (t + d, moves + d, -t, cell)
+    # Ties on the arrival bound go to fewer moves, then to the deeper node (lower -t), which
+    # reaches the goal with fewer expansions.
+    open_heap = [(dist[start], dist[start] if fewest_moves else 0, 0, start)]
     fewest: dict[int, int] = {start: 0}  # key t * size + cell -> fewest moves found so far
     parent: dict[int, int] = {start: -1}
     closed: set[int] = set()
@@ -180,7 +148,7 @@ def space_time_astar_fewest_moves(
         t = -neg_t
         here = t * size + c
         if here in closed:
-            continue  # a stale entry: this node was reached with fewer moves
+            continue  # a stale entry: this node was reached again with fewer moves
         closed.add(here)
         if c == goal and t >= earliest:
             path = []
@@ -204,12 +172,12 @@ def space_time_astar_fewest_moves(
             d = dist[v]
             if d >= UNREACHABLE or nt + d > max_steps:
                 continue
-            m = made + (v != c)
+            m = made + (v != c) if fewest_moves else 0
             if fewest.get(key, NEVER) <= m:
                 continue
             fewest[key] = m
             parent[key] = here
-            heapq.heappush(open_heap, (nt + d, m + d, -nt, v))
+            heapq.heappush(open_heap, (nt + d, m + d if fewest_moves else 0, -nt, v))
     return None
 
 
@@ -247,8 +215,9 @@ def plan(
         paths: list[list[int] | None] = [None] * n
         failed = None
         for i in order:
-            search = space_time_astar_fewest_moves if config.fewest_moves else space_time_astar
-            path = search(g, flat[i], s_cells[i], g_cells[i], res, config.max_steps, config.max_expansions)
+            path = space_time_astar(
+                g, flat[i], s_cells[i], g_cells[i], res, config.max_steps, config.max_expansions, config.fewest_moves
+            )
             if path is None:
                 failed = i
                 break
