@@ -127,8 +127,8 @@ def space_time_astar(
     must let another pass, its plan often steps towards the goal and back (a swing) where waiting
     arrives as early, and a decentralised policy learnt from such plans swings instead of waiting.
     The cost is then (arrival time, moves), both bounded below by the distance; a node is closed
-    only when popped, so a later path to it with fewer moves replaces the first one. Without it
-    every path counts 0 moves, the first path to reach a node keeps it, and the search is plain A*.
+    only when popped, so a later path to it with fewer moves replaces the first one. Without it the
+    first path to reach a node keeps it: plain A*.
     """
     # The agent may only park once nobody planned before it passes its goal any more.
     earliest = res.last_visit.get(goal, -1) + 1
@@ -139,17 +139,20 @@ def space_time_astar(
     # Ties on the arrival bound go to fewer moves, then to the deeper node (lower -t), which
     # reaches the goal with fewer expansions.
     open_heap = [(dist[start], dist[start] if fewest_moves else 0, 0, start)]
-    fewest: dict[int, int] = {start: 0}  # key t * size + cell -> fewest moves found so far
-    parent: dict[int, int] = {start: -1}
+    parent: dict[int, int] = {start: -1}  # key t * size + cell
+    # Only with fewest_moves may a node be pushed again; plain A* prunes on `parent` alone, which
+    # keeps its inner loop as cheap as it was.
+    fewest: dict[int, int] = {start: 0}  # key -> fewest moves found so far
     closed: set[int] = set()
     expansions = 0
     while open_heap:
         _f, _fm, neg_t, c = heapq.heappop(open_heap)
         t = -neg_t
         here = t * size + c
-        if here in closed:
-            continue  # a stale entry: this node was reached again with fewer moves
-        closed.add(here)
+        if fewest_moves:
+            if here in closed:
+                continue  # a stale entry: this node was reached again with fewer moves
+            closed.add(here)
         if c == goal and t >= earliest:
             path = []
             key = here
@@ -164,20 +167,24 @@ def space_time_astar(
         if nt > max_steps:
             continue
         base = nt * size
-        made = fewest[here]
+        made = fewest[here] if fewest_moves else 0
         for _a, v in moves[c]:
             key = base + v
-            if key in closed or res.blocked(nt, v) or (v != c and res.swap(t, c, v)):
+            seen = key in closed if fewest_moves else key in parent
+            if seen or res.blocked(nt, v) or (v != c and res.swap(t, c, v)):
                 continue
             d = dist[v]
             if d >= UNREACHABLE or nt + d > max_steps:
                 continue
-            m = made + (v != c) if fewest_moves else 0
-            if fewest.get(key, NEVER) <= m:
-                continue
-            fewest[key] = m
+            m = 0
+            if fewest_moves:
+                m = made + (v != c)
+                if fewest.get(key, NEVER) <= m:
+                    continue
+                fewest[key] = m
+                m += d
             parent[key] = here
-            heapq.heappush(open_heap, (nt + d, m + d if fewest_moves else 0, -nt, v))
+            heapq.heappush(open_heap, (nt + d, m, -nt, v))
     return None
 
 
