@@ -143,12 +143,14 @@ class Launch:
                 self.agents[f"agent_{i}"] = self._spawn(cmd, f"agent_{i}")
         if self.record:
             # The world starts ticking once the agents and it see each other; by starting it only once the
-            # recorder sees every agent, and (observers) holding tick 0 until the recorder and the view
-            # listen to the world, the recording has every tick from 0.
+            # recorder sees every agent, and (observers, recorder) holding tick 0 until the recorder and the
+            # view listen to the world on every topic, the recording has every tick from 0.
             self._wait_for_line("record", LINKED_LINE, 60.0, required=False)
         world_cmd = [py, "-m", "sim_world.world_node", "--ros-args", *params.to_ros_args(self.world_config)]
         if self.observers:
             world_cmd += ["-p", f"observers:={len(self.observers)}"]
+        if self.record:
+            world_cmd += ["-p", "recorder:=true"]
         self.world = self._spawn(world_cmd, None, stdout=subprocess.PIPE)
         self._reader = threading.Thread(target=self._read_world, daemon=True)
         self._reader.start()

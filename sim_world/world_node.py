@@ -102,6 +102,13 @@ class WorldNode(Node):
             0,
             ParameterDescriptor(description="status subscribers (a recorder, a viewer) to wait for before tick 0"),
         ).value
+        # A recorder subscribes to every topic, and each of its subscriptions is matched on its own:
+        # seeing it on the status alone does not mean the first inbox samples would reach it.
+        self.recorder = self.declare_parameter(
+            "recorder",
+            False,
+            ParameterDescriptor(description="hold tick 0 until a subscriber beyond the agents is on every tick topic"),
+        ).value
         self._observers_until = time.monotonic() + min(30.0, self.config.join_timeout / 2)
         self.get_logger().info(
             f"{len(instances)} instance(s), {n} agents, step limit {self.config.max_steps}; waiting for agents"
@@ -111,12 +118,29 @@ class WorldNode(Node):
 
     # ------------------------------------------------------------------ callbacks
 
+    def _observers_missing(self) -> list[str]:
+        missing = []
+        if self.pub_status.get_subscription_count() < self.observers:
+            missing.append(f"{self.observers} observer(s) of {topics.STATUS}")
+        if self.recorder:
+            pubs = [self.viz.pub_agents, self.viz.pub_markers]
+            missing += [p.topic_name for p in pubs if p.get_subscription_count() < 1]
+            # Each agent is one subscriber of its own sensing and inbox; the recorder is the second.
+            pubs = self.pub_sensing + self.pub_inbox
+            missing += [p.topic_name for p in pubs if p.get_subscription_count() < 2]
+        return missing
+
     def _observers_linked(self) -> bool:
-        if self.observers and self.pub_status.get_subscription_count() < self.observers:
+        """Only until tick 0: an observer that leaves later must not make its agents look gone."""
+        if not (self.observers or self.recorder):
+            return True
+        missing = self._observers_missing()
+        if missing:
             if time.monotonic() < self._observers_until:
                 return False
-            self.get_logger().warning(f"{self.observers} observer(s) of {topics.STATUS} not all seen; starting anyway")
-        self.observers = 0
+            shown = ", ".join(missing[:4]) + (f" and {len(missing) - 4} more" if len(missing) > 4 else "")
+            self.get_logger().warning(f"observers not all seen on {shown}; starting anyway")
+        self.observers, self.recorder = 0, False
         return True
 
     def _linked(self, i: int) -> bool:
