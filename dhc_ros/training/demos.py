@@ -67,6 +67,13 @@ class Demo:
     def returned_mask(self) -> np.ndarray:
         return self.returned if self.returned is not None else np.zeros(self.labels.shape, dtype=bool)
 
+    def wait_mask(self) -> np.ndarray:
+        """`(T, n)`: labelled stay while off the goal. The heuristic channels are all 0 at the centre
+        only on the goal (every other reachable cell has a neighbour one step nearer)."""
+        c = self.obs.shape[-1] // 2
+        off_goal = self.obs[:, :, 2:6, c, c].any(axis=2)
+        return off_goal & (self.labels == 0)
+
     @property
     def length(self) -> int:
         return int(self.labels.shape[0])

@@ -86,6 +86,12 @@ class ImitationConfig:
         f"it stood on in the {RETURN_WINDOW} ticks before (an oscillation, where the policy tends to swing again "
         "whatever the label); 1: weighted like every other tick. A tick that is both takes the larger weight",
     )
+    wait_weight: float = _f(
+        1.0,
+        "cross-entropy weight of an agent-tick labelled stay while the agent is off its goal (about 1% of "
+        "DAgger labels, and the policy almost never takes them); 1: weighted like every other tick. Combined "
+        "with the weights above, a tick takes the largest",
+    )
     batch_agents: int = _f(32, "agents per batch (episodes are added until this many)")
     chunk: int = _f(16, "ticks per gradient step (truncated BPTT length)")
     step_per_batch: int = _f(
@@ -195,6 +201,7 @@ METRIC_FIELDS = [
     "accuracy",
     "blocked_accuracy",
     "returned_accuracy",
+    "wait_accuracy",
     "lr",
     "max_agents",
     "dagger_share",
@@ -204,6 +211,10 @@ METRIC_FIELDS = [
     "eval_detail",
 ]
 
+
+# agent-ticks with their own weight and accuracy column: right after a block, back on a recent
+# cell, told to wait off the goal
+MARKED_TICKS = ("blocked", "returned", "wait")
 
 # --------------------------------------------------------------------------- batches
 
@@ -222,11 +233,16 @@ def block_mask(masks: list[np.ndarray]) -> np.ndarray:
 
 def tick_weights(demo: Demo, config: ImitationConfig) -> np.ndarray:
     """`(T, n)` cross-entropy weight of each agent-tick of `demo`."""
-    blocked, returned = demo.blocked_mask(), demo.returned_mask()
     w = np.ones(demo.labels.shape, dtype=np.float32)
-    w[blocked] = config.blocked_weight
-    w[returned] = config.returned_weight
-    w[blocked & returned] = max(config.blocked_weight, config.returned_weight)
+    marks = [
+        (demo.blocked_mask(), config.blocked_weight),
+        (demo.returned_mask(), config.returned_weight),
+        (demo.wait_mask(), config.wait_weight),
+    ]
+    marked = np.zeros(demo.labels.shape, dtype=bool)
+    for mask, weight in marks:
+        w[mask] = np.where(marked[mask], np.maximum(w[mask], weight), weight)
+        marked |= mask
     return w
 
 
@@ -239,6 +255,7 @@ def train_batch(
     device = next(net.parameters()).device
     blocked = [d.blocked_mask() for d in demos]
     returned = [d.returned_mask() for d in demos]
+    waits = [d.wait_mask() for d in demos]
     weights = [tick_weights(d, config) for d in demos]
     labelled = sum(float(w[d.labels != NO_LABEL].sum()) for d, w in zip(demos, weights, strict=True))
     td_labelled = sum(int(((d.labels != NO_LABEL) & np.isfinite(d.returns)).sum()) for d in demos)
@@ -255,7 +272,7 @@ def train_batch(
         ce_sum = td_sum = torch.zeros(())
         count = correct = td_count = weight_sum = 0
         for t in range(start, stop):
-            obs, masks, labels, rets, blk, ret_mark, wt = [], [], [], [], [], [], []
+            obs, masks, labels, rets, blk, ret_mark, wait, wt = [], [], [], [], [], [], [], []
             for i in active:
                 d = demos[i]
                 tt = min(t, d.length - 1)  # an episode that ended repeats its last tick, unlabelled
@@ -265,6 +282,7 @@ def train_batch(
                 rets.append(d.returns[tt] if t < d.length else np.full(d.num_agents, np.nan, np.float32))
                 blk.append(blocked[i][tt])
                 ret_mark.append(returned[i][tt])
+                wait.append(waits[i][tt])
                 wt.append(weights[i][tt])
             x = torch.from_numpy(np.concatenate(obs).astype(np.float32)).to(device)
             q, h = net(x, h, torch.from_numpy(block_mask(masks)).to(device))
@@ -274,7 +292,7 @@ def train_batch(
             if valid.any():
                 qv, lv = q[valid], lab[valid]
                 vv = valid.cpu().numpy()
-                bv, rv = np.concatenate(blk)[vv], np.concatenate(ret_mark)[vv]
+                bv, rv, sv = np.concatenate(blk)[vv], np.concatenate(ret_mark)[vv], np.concatenate(wait)[vv]
                 wv = torch.from_numpy(np.concatenate(wt)[vv]).to(device)
                 ce_sum = ce_sum + (F.cross_entropy(qv, lv, reduction="none") * wv).sum()
                 weight_sum += float(wv.sum())
@@ -285,6 +303,8 @@ def train_batch(
                 totals["blocked_count"] += int(bv.sum())
                 totals["returned_correct"] += int(hit[rv].sum())
                 totals["returned_count"] += int(rv.sum())
+                totals["wait_correct"] += int(hit[sv].sum())
+                totals["wait_count"] += int(sv.sum())
                 has_ret = torch.isfinite(ret[valid])
                 if has_ret.any():
                     q_demo = qv.gather(1, lv[:, None])[:, 0][has_ret]
@@ -331,6 +351,8 @@ def train_batch(
         "blocked_count": totals["blocked_count"],
         "returned_correct": totals["returned_correct"],
         "returned_count": totals["returned_count"],
+        "wait_correct": totals["wait_correct"],
+        "wait_count": totals["wait_count"],
         "samples": totals["count"],
         "steps": totals["steps"],
     }
@@ -748,10 +770,9 @@ class Trainer:
             for k in ("loss", "ce", "td"):
                 window[k] += stats[k] * stats["samples"]
             window["correct"] += stats["accuracy"] * stats["samples"]
-            window["blocked_correct"] += stats["blocked_correct"]
-            window["blocked_count"] += stats["blocked_count"]
-            window["returned_correct"] += stats["returned_correct"]
-            window["returned_count"] += stats["returned_count"]
+            for k in MARKED_TICKS:
+                window[f"{k}_correct"] += stats[f"{k}_correct"]
+                window[f"{k}_count"] += stats[f"{k}_count"]
             window["count"] += stats["samples"]
             now = time.time()
             do_eval = bool(eval_sets) and c.eval_seconds > 0 and now - last_eval >= c.eval_seconds
@@ -765,14 +786,12 @@ class Trainer:
                     "td": round(window["td"] / n, 4),
                     "accuracy": round(window["correct"] / n, 4),
                     # the ticks a deadlock is made of: what the overall accuracy hides
-                    "blocked_accuracy": (
-                        round(window["blocked_correct"] / window["blocked_count"], 4) if window["blocked_count"] else ""
-                    ),
-                    "returned_accuracy": (
-                        round(window["returned_correct"] / window["returned_count"], 4)
-                        if window["returned_count"]
-                        else ""
-                    ),
+                    **{
+                        f"{k}_accuracy": (
+                            round(window[f"{k}_correct"] / window[f"{k}_count"], 4) if window[f"{k}_count"] else ""
+                        )
+                        for k in MARKED_TICKS
+                    },
                     "lr": f"{self.lr():.2e}",
                     "max_agents": self.max_agents(),
                     "dagger_share": round(self.dagger_share(), 3),

@@ -164,6 +164,7 @@ def plot_imitation(cols, x, figure, draw, save, title) -> list[str]:
                 ("argmax Q = planner", cols.get("accuracy", [])),
                 ("same, right after a push into an agent", cols.get("blocked_accuracy", [])),
                 ("same, just back on a cell it recently left", cols.get("returned_accuracy", [])),
+                ("same, told to wait off its goal", cols.get("wait_accuracy", [])),
                 ("DAgger rollouts solved", cols.get("dagger_success", [])),
             ],
             "share",
