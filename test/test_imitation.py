@@ -251,7 +251,7 @@ def test_returned_ticks_are_weighted_and_a_tick_that_is_both_takes_the_larger_we
     assert stats["returned_count"] == int(demo.returned.sum())
 
 
-def test_wait_mask_marks_stay_labels_off_the_goal_only():
+def test_wait_and_step_aside_masks_follow_the_goal_and_the_label():
     rng = np.random.default_rng(5)
     on_goal = np.zeros(1, dtype=bool)
     while not on_goal.any():  # until some agent arrives before the others
@@ -263,27 +263,38 @@ def test_wait_mask_marks_stay_labels_off_the_goal_only():
         moves = ACTION_DELTAS[demo.labels]
         pos = inst.starts[None] + np.concatenate([np.zeros_like(moves[:1]), np.cumsum(moves, axis=0)[:-1]])
         on_goal = (pos == inst.goals[None]).all(axis=2)
+    np.testing.assert_array_equal(demo.step_aside_mask(), on_goal & (demo.labels > 0))
     demo.labels[:] = 0
     np.testing.assert_array_equal(demo.wait_mask(), ~on_goal)
+    assert not demo.step_aside_mask().any()
+    demo.labels[:] = 3
+    np.testing.assert_array_equal(demo.step_aside_mask(), on_goal)
 
 
-def test_wait_ticks_are_weighted_and_counted(tmp_path):
+def test_wait_and_step_aside_ticks_are_weighted_and_counted(tmp_path):
     torch.manual_seed(0)
-    config = ImitationConfig(run_dir=str(tmp_path), wait_weight=4.0, returned_weight=2.0, step_per_batch=1, **TINY)
+    config = ImitationConfig(
+        run_dir=str(tmp_path), wait_weight=4.0, returned_weight=2.0, step_aside_weight=3.0, step_per_batch=1, **TINY
+    )
     net = Trainer(config).net
     demo = held_out(1)[0]
     demo.labels[: demo.length - 1 : 2, 0] = 0  # agent 0 told to wait at every other tick before its goal
     demo.returned = np.zeros(demo.labels.shape, dtype=bool)
     demo.returned[::4, 0] = True
+    t, i = np.argwhere(~demo.off_goal())[0]
+    demo.labels[t, i] = 2  # an agent on its goal told to make way
     waits = demo.wait_mask()
     assert waits[:, 0].sum() > 0 and (waits & demo.returned).any()
     ce = per_tick_cross_entropy(net, demo)
     w = np.ones(demo.labels.shape)
     w[demo.returned] = 2.0
     w[waits] = 4.0
+    w[demo.step_aside_mask()] = 3.0
+    assert demo.step_aside_mask().any()
     stats = train_batch(net, torch.optim.SGD(net.parameters(), lr=0.0), [demo], config)
     assert stats["ce"] == pytest.approx(float((ce * w).sum() / w.sum()), rel=1e-4)
     assert stats["wait_count"] == int(waits.sum())
+    assert stats["step_aside_count"] == int(demo.step_aside_mask().sum())
 
 
 def test_a_resumed_run_gets_the_new_metric_columns(tmp_path):

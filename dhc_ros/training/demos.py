@@ -67,12 +67,19 @@ class Demo:
     def returned_mask(self) -> np.ndarray:
         return self.returned if self.returned is not None else np.zeros(self.labels.shape, dtype=bool)
 
-    def wait_mask(self) -> np.ndarray:
-        """`(T, n)`: labelled stay while off the goal. The heuristic channels are all 0 at the centre
-        only on the goal (every other reachable cell has a neighbour one step nearer)."""
+    def off_goal(self) -> np.ndarray:
+        """`(T, n)`. The heuristic channels are all 0 at the centre only on the goal (every other
+        reachable cell has a neighbour one step nearer)."""
         c = self.obs.shape[-1] // 2
-        off_goal = self.obs[:, :, 2:6, c, c].any(axis=2)
-        return off_goal & (self.labels == 0)
+        return self.obs[:, :, 2:6, c, c].any(axis=2)
+
+    def wait_mask(self) -> np.ndarray:
+        """`(T, n)`: labelled stay while off the goal."""
+        return self.off_goal() & (self.labels == 0)
+
+    def step_aside_mask(self) -> np.ndarray:
+        """`(T, n)`: labelled a move while on the goal (making way for another agent)."""
+        return ~self.off_goal() & (self.labels > 0)
 
     @property
     def length(self) -> int:

@@ -92,6 +92,11 @@ class ImitationConfig:
         "DAgger labels, and the policy almost never takes them); 1: weighted like every other tick. Combined "
         "with the weights above, a tick takes the largest",
     )
+    step_aside_weight: float = _f(
+        1.0,
+        "cross-entropy weight of an agent-tick labelled a move while the agent is on its goal (a parked agent "
+        "making way, which the policy often refuses); 1: weighted like every other tick",
+    )
     batch_agents: int = _f(32, "agents per batch (episodes are added until this many)")
     chunk: int = _f(16, "ticks per gradient step (truncated BPTT length)")
     step_per_batch: int = _f(
@@ -202,6 +207,7 @@ METRIC_FIELDS = [
     "blocked_accuracy",
     "returned_accuracy",
     "wait_accuracy",
+    "step_aside_accuracy",
     "lr",
     "max_agents",
     "dagger_share",
@@ -213,8 +219,8 @@ METRIC_FIELDS = [
 
 
 # agent-ticks with their own weight and accuracy column: right after a block, back on a recent
-# cell, told to wait off the goal
-MARKED_TICKS = ("blocked", "returned", "wait")
+# cell, told to wait off the goal, told to leave the goal
+MARKED_TICKS = ("blocked", "returned", "wait", "step_aside")
 
 # --------------------------------------------------------------------------- batches
 
@@ -231,18 +237,25 @@ def block_mask(masks: list[np.ndarray]) -> np.ndarray:
     return out
 
 
+def marked_ticks(demo: Demo) -> dict[str, np.ndarray]:
+    """`MARKED_TICKS` -> `(T, n)` bool of `demo`."""
+    return {
+        "blocked": demo.blocked_mask(),
+        "returned": demo.returned_mask(),
+        "wait": demo.wait_mask(),
+        "step_aside": demo.step_aside_mask(),
+    }
+
+
 def tick_weights(demo: Demo, config: ImitationConfig) -> np.ndarray:
-    """`(T, n)` cross-entropy weight of each agent-tick of `demo`."""
+    """`(T, n)` cross-entropy weight of each agent-tick of `demo`: a marked tick its mark's weight,
+    the largest where it has several."""
     w = np.ones(demo.labels.shape, dtype=np.float32)
-    marks = [
-        (demo.blocked_mask(), config.blocked_weight),
-        (demo.returned_mask(), config.returned_weight),
-        (demo.wait_mask(), config.wait_weight),
-    ]
-    marked = np.zeros(demo.labels.shape, dtype=bool)
-    for mask, weight in marks:
-        w[mask] = np.where(marked[mask], np.maximum(w[mask], weight), weight)
-        marked |= mask
+    any_mark = np.zeros(demo.labels.shape, dtype=bool)
+    for k, mask in marked_ticks(demo).items():
+        weight = getattr(config, f"{k}_weight")
+        w[mask] = np.where(any_mark[mask], np.maximum(w[mask], weight), weight)
+        any_mark |= mask
     return w
 
 
@@ -253,9 +266,7 @@ def train_batch(
     `config.step_per_batch`). Returns mean metrics."""
     per_batch = bool(config.step_per_batch)
     device = next(net.parameters()).device
-    blocked = [d.blocked_mask() for d in demos]
-    returned = [d.returned_mask() for d in demos]
-    waits = [d.wait_mask() for d in demos]
+    marks = [marked_ticks(d) for d in demos]
     weights = [tick_weights(d, config) for d in demos]
     labelled = sum(float(w[d.labels != NO_LABEL].sum()) for d, w in zip(demos, weights, strict=True))
     td_labelled = sum(int(((d.labels != NO_LABEL) & np.isfinite(d.returns)).sum()) for d in demos)
@@ -272,7 +283,8 @@ def train_batch(
         ce_sum = td_sum = torch.zeros(())
         count = correct = td_count = weight_sum = 0
         for t in range(start, stop):
-            obs, masks, labels, rets, blk, ret_mark, wait, wt = [], [], [], [], [], [], [], []
+            obs, masks, labels, rets, wt = [], [], [], [], []
+            marked = {k: [] for k in MARKED_TICKS}
             for i in active:
                 d = demos[i]
                 tt = min(t, d.length - 1)  # an episode that ended repeats its last tick, unlabelled
@@ -280,9 +292,8 @@ def train_batch(
                 masks.append(d.comm[tt])
                 labels.append(d.labels[tt] if t < d.length else np.full(d.num_agents, NO_LABEL))
                 rets.append(d.returns[tt] if t < d.length else np.full(d.num_agents, np.nan, np.float32))
-                blk.append(blocked[i][tt])
-                ret_mark.append(returned[i][tt])
-                wait.append(waits[i][tt])
+                for k in MARKED_TICKS:
+                    marked[k].append(marks[i][k][tt])
                 wt.append(weights[i][tt])
             x = torch.from_numpy(np.concatenate(obs).astype(np.float32)).to(device)
             q, h = net(x, h, torch.from_numpy(block_mask(masks)).to(device))
@@ -292,19 +303,16 @@ def train_batch(
             if valid.any():
                 qv, lv = q[valid], lab[valid]
                 vv = valid.cpu().numpy()
-                bv, rv, sv = np.concatenate(blk)[vv], np.concatenate(ret_mark)[vv], np.concatenate(wait)[vv]
                 wv = torch.from_numpy(np.concatenate(wt)[vv]).to(device)
                 ce_sum = ce_sum + (F.cross_entropy(qv, lv, reduction="none") * wv).sum()
                 weight_sum += float(wv.sum())
                 hit = (qv.argmax(-1) == lv).cpu().numpy()
                 correct += int(hit.sum())
                 count += int(valid.sum())
-                totals["blocked_correct"] += int(hit[bv].sum())
-                totals["blocked_count"] += int(bv.sum())
-                totals["returned_correct"] += int(hit[rv].sum())
-                totals["returned_count"] += int(rv.sum())
-                totals["wait_correct"] += int(hit[sv].sum())
-                totals["wait_count"] += int(sv.sum())
+                for k in MARKED_TICKS:
+                    m = np.concatenate(marked[k])[vv]
+                    totals[f"{k}_correct"] += int(hit[m].sum())
+                    totals[f"{k}_count"] += int(m.sum())
                 has_ret = torch.isfinite(ret[valid])
                 if has_ret.any():
                     q_demo = qv.gather(1, lv[:, None])[:, 0][has_ret]
@@ -347,12 +355,7 @@ def train_batch(
         "ce": ce_mean,
         "td": td_mean,
         "accuracy": totals["correct"] / c,
-        "blocked_correct": totals["blocked_correct"],
-        "blocked_count": totals["blocked_count"],
-        "returned_correct": totals["returned_correct"],
-        "returned_count": totals["returned_count"],
-        "wait_correct": totals["wait_correct"],
-        "wait_count": totals["wait_count"],
+        **{f"{k}_{v}": totals[f"{k}_{v}"] for k in MARKED_TICKS for v in ("correct", "count")},
         "samples": totals["count"],
         "steps": totals["steps"],
     }
