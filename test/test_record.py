@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from collections import Counter
@@ -239,3 +240,27 @@ def test_launch_view_drew_every_tick(recorded_run):
     assert "\x1b[" not in stdout  # no escape codes into a pipe
     assert f"episode 0 tick {len(trace) - 1}/{STEPS}" in stdout
     assert os.path.basename("run.mcap") in stdout  # the launcher says where the recording is
+
+
+def test_world_waiting_for_a_recorder_that_never_comes_starts_anyway(tmp_path):
+    """recorder:=true holds tick 0 for a while only: a recorder that died must not stop the run."""
+    agents = subprocess.Popen(
+        [sys.executable, "-m", "dhc_ros.agent_node", "--ids", "0-1"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    world = [sys.executable, "-m", "sim_world.world_node", "--ros-args", "-p", "random_seed:=2", "-p", "agents:=2"]
+    world += ["-p", "size:=8", "-p", "max_steps:=4", "-p", "join_timeout:=8.0", "-p", "progress:=false"]
+    world += ["-p", "recorder:=true"]
+    try:
+        out = subprocess.run(world, check=False, capture_output=True, text=True, timeout=120)
+    finally:
+        os.killpg(agents.pid, signal.SIGKILL)
+        agents.wait()
+    log = out.stdout + out.stderr
+    assert out.returncode == 0, log
+    assert "observers not all seen on /dhc/viz/agents, /dhc/viz/markers" in log, log
+    assert "starting anyway" in log and "not ready" not in log, log  # the agents did join
+    (result,) = [json.loads(line.split(" ", 1)[1]) for line in out.stdout.splitlines() if line.startswith("DHC_RESULT")]
+    assert result["steps"] == 4 or result["success"]
