@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -213,6 +214,32 @@ def test_recording_has_every_topic_and_tick(recorded_run):
     markers = by_topic[topics.VIZ_MARKERS]
     assert markers[0].markers[0].action == 3  # DELETEALL opens the episode
     assert len(by_topic[topics.VIZ_GOALS]) >= 1
+
+
+def test_an_independent_rosbag2_reader_decodes_the_recording(recorded_run):
+    """rosbags (its own MCAP storage plugin and CDR decoder, types built from the schemas in the file)
+    reads what ros2 bag would: every channel with the QoS it was offered, every message decoded."""
+    from rosbags.highlevel import AnyReader
+
+    def content(msg):  # a multi-array as plain values, whichever reader made it
+        return [(d.label, d.size) for d in msg.layout.dim], [float(v) for v in msg.data]
+
+    path = recorded_run[0]
+    compared = (topics.STATUS, topics.comm(0))
+    ours: dict[str, list] = {}
+    for ch, _, msg in _read(path):
+        ours.setdefault(ch.topic, []).append(content(msg) if ch.topic in compared else None)
+    theirs: dict[str, list] = {}
+    with AnyReader([Path(path)]) as reader:
+        qos_of = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+        for conn, _stamp, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            theirs.setdefault(conn.topic, []).append(content(msg) if conn.topic in compared else None)
+    assert {t: len(v) for t, v in theirs.items()} == {t: len(v) for t, v in ours.items()}
+    for t in compared:
+        assert theirs[t] == ours[t], t
+    assert all(qos_of[t] for t in ours), "a channel without offered_qos_profiles"
+    assert qos_of[topics.MAP][0].durability.name == "TRANSIENT_LOCAL"
 
 
 def test_render_the_recording(recorded_run):
