@@ -89,8 +89,9 @@ class ImitationConfig:
     wait_weight: float = _f(
         1.0,
         "cross-entropy weight of an agent-tick labelled stay while the agent is off its goal (about 1% of "
-        "DAgger labels, and the policy almost never takes them); 1: weighted like every other tick. Combined "
-        "with the weights above, a tick takes the largest",
+        "DAgger labels, and the policy almost never takes them; weighted 2 or 8 it learned to stand still where "
+        "waiting never ends: models/dhc_default.md); 1: weighted like every other tick. Combined with the "
+        "weights above, a tick takes the largest",
     )
     step_aside_weight: float = _f(
         1.0,
