@@ -97,6 +97,11 @@ def test_a_repeated_state_is_not_planned_again(tmp_path, monkeypatch):
     assert steps == 10 and not solved
     assert len(calls) == 1, "one plan for ten ticks in the same state"
     assert (demo.labels == demo.labels[0]).all(), "and the same labels every tick"
+    # it stayed every tick, so it differed exactly where the planner said move
+    assert (demo.chosen == 0).all()
+    np.testing.assert_array_equal(demo.differed_mask(), demo.labels > 0)
+    assert demo.differed_mask().any()
+    assert not expert_demo(inst, rng).differed_mask().any()
 
 
 class HeuristicPusher:
@@ -271,10 +276,16 @@ def test_wait_and_step_aside_masks_follow_the_goal_and_the_label():
     np.testing.assert_array_equal(demo.step_aside_mask(), on_goal)
 
 
-def test_wait_and_step_aside_ticks_are_weighted_and_counted(tmp_path):
+def test_marked_ticks_are_weighted_and_counted(tmp_path):
     torch.manual_seed(0)
     config = ImitationConfig(
-        run_dir=str(tmp_path), wait_weight=4.0, returned_weight=2.0, step_aside_weight=3.0, step_per_batch=1, **TINY
+        run_dir=str(tmp_path),
+        wait_weight=4.0,
+        returned_weight=2.0,
+        step_aside_weight=3.0,
+        differed_weight=5.0,
+        step_per_batch=1,
+        **TINY,
     )
     net = Trainer(config).net
     demo = held_out(1)[0]
@@ -291,10 +302,14 @@ def test_wait_and_step_aside_ticks_are_weighted_and_counted(tmp_path):
     w[waits] = 4.0
     w[demo.step_aside_mask()] = 3.0
     assert demo.step_aside_mask().any()
+    demo.chosen = demo.labels.copy()
+    demo.chosen[1, :] = (demo.labels[1, :] + 1) % 5  # tick 1: every agent chose otherwise
+    w[1, :] = np.maximum(w[1, :], 5.0)
     stats = train_batch(net, torch.optim.SGD(net.parameters(), lr=0.0), [demo], config)
     assert stats["ce"] == pytest.approx(float((ce * w).sum() / w.sum()), rel=1e-4)
     assert stats["wait_count"] == int(waits.sum())
     assert stats["step_aside_count"] == int(demo.step_aside_mask().sum())
+    assert stats["differed_count"] == demo.num_agents
 
 
 def test_a_resumed_run_gets_the_new_metric_columns(tmp_path):

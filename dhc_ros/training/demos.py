@@ -60,12 +60,19 @@ class Demo:
     source: str
     blocked: np.ndarray | None = None
     returned: np.ndarray | None = None
+    chosen: np.ndarray | None = None  # (T, n) the policy's greedy action, in DAgger rollouts
 
     def blocked_mask(self) -> np.ndarray:
         return self.blocked if self.blocked is not None else np.zeros(self.labels.shape, dtype=bool)
 
     def returned_mask(self) -> np.ndarray:
         return self.returned if self.returned is not None else np.zeros(self.labels.shape, dtype=bool)
+
+    def differed_mask(self) -> np.ndarray:
+        """`(T, n)`: the policy's greedy action was not the label (never in a planner's own plan)."""
+        if self.chosen is None:
+            return np.zeros(self.labels.shape, dtype=bool)
+        return (self.labels != NO_LABEL) & (self.chosen != self.labels)
 
     def off_goal(self) -> np.ndarray:
         """`(T, n)`. The heuristic channels are all 0 at the centre only on the goal (every other
@@ -215,7 +222,7 @@ def dagger_demo(
     n = instance.num_agents
     positions = instance.starts.copy()
     hidden = net.initial_hidden(n)
-    obs_l, comm_l, labels_l, blocked_l, returned_l = [], [], [], [], []
+    obs_l, comm_l, labels_l, blocked_l, returned_l, chosen_l = [], [], [], [], [], []
     history = collections.deque([positions], maxlen=RETURN_WINDOW)  # the latest last
     current: Plan | None = None
     offset = 0
@@ -254,6 +261,7 @@ def dagger_demo(
         comm = comm_mask(positions)
         q, hidden = net(torch.from_numpy(obs), hidden, torch.from_numpy(comm))
         act = greedy(q.numpy())
+        chosen_l.append(act)
         if epsilon > 0:
             explore = rng.random(n) < epsilon
             act = np.where(explore, rng.integers(0, 5, n), act)
@@ -297,6 +305,7 @@ def dagger_demo(
             "dagger",
             np.stack(blocked_l),
             np.stack(returned_l),
+            np.stack(chosen_l).astype(np.int64),
         ),
         solved,
         steps,

@@ -98,6 +98,11 @@ class ImitationConfig:
         "cross-entropy weight of an agent-tick labelled a move while the agent is on its goal (a parked agent "
         "making way, which the policy often refuses); 1: weighted like every other tick",
     )
+    differed_weight: float = _f(
+        1.0,
+        "cross-entropy weight of a DAgger agent-tick where the policy's greedy action was not the label "
+        "(about 6% of them); 1: weighted like every other tick",
+    )
     batch_agents: int = _f(32, "agents per batch (episodes are added until this many)")
     chunk: int = _f(16, "ticks per gradient step (truncated BPTT length)")
     step_per_batch: int = _f(
@@ -209,6 +214,7 @@ METRIC_FIELDS = [
     "returned_accuracy",
     "wait_accuracy",
     "step_aside_accuracy",
+    "differed_accuracy",
     "lr",
     "max_agents",
     "dagger_share",
@@ -220,8 +226,8 @@ METRIC_FIELDS = [
 
 
 # agent-ticks with their own weight and accuracy column: right after a block, back on a recent
-# cell, told to wait off the goal, told to leave the goal
-MARKED_TICKS = ("blocked", "returned", "wait", "step_aside")
+# cell, told to wait off the goal, told to leave the goal, where the rollout's policy chose otherwise
+MARKED_TICKS = ("blocked", "returned", "wait", "step_aside", "differed")
 
 # --------------------------------------------------------------------------- batches
 
@@ -245,6 +251,7 @@ def marked_ticks(demo: Demo) -> dict[str, np.ndarray]:
         "returned": demo.returned_mask(),
         "wait": demo.wait_mask(),
         "step_aside": demo.step_aside_mask(),
+        "differed": demo.differed_mask(),
     }
 
 
