@@ -19,6 +19,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Iterator
 from functools import partial
 
 import numpy as np
@@ -118,26 +119,27 @@ class WorldNode(Node):
 
     # ------------------------------------------------------------------ callbacks
 
-    def _observers_missing(self) -> list[str]:
-        missing = []
+    def _observers_missing(self) -> Iterator[str]:
+        """Lazily: while waiting, the first gap is enough (this runs per agent and poll)."""
         if self.pub_status.get_subscription_count() < self.observers:
-            missing.append(f"{self.observers} observer(s) of {topics.STATUS}")
+            yield f"{self.observers} observer(s) of {topics.STATUS}"
         if self.recorder:
-            pubs = [self.viz.pub_agents, self.viz.pub_markers]
-            missing += [p.topic_name for p in pubs if p.get_subscription_count() < 1]
+            for p in (self.viz.pub_agents, self.viz.pub_markers):
+                if p.get_subscription_count() < 1:
+                    yield p.topic_name
             # Each agent is one subscriber of its own sensing and inbox; the recorder is the second.
-            pubs = self.pub_sensing + self.pub_inbox
-            missing += [p.topic_name for p in pubs if p.get_subscription_count() < 2]
-        return missing
+            for p in self.pub_sensing + self.pub_inbox:
+                if p.get_subscription_count() < 2:
+                    yield p.topic_name
 
     def _observers_linked(self) -> bool:
         """Only until tick 0: an observer that leaves later must not make its agents look gone."""
         if not (self.observers or self.recorder):
             return True
-        missing = self._observers_missing()
-        if missing:
+        if next(self._observers_missing(), None) is not None:
             if time.monotonic() < self._observers_until:
                 return False
+            missing = list(self._observers_missing())
             shown = ", ".join(missing[:4]) + (f" and {len(missing) - 4} more" if len(missing) > 4 else "")
             self.get_logger().warning(f"observers not all seen on {shown}; starting anyway")
         self.observers, self.recorder = 0, False

@@ -28,6 +28,7 @@ from dhc_ros.terminal_view import render_frame
 from sim_world.instances import make_instance
 from sim_world.visualization import links, marker_array, pose_array
 from sim_world.world_core import WorldConfig, load_instances
+from sim_world.world_node import RESULT_PREFIX
 
 AGENTS, SIZE, SEED, STEPS = 3, 10, 1, 8
 
@@ -289,5 +290,9 @@ def test_world_waiting_for_a_recorder_that_never_comes_starts_anyway(tmp_path):
     assert out.returncode == 0, log
     assert "observers not all seen on /dhc/viz/agents, /dhc/viz/markers" in log, log
     assert "starting anyway" in log and "not ready" not in log, log  # the agents did join
-    (result,) = [json.loads(line.split(" ", 1)[1]) for line in out.stdout.splitlines() if line.startswith("DHC_RESULT")]
+    (result,) = [
+        json.loads(line.removeprefix(RESULT_PREFIX))
+        for line in out.stdout.splitlines()
+        if line.startswith(RESULT_PREFIX)
+    ]
     assert result["steps"] == 4 or result["success"]

@@ -51,7 +51,8 @@ class Demo:
     `blocked (T, n)` bool: at the tick before, the agent tried to move into another agent's cell
     and stayed; `returned (T, n)` bool: the agent, off its goal, just moved back onto a cell it
     stood on in the `RETURN_WINDOW` ticks before (an oscillation: A-B-A, or A-A-B-A when it
-    pushed once in between). None: never, as in a planner's own plan."""
+    pushed once in between); `chosen (T, n)` int64: the rollout policy's greedy action. None:
+    never, as in a planner's own plan."""
 
     obs: np.ndarray
     comm: np.ndarray
@@ -60,7 +61,7 @@ class Demo:
     source: str
     blocked: np.ndarray | None = None
     returned: np.ndarray | None = None
-    chosen: np.ndarray | None = None  # (T, n) the policy's greedy action, in DAgger rollouts
+    chosen: np.ndarray | None = None
 
     def blocked_mask(self) -> np.ndarray:
         return self.blocked if self.blocked is not None else np.zeros(self.labels.shape, dtype=bool)

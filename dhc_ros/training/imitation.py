@@ -225,9 +225,16 @@ METRIC_FIELDS = [
 ]
 
 
-# agent-ticks with their own weight and accuracy column: right after a block, back on a recent
-# cell, told to wait off the goal, told to leave the goal, where the rollout's policy chose otherwise
-MARKED_TICKS = ("blocked", "returned", "wait", "step_aside", "differed")
+# agent-ticks with their own weight (`<name>_weight`) and accuracy column: right after a block, back
+# on a recent cell, told to wait off the goal, told to leave the goal, where the rollout's policy
+# chose otherwise
+MARKED_TICKS = {
+    "blocked": Demo.blocked_mask,
+    "returned": Demo.returned_mask,
+    "wait": Demo.wait_mask,
+    "step_aside": Demo.step_aside_mask,
+    "differed": Demo.differed_mask,
+}
 
 # --------------------------------------------------------------------------- batches
 
@@ -245,22 +252,16 @@ def block_mask(masks: list[np.ndarray]) -> np.ndarray:
 
 
 def marked_ticks(demo: Demo) -> dict[str, np.ndarray]:
-    """`MARKED_TICKS` -> `(T, n)` bool of `demo`."""
-    return {
-        "blocked": demo.blocked_mask(),
-        "returned": demo.returned_mask(),
-        "wait": demo.wait_mask(),
-        "step_aside": demo.step_aside_mask(),
-        "differed": demo.differed_mask(),
-    }
+    """`MARKED_TICKS` name -> `(T, n)` bool of `demo`."""
+    return {k: mask(demo) for k, mask in MARKED_TICKS.items()}
 
 
-def tick_weights(demo: Demo, config: ImitationConfig) -> np.ndarray:
+def tick_weights(demo: Demo, config: ImitationConfig, marks: dict[str, np.ndarray] | None = None) -> np.ndarray:
     """`(T, n)` cross-entropy weight of each agent-tick of `demo`: a marked tick its mark's weight,
-    the largest where it has several."""
+    the largest where it has several. `marks`: `marked_ticks(demo)` when the caller has it."""
     w = np.ones(demo.labels.shape, dtype=np.float32)
     any_mark = np.zeros(demo.labels.shape, dtype=bool)
-    for k, mask in marked_ticks(demo).items():
+    for k, mask in (marks or marked_ticks(demo)).items():
         weight = getattr(config, f"{k}_weight")
         w[mask] = np.where(any_mark[mask], np.maximum(w[mask], weight), weight)
         any_mark |= mask
@@ -275,7 +276,7 @@ def train_batch(
     per_batch = bool(config.step_per_batch)
     device = next(net.parameters()).device
     marks = [marked_ticks(d) for d in demos]
-    weights = [tick_weights(d, config) for d in demos]
+    weights = [tick_weights(d, config, m) for d, m in zip(demos, marks, strict=True)]
     labelled = sum(float(w[d.labels != NO_LABEL].sum()) for d, w in zip(demos, weights, strict=True))
     td_labelled = sum(int(((d.labels != NO_LABEL) & np.isfinite(d.returns)).sum()) for d in demos)
     if per_batch:
