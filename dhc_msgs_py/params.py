@@ -2,8 +2,9 @@
 
 Each field has a default and `metadata={"help": ...}`; `declare` turns the fields into
 ROS parameters with that text as their description, `add_arguments` into argparse
-flags, and `to_ros_args` writes a config back as `-p name:=value` for a child process.
-Only bool, int, float and str fields are used, so ROS types map one to one.
+flags, and `to_ros_args` writes a config back as `-p name:=value` for a child process, and
+`describe` lists them for a node's `--help`. Only bool, int, float and str fields are used,
+so ROS types map one to one.
 """
 
 from __future__ import annotations
@@ -28,6 +29,29 @@ def _kind(f: dataclasses.Field):
     return kind
 
 
+def argparse_help(text: str) -> str:
+    """argparse reads help text as a %-format (for %(default)s): a literal '%' would crash `--help`."""
+    return text.replace("%", "%%")
+
+
+def _default(f: dataclasses.Field):
+    return f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+
+
+def describe(*sources) -> str:
+    """`-p name:=default  help` lines for a node's `--help`, from config dataclasses and
+    `(name, default, help)` tuples of parameters a node declares on its own."""
+    rows: list[tuple[str, str]] = []
+    for source in sources:
+        if isinstance(source, tuple):
+            name, default, text = source
+            rows.append((f"{name}:={_ros_text(default)}", text))
+        else:
+            rows += [(f"{f.name}:={_ros_text(_default(f))}", f.metadata.get("help", "")) for f in _fields(source)]
+    width = max(len(left) for left, _ in rows)
+    return "\n".join(f"  -p {left.ljust(width)}  {text}" for left, text in rows)
+
+
 def declare(node, cls: type[T]) -> T:
     """Declare every field of `cls` as a parameter of `node` and return the values read."""
     from rcl_interfaces.msg import ParameterDescriptor
@@ -35,9 +59,8 @@ def declare(node, cls: type[T]) -> T:
     values: dict[str, Any] = {}
     for f in _fields(cls):
         kind = _kind(f)
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         desc = ParameterDescriptor(description=f.metadata.get("help", ""))
-        value = node.declare_parameter(f.name, default, desc).value
+        value = node.declare_parameter(f.name, _default(f), desc).value
         if kind is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)  # `-p x:=1` arrives as an integer
         if not isinstance(value, kind):
@@ -54,7 +77,8 @@ def add_arguments(parser: argparse.ArgumentParser, cls, prefix: str = "", skip: 
         kind = _kind(f)
         flag = "--" + prefix + f.name.replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else None
-        help_text = f.metadata.get("help", "")  # callers use ArgumentDefaultsHelpFormatter for the default
+        # callers use ArgumentDefaultsHelpFormatter for the default
+        help_text = argparse_help(f.metadata.get("help", ""))
         if kind is bool:
             parser.add_argument(
                 flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_text
@@ -73,14 +97,15 @@ def to_ros_args(config) -> list[str]:
     """`["-p", "name:=value", ...]` for every field (strings quoted so YAML keeps them strings)."""
     out: list[str] = []
     for f in _fields(type(config)):
-        value = getattr(config, f.name)
-        if isinstance(value, bool):
-            text = "true" if value else "false"
-        elif isinstance(value, str):
-            text = "'" + value.replace("'", "''") + "'"
-        elif isinstance(value, float):
-            text = repr(value)
-        else:
-            text = str(value)
-        out += ["-p", f"{f.name}:={text}"]
+        out += ["-p", f"{f.name}:={_ros_text(getattr(config, f.name))}"]
     return out
+
+
+def _ros_text(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return "'" + value.replace("'", "''") + "'"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)

@@ -45,6 +45,9 @@ LINK_IDLE_S = 1.0  # ... once linked: only a lost link (a world gone) is left to
 # Tick topics: no default QoS event handlers (each would be one more entity for the executor).
 QUIET_PUB = PublisherEventCallbacks(use_default_callbacks=False)
 QUIET_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
+# The node's own parameters beside AgentConfig's, one tuple each so `--help` lists what is declared.
+AGENT_ID = ("agent_id", -1, "this agent's id, 0..n-1 (read-only; --ids sets it per hosted node)")
+CHECKPOINT = ("checkpoint", "", "checkpoint file ('' = untrained network, seed 0); settable while running")
 _policy_cache: dict[str, DHCPolicy] = {}  # agents hosted in one process share one loaded network
 
 
@@ -69,14 +72,13 @@ class AgentNode(Node):
         overrides = [Parameter("agent_id", value=agent_id)] if agent_id is not None else None
         name = f"dhc_agent_{agent_id if agent_id is not None else _agent_id_from_args()}"
         super().__init__(name, parameter_overrides=overrides, **node_kwargs)
-        self.agent_id = self.declare_parameter(
-            "agent_id", -1, ParameterDescriptor(description="this agent's id, 0..n-1", read_only=True)
-        ).value
+        name, default, text = AGENT_ID
+        desc = ParameterDescriptor(description=text, read_only=True)
+        self.agent_id = self.declare_parameter(name, default, desc).value
         if not isinstance(self.agent_id, int) or self.agent_id < 0:
             raise ValueError(f"parameter agent_id must be an integer >= 0, got {self.agent_id!r}")
-        self.checkpoint = self.declare_parameter(
-            "checkpoint", "", ParameterDescriptor(description="checkpoint file ('' = untrained network, seed 0)")
-        ).value
+        name, default, text = CHECKPOINT
+        self.checkpoint = self.declare_parameter(name, default, ParameterDescriptor(description=text)).value
         config = params.declare(self, AgentConfig)
         # Before any topic exists: a bad checkpoint must never take part in an episode.
         policy = load_policy(self.checkpoint)
@@ -303,7 +305,14 @@ def main(args=None) -> int:
     torch.set_num_threads(1)  # many agents share two cores; intra-op threads only fight each other
     argv = sys.argv if args is None else args
     non_ros = rclpy.utilities.remove_ros_args(argv)[1:]
-    parser = argparse.ArgumentParser(prog="dhc-agent", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="dhc-agent",
+        usage="dhc-agent [-h] [--ids IDS] --ros-args -p name:=value ...",
+        description=__doc__.split("\n\n")[0],
+        epilog="ROS parameters (dhc-agent --ros-args -p name:=value ...):\n"
+        + params.describe(AGENT_ID, CHECKPOINT, AgentConfig),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--ids", help="host several agents in this process, e.g. 0-7 (default: -p agent_id)")
     ns = parser.parse_args(non_ros)
     rclpy.init(args=argv)  # installs rclpy's SIGINT/SIGTERM handlers: they shut the context down

@@ -14,6 +14,7 @@ ran (solved or not), 2 on a bad configuration.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import os
@@ -45,6 +46,11 @@ QUIET_PUB = PublisherEventCallbacks(use_default_callbacks=False)
 QUIET_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
 
 RESULT_PREFIX = "DHC_RESULT "  # machine-readable line per episode on stdout (no trace)
+
+# The node's own parameters beside WorldConfig's (the core never sees them): one tuple each, so
+# the declaration and `--help` cannot disagree.
+OBSERVERS = ("observers", 0, "status subscribers (a recorder, a viewer) to wait for before tick 0")
+RECORDER = ("recorder", False, "hold tick 0 until a subscriber beyond the agents is on every tick topic")
 
 
 class WorldNode(Node):
@@ -98,24 +104,20 @@ class WorldNode(Node):
         self.finished = False
         # Observers (dhc-launch --record / --view) must see tick 0, but only the agents may stop a run:
         # they are waited for at most half the join timeout, then the run starts without them.
-        self.observers = self.declare_parameter(
-            "observers",
-            0,
-            ParameterDescriptor(description="status subscribers (a recorder, a viewer) to wait for before tick 0"),
-        ).value
+        self.observers = self._declare(OBSERVERS)
         # A recorder subscribes to every topic, and each of its subscriptions is matched on its own:
         # seeing it on the status alone does not mean the first inbox samples would reach it.
-        self.recorder = self.declare_parameter(
-            "recorder",
-            False,
-            ParameterDescriptor(description="hold tick 0 until a subscriber beyond the agents is on every tick topic"),
-        ).value
+        self.recorder = self._declare(RECORDER)
         self._observers_until = time.monotonic() + min(30.0, self.config.join_timeout / 2)
         self.get_logger().info(
             f"{len(instances)} instance(s), {n} agents, step limit {self.config.max_steps}; waiting for agents"
         )
         self._emit(self.core.start(time.monotonic()))
         self.timer = self.create_timer(0.02, self._on_timer)
+
+    def _declare(self, param: tuple[str, object, str]):
+        name, default, text = param
+        return self.declare_parameter(name, default, ParameterDescriptor(description=text)).value
 
     # ------------------------------------------------------------------ callbacks
 
@@ -263,7 +265,21 @@ class WorldNode(Node):
         print(f"results written to {self.config.result_path}", flush=True)
 
 
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    """The command line outside `--ros-args`: only `--help`, which lists the ROS parameters."""
+    parser = argparse.ArgumentParser(
+        prog="dhc-world",
+        usage="dhc-world [-h] --ros-args -p name:=value ...",
+        description=__doc__.split("\n\n")[0],
+        epilog="ROS parameters (dhc-world --ros-args -p name:=value ...):\n"
+        + params.describe(WorldConfig, OBSERVERS, RECORDER),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    return parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
+
+
 def main(args=None) -> int:
+    parse_args(sys.argv if args is None else args)  # exits on --help or an unknown argument
     setup_ros_env()
     rclpy.init(args=args)
     node = None

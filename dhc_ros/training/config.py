@@ -16,6 +16,7 @@ import os
 import typing
 from typing import Any
 
+from dhc_msgs_py.params import argparse_help
 from dhc_ros.network import NetConfig
 
 
@@ -310,7 +311,7 @@ def add_config_flags(parser: argparse.ArgumentParser) -> None:
         if meta["min"] is not None or meta["max"] is not None:
             rng = f" [{'' if meta['min'] is None else meta['min']}..{'' if meta['max'] is None else meta['max']}]"
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        helptext = f"{meta['help']}{rng} (default {default!r})".replace("%", "%%")
+        helptext = argparse_help(f"{meta['help']}{rng} (default {default!r})")
         kwargs: dict[str, Any] = {"dest": name, "default": argparse.SUPPRESS, "help": helptext}
         if kind is bool:
             kwargs.update(type=_str2bool, metavar="BOOL")

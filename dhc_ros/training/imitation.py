@@ -43,6 +43,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from dhc_msgs_py.params import argparse_help
 from dhc_ros.checkpoint import load_checkpoint, read_checkpoint_file, save_checkpoint
 from dhc_ros.network import DHCNet, NetConfig
 from dhc_ros.policy import DHCPolicy
@@ -845,7 +846,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[ImitationConfig, bool]:
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from latest.pt")
     p.add_argument("--config", metavar="FILE", help="YAML or JSON file of config fields (flags override it)")
     for f in dataclasses.fields(ImitationConfig):
-        p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None, help=f.metadata["help"])
+        text = argparse_help(f"{f.metadata['help']} (default {f.default!r})")
+        p.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None, help=text)
     args = p.parse_args(argv)
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(ImitationConfig)}
     given = {k: v for k, v in given.items() if v is not None}
