@@ -298,7 +298,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, InstanceError) as err:
         print(f"dhc-launch: {err}", file=sys.stderr)
         return 2
+    # SIGINT too, as `ros2 launch` does: a launcher started from a script (`dhc-launch &`) inherits an
+    # ignored SIGINT, and `kill -INT` would otherwise do nothing while the whole run goes on.
     signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
     print(
         f"dhc-launch: world + {launch.num_agents} agents "
         f"({'one process' if ns.single_process else 'one process each'}), {describe_env(launch.env)}, "

@@ -176,14 +176,14 @@ def test_garbage_on_topics_is_dropped_counted_and_harmless(tmp_path, ros_context
 def test_sigint_of_launch_leaves_no_process(tmp_path):
     cmd = [PY, "-m", "dhc_ros.launch", "--random-seed", "1", "--agents", "3", "--size", "12"]
     cmd += ["--max-steps", "500", "--tick-rate", "5", "--log-dir", str(tmp_path)]
-    # As from a terminal: a runner started in the background (bash `cmd &`) ignores SIGINT, and an
-    # ignored signal is inherited, so Python would never raise KeyboardInterrupt in dhc-launch.
+    # As from a script's background job (bash `cmd &`), which starts with SIGINT ignored: dhc-launch
+    # still stops on it, as `ros2 launch` does.
     proc = subprocess.Popen(
         cmd,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # noqa: PLW1509 (one call, no locks)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),  # noqa: PLW1509 (one call, no locks)
     )
     try:
         _wait_for_tick(str(tmp_path / "world.log"), 2)
