@@ -52,6 +52,26 @@ def describe(*sources) -> str:
     return "\n".join(f"  -p {left.ljust(width)}  {text}" for left, text in rows)
 
 
+def node_parser(prog: str, doc: str, *sources, options: str = "") -> argparse.ArgumentParser:
+    """The parser of a node's command line outside `--ros-args`, whose `--help` lists the ROS
+    parameters of `sources` (as `describe`); `options` names the node's own flags in the usage."""
+    return argparse.ArgumentParser(
+        prog=prog,
+        usage=f"{prog} [-h]{options} --ros-args -p name:=value ...",
+        description=doc.split("\n\n", maxsplit=1)[0],
+        epilog=f"ROS parameters ({prog} --ros-args -p name:=value ...):\n" + describe(*sources),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+
+
+def declare_one(node, param: tuple[str, Any, str], **descriptor):
+    """Declare one `(name, default, help)` parameter (the form `describe` lists) and return its value."""
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    name, default, text = param
+    return node.declare_parameter(name, default, ParameterDescriptor(description=text, **descriptor)).value
+
+
 def declare(node, cls: type[T]) -> T:
     """Declare every field of `cls` as a parameter of `node` and return the values read."""
     from rcl_interfaces.msg import ParameterDescriptor

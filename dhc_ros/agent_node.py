@@ -16,7 +16,6 @@ episode.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -24,7 +23,7 @@ import time
 import numpy as np
 import rclpy
 from nav_msgs.msg import OccupancyGrid
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -72,13 +71,10 @@ class AgentNode(Node):
         overrides = [Parameter("agent_id", value=agent_id)] if agent_id is not None else None
         name = f"dhc_agent_{agent_id if agent_id is not None else _agent_id_from_args()}"
         super().__init__(name, parameter_overrides=overrides, **node_kwargs)
-        name, default, text = AGENT_ID
-        desc = ParameterDescriptor(description=text, read_only=True)
-        self.agent_id = self.declare_parameter(name, default, desc).value
+        self.agent_id = params.declare_one(self, AGENT_ID, read_only=True)
         if not isinstance(self.agent_id, int) or self.agent_id < 0:
             raise ValueError(f"parameter agent_id must be an integer >= 0, got {self.agent_id!r}")
-        name, default, text = CHECKPOINT
-        self.checkpoint = self.declare_parameter(name, default, ParameterDescriptor(description=text)).value
+        self.checkpoint = params.declare_one(self, CHECKPOINT)
         config = params.declare(self, AgentConfig)
         # Before any topic exists: a bad checkpoint must never take part in an episode.
         policy = load_policy(self.checkpoint)
@@ -299,22 +295,14 @@ def parse_ids(text: str) -> list[int]:
 
 
 def main(args=None) -> int:
+    argv = sys.argv if args is None else args
+    parser = params.node_parser("dhc-agent", __doc__, AGENT_ID, CHECKPOINT, AgentConfig, options=" [--ids IDS]")
+    parser.add_argument("--ids", help="host several agents in this process, e.g. 0-7 (default: -p agent_id)")
+    ns = parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
     setup_ros_env()
     import torch
 
     torch.set_num_threads(1)  # many agents share two cores; intra-op threads only fight each other
-    argv = sys.argv if args is None else args
-    non_ros = rclpy.utilities.remove_ros_args(argv)[1:]
-    parser = argparse.ArgumentParser(
-        prog="dhc-agent",
-        usage="dhc-agent [-h] [--ids IDS] --ros-args -p name:=value ...",
-        description=__doc__.split("\n\n")[0],
-        epilog="ROS parameters (dhc-agent --ros-args -p name:=value ...):\n"
-        + params.describe(AGENT_ID, CHECKPOINT, AgentConfig),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("--ids", help="host several agents in this process, e.g. 0-7 (default: -p agent_id)")
-    ns = parser.parse_args(non_ros)
     rclpy.init(args=argv)  # installs rclpy's SIGINT/SIGTERM handlers: they shut the context down
     nodes: list[AgentNode] = []
     code = 0

@@ -26,7 +26,6 @@ from functools import partial
 import numpy as np
 import rclpy
 from nav_msgs.msg import OccupancyGrid
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -104,20 +103,16 @@ class WorldNode(Node):
         self.finished = False
         # Observers (dhc-launch --record / --view) must see tick 0, but only the agents may stop a run:
         # they are waited for at most half the join timeout, then the run starts without them.
-        self.observers = self._declare(OBSERVERS)
+        self.observers = params.declare_one(self, OBSERVERS)
         # A recorder subscribes to every topic, and each of its subscriptions is matched on its own:
         # seeing it on the status alone does not mean the first inbox samples would reach it.
-        self.recorder = self._declare(RECORDER)
+        self.recorder = params.declare_one(self, RECORDER)
         self._observers_until = time.monotonic() + min(30.0, self.config.join_timeout / 2)
         self.get_logger().info(
             f"{len(instances)} instance(s), {n} agents, step limit {self.config.max_steps}; waiting for agents"
         )
         self._emit(self.core.start(time.monotonic()))
         self.timer = self.create_timer(0.02, self._on_timer)
-
-    def _declare(self, param: tuple[str, object, str]):
-        name, default, text = param
-        return self.declare_parameter(name, default, ParameterDescriptor(description=text)).value
 
     # ------------------------------------------------------------------ callbacks
 
@@ -267,14 +262,7 @@ class WorldNode(Node):
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     """The command line outside `--ros-args`: only `--help`, which lists the ROS parameters."""
-    parser = argparse.ArgumentParser(
-        prog="dhc-world",
-        usage="dhc-world [-h] --ros-args -p name:=value ...",
-        description=__doc__.split("\n\n")[0],
-        epilog="ROS parameters (dhc-world --ros-args -p name:=value ...):\n"
-        + params.describe(WorldConfig, OBSERVERS, RECORDER),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    parser = params.node_parser("dhc-world", __doc__, WorldConfig, OBSERVERS, RECORDER)
     return parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
 
 
