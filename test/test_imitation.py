@@ -386,6 +386,39 @@ def test_snapshots_are_kept_and_average(tmp_path):
     assert load_checkpoint(out).metadata["updates"] == final
 
 
+def test_the_weight_average_follows_polyak_averaging(tmp_path):
+    trainer = Trainer(ImitationConfig(run_dir=str(tmp_path), ema_decay=0.5, **TINY))
+    start = {k: v.clone() for k, v in trainer.net.state_dict().items()}
+    assert all(torch.equal(a, start[k]) for k, a in trainer.ema.state_dict().items()), "starts at the weights"
+    with torch.no_grad():
+        for p in trainer.net.parameters():
+            p.add_(1.0)
+    trainer.update_ema(1)  # halfway to the new weights
+    trainer.update_ema(2)  # two steps at once: 1 - 0.5**2 of the rest of the way
+    for k, e in trainer.ema.state_dict().items():
+        if e.is_floating_point() and k in dict(trainer.net.named_parameters()):
+            torch.testing.assert_close(e, start[k] + 0.5 + 0.75 * 0.5)
+    with pytest.raises(ValueError, match="ema_decay must be in"):
+        ImitationConfig(run_dir=str(tmp_path), ema_decay=1.0)
+
+
+def test_snapshots_hold_the_weight_average_and_a_resume_restores_it(tmp_path):
+    run = tmp_path / "run"
+    config = ImitationConfig(run_dir=str(run), max_updates=6, snapshot_seconds=1e-9, ema_decay=0.9, **TINY)
+    trainer = Trainer(config)
+    trainer.run(eval_sets={})
+    last = sorted(os.listdir(run / "snapshots"))[-1]
+    snap = load_checkpoint(run / "snapshots" / last)
+    assert snap.metadata["weights"] == "exponential moving average, decay 0.9"
+    ema, net = trainer.ema.state_dict(), trainer.net.state_dict()
+    assert all(torch.equal(v, ema[k]) for k, v in snap.net.state_dict().items())
+    assert not all(torch.equal(v, net[k]) for k, v in snap.net.state_dict().items()), "not the trained weights"
+    again, _ = parse_args(["--resume", str(run)])
+    resumed = Trainer(again, resume=True)
+    assert all(torch.equal(v, ema[k]) for k, v in resumed.ema.state_dict().items())
+    assert all(torch.equal(v, net[k]) for k, v in resumed.net.state_dict().items())
+
+
 def test_ray_workers_make_the_demonstrations(tmp_path):
     """With workers, planning and DAgger rollouts happen in Ray actors driven by current weights."""
     settings = {**TINY, "dagger_start": -1, "dagger_ramp_updates": 1, "dagger_frac": 0.5, "worker_ticks": 400}

@@ -44,7 +44,7 @@ import torch
 from torch.nn import functional as F
 
 from dhc_msgs_py.params import argparse_help
-from dhc_ros.checkpoint import load_checkpoint, read_checkpoint_file, save_checkpoint
+from dhc_ros.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_file, save_checkpoint
 from dhc_ros.network import DHCNet, NetConfig
 from dhc_ros.policy import DHCPolicy
 from dhc_ros.runner import run_episode
@@ -103,6 +103,12 @@ class ImitationConfig:
         1.0,
         "cross-entropy weight of a DAgger agent-tick where the policy's greedy action was not the label "
         "(about 6% of them); 1: weighted like every other tick",
+    )
+    ema_decay: float = _f(
+        0.0,
+        "keep an exponential moving average of the weights, moved this far toward the trained ones' by "
+        "(1 - decay) each update (0.98: about the last 50 updates); snapshots, evaluations and best.pt "
+        "hold the average, the optimizer and DAgger rollouts use the trained weights; 0: off",
     )
     batch_agents: int = _f(32, "agents per batch (episodes are added until this many)")
     chunk: int = _f(16, "ticks per gradient step (truncated BPTT length)")
@@ -181,6 +187,8 @@ class ImitationConfig:
     def __post_init__(self):
         if self.dagger_resolve_blocks not in (0, 1, 2, 3):
             raise ConfigError(f"dagger_resolve_blocks must be 0, 1, 2 or 3, got {self.dagger_resolve_blocks!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ConfigError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.dagger_rule_memory < 0:
             raise ConfigError(f"dagger_rule_memory must be 0 or more ticks, got {self.dagger_rule_memory!r}")
 
@@ -524,10 +532,13 @@ class Trainer:
         self.device = pick_device(config.device)
         self.net = DHCNet(config.net_config()).to(self.device)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=config.lr)
+        self.ema: DHCNet | None = None
         if resume:
             self._restore()
         elif config.init_from:
             self._init_from(config.init_from)
+        if config.ema_decay > 0 and self.ema is None:  # a new run, or one that turns the average on
+            self.ema = self._copy_for_ema(self.net.state_dict())
         key = eval_key(config)
         if self.counters.get("eval_key") != key:
             if self.counters["best_score"] >= 0:
@@ -642,6 +653,31 @@ class Trainer:
             agents += d.num_agents
         return chosen
 
+    # ---- weight averaging
+
+    def _copy_for_ema(self, state: dict) -> DHCNet:
+        ema = DHCNet(self.config.net_config()).to(self.device)
+        ema.load_state_dict(state)
+        ema.eval()
+        ema.requires_grad_(False)
+        return ema
+
+    def update_ema(self, steps: int = 1) -> None:
+        """ema <- decay^steps * ema + (1 - decay^steps) * weights: Polyak averaging of the trained
+        weights, as if it had run after each of the batch's `steps` optimizer steps."""
+        if self.ema is None or steps <= 0:
+            return
+        with torch.no_grad():
+            for e, w in zip(self.ema.state_dict().values(), self.net.state_dict().values(), strict=True):
+                if e.is_floating_point():
+                    e.lerp_(w, 1.0 - self.config.ema_decay**steps)
+                else:
+                    e.copy_(w)
+
+    def shipped_net(self) -> DHCNet:
+        """The weights a snapshot, an evaluation or best.pt holds: the average when there is one."""
+        return self.ema if self.ema is not None else self.net
+
     # ---- checkpoints
 
     def _metadata(self) -> dict:
@@ -656,6 +692,11 @@ class Trainer:
             "run_dir": c.run_dir,
             "eval": {str(k): list(v) for k, v in self.best_figures.items()},
             "eval_on": self.counters.get("eval_key", ""),
+            **(
+                {"weights": f"exponential moving average, decay {self.config.ema_decay}"}
+                if self.ema is not None
+                else {}
+            ),
         }
 
     def save(self, path: str) -> None:
@@ -668,6 +709,11 @@ class Trainer:
             best_figures={str(k): list(v) for k, v in self.best_figures.items()},
             np_rng=self.np_rng.bit_generator.state,
             torch_rng=torch.get_rng_state(),
+            **(
+                {"ema_state_dict": {k: v.detach().cpu() for k, v in self.ema.state_dict().items()}}
+                if self.ema is not None
+                else {}
+            ),
         )
 
     def snapshot(self) -> str:
@@ -675,7 +721,7 @@ class Trainer:
         folder = os.path.join(self.config.run_dir, "snapshots")
         os.makedirs(folder, exist_ok=True)
         path = os.path.join(folder, f"u{self.counters['update']:07d}.pt")
-        save_checkpoint(path, self.net, self._metadata())
+        save_checkpoint(path, self.shipped_net(), self._metadata())
         return path
 
     def _restore(self) -> None:
@@ -691,6 +737,11 @@ class Trainer:
         self.best_figures = {int(k): tuple(v) for k, v in raw.get("best_figures", {}).items()}
         self.np_rng.bit_generator.state = raw["np_rng"]
         torch.set_rng_state(raw["torch_rng"])
+        if self.config.ema_decay > 0 and isinstance(raw.get("ema_state_dict"), dict):
+            try:
+                self.ema = self._copy_for_ema(raw["ema_state_dict"])
+            except RuntimeError as exc:
+                raise CheckpointError(f"{self.latest_path}: key 'ema_state_dict': {exc}") from None
 
     def _init_from(self, path: str) -> None:
         """Weights of a shipped checkpoint (which carries no optimizer state); counters from its metadata."""
@@ -776,6 +827,7 @@ class Trainer:
             for group in self.opt.param_groups:
                 group["lr"] = self.lr()
             stats = train_batch(self.net, self.opt, self.sample_batch(), c)
+            self.update_ema(stats["steps"])
             self.counters["update"] += stats["steps"]
             self.counters["samples"] += stats["samples"]
             self.trained += stats["samples"]
@@ -812,7 +864,7 @@ class Trainer:
                 }
                 window.clear()
                 if do_eval:
-                    figures = evaluate(self.net, eval_sets)
+                    figures = evaluate(self.shipped_net(), eval_sets)
                     last["eval_success"] = round(float(np.mean([s for s, _ in figures.values()])), 3)
                     last["eval_avg_steps"] = round(float(np.mean([a for _, a in figures.values()])), 2)
                     last["eval_detail"] = " ".join(f"{k}:{s:.2f}/{a:.1f}" for k, (s, a) in figures.items())
@@ -820,7 +872,8 @@ class Trainer:
                     if score > self.counters["best_score"]:
                         self.counters["best_score"] = score
                         self.best_figures = figures
-                        save_checkpoint(self.best_path, self.net, self._metadata())  # weights only: shippable
+                        # weights only: shippable
+                        save_checkpoint(self.best_path, self.shipped_net(), self._metadata())
                         if c.export_best:
                             shutil.copyfile(self.best_path, c.export_best + ".tmp")
                             os.replace(c.export_best + ".tmp", c.export_best)
