@@ -386,6 +386,18 @@ def test_snapshots_are_kept_and_average(tmp_path):
     assert load_checkpoint(out).metadata["updates"] == final
 
 
+def test_agents_min_leaves_out_the_small_teams_where_the_map_has_room():
+    rng = np.random.default_rng(0)
+    big = InstanceSampler(sizes=(40,), size_weights=(1,), min_agents=12)
+    counts = [big.sample(rng, 20).num_agents for _ in range(30)]
+    assert min(counts) >= 12 and max(counts) <= 20
+    small = InstanceSampler(sizes=(10,), size_weights=(1,), min_agents=12)  # room for 8 at most
+    assert all(small.sample(rng, 20).num_agents == 8 for _ in range(5))
+    assert ImitationConfig(agents_min=12).instance_sampler().min_agents == 12
+    with pytest.raises(ValueError, match="agents_min"):
+        ImitationConfig(agents_min=0)
+
+
 def test_the_weight_average_follows_polyak_averaging(tmp_path):
     trainer = Trainer(ImitationConfig(run_dir=str(tmp_path), ema_decay=0.5, **TINY))
     start = {k: v.clone() for k, v in trainer.net.state_dict().items()}

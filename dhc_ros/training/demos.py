@@ -107,6 +107,7 @@ class InstanceSampler:
     density_mode: float = 0.33
     density_max: float = 0.5
     agents_per_cell: float = 1 / 12  # at most one agent per this many cells of the map
+    min_agents: int = 1  # fewest agents (fewer where the map has no room for more)
 
     def sample(self, rng: np.random.Generator, max_agents: int) -> Instance:
         w = np.asarray(self.size_weights, dtype=float)
@@ -114,7 +115,7 @@ class InstanceSampler:
             size = int(rng.choice(self.sizes, p=w / w.sum()))
             density = float(rng.triangular(0.0, self.density_mode, self.density_max))
             cap = max(1, min(max_agents, int(size * size * self.agents_per_cell)))
-            n = int(rng.integers(1, cap + 1))
+            n = int(rng.integers(min(self.min_agents, cap), cap + 1))
             try:
                 return random_instance(rng, size, n, density, max_tries=5)
             except InstanceError:

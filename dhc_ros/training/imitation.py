@@ -125,6 +125,11 @@ class ImitationConfig:
     size_weights: str = _f("1,1,1,1,1,1,6", "relative frequency of each size (the test sets are 40x40)")
     agents_start: int = _f(4, "most agents per training instance at the start")
     agents_end: int = _f(40, "most agents per training instance after the ramp")
+    agents_min: int = _f(
+        1,
+        "fewest agents per training instance (a map with room for fewer gets as many as it has room for); "
+        "above 1 it leaves out the easy instances, e.g. to work on the crowded ones where the policy fails",
+    )
     agents_ramp_updates: int = _f(3000, "updates over which the most agents grows")
     dagger_start: int = _f(1500, "updates before DAgger episodes start")
     dagger_ramp_updates: int = _f(2000, "updates over which the DAgger share grows to dagger_frac")
@@ -187,6 +192,8 @@ class ImitationConfig:
     def __post_init__(self):
         if self.dagger_resolve_blocks not in (0, 1, 2, 3):
             raise ConfigError(f"dagger_resolve_blocks must be 0, 1, 2 or 3, got {self.dagger_resolve_blocks!r}")
+        if self.agents_min < 1:
+            raise ConfigError(f"agents_min must be 1 or more, got {self.agents_min!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ConfigError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.dagger_rule_memory < 0:
@@ -207,6 +214,7 @@ class ImitationConfig:
         return InstanceSampler(
             sizes=tuple(int(v) for v in self.sizes.split(",")),
             size_weights=tuple(float(v) for v in self.size_weights.split(",")),
+            min_agents=self.agents_min,
         )
 
 
