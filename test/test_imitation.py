@@ -422,6 +422,7 @@ def test_snapshots_hold_the_weight_average_and_a_resume_restores_it(tmp_path):
     last = sorted(os.listdir(run / "snapshots"))[-1]
     snap = load_checkpoint(run / "snapshots" / last)
     assert snap.metadata["weights"] == "exponential moving average, decay 0.9"
+    assert "weights" not in load_checkpoint(run / "latest.pt").metadata, "latest.pt's main weights are the trained ones"
     ema, net = trainer.ema.state_dict(), trainer.net.state_dict()
     assert all(torch.equal(v, ema[k]) for k, v in snap.net.state_dict().items())
     assert not all(torch.equal(v, net[k]) for k, v in snap.net.state_dict().items()), "not the trained weights"

@@ -106,9 +106,9 @@ class ImitationConfig:
     )
     ema_decay: float = _f(
         0.0,
-        "keep an exponential moving average of the weights, moved this far toward the trained ones' by "
-        "(1 - decay) each update (0.98: about the last 50 updates); snapshots, evaluations and best.pt "
-        "hold the average, the optimizer and DAgger rollouts use the trained weights; 0: off",
+        "keep an exponential moving average of the weights: each update moves it (1 - decay) of the way "
+        "to the trained weights (0.98 averages about the last 50 updates); snapshots, evaluations and "
+        "best.pt hold the average, the optimizer and DAgger rollouts use the trained weights; 0: off",
     )
     batch_agents: int = _f(32, "agents per batch (episodes are added until this many)")
     chunk: int = _f(16, "ticks per gradient step (truncated BPTT length)")
@@ -700,12 +700,14 @@ class Trainer:
             "run_dir": c.run_dir,
             "eval": {str(k): list(v) for k, v in self.best_figures.items()},
             "eval_on": self.counters.get("eval_key", ""),
-            **(
-                {"weights": f"exponential moving average, decay {self.config.ema_decay}"}
-                if self.ema is not None
-                else {}
-            ),
         }
+
+    def _shipped_metadata(self) -> dict:
+        """Metadata of the weights `shipped_net` holds (latest.pt's main weights are the trained ones)."""
+        meta = self._metadata()
+        if self.ema is not None:
+            meta["weights"] = f"exponential moving average, decay {self.config.ema_decay}"
+        return meta
 
     def save(self, path: str) -> None:
         save_checkpoint(
@@ -729,7 +731,7 @@ class Trainer:
         folder = os.path.join(self.config.run_dir, "snapshots")
         os.makedirs(folder, exist_ok=True)
         path = os.path.join(folder, f"u{self.counters['update']:07d}.pt")
-        save_checkpoint(path, self.shipped_net(), self._metadata())
+        save_checkpoint(path, self.shipped_net(), self._shipped_metadata())
         return path
 
     def _restore(self) -> None:
@@ -881,7 +883,7 @@ class Trainer:
                         self.counters["best_score"] = score
                         self.best_figures = figures
                         # weights only: shippable
-                        save_checkpoint(self.best_path, self.shipped_net(), self._metadata())
+                        save_checkpoint(self.best_path, self.shipped_net(), self._shipped_metadata())
                         if c.export_best:
                             shutil.copyfile(self.best_path, c.export_best + ".tmp")
                             os.replace(c.export_best + ".tmp", c.export_best)
