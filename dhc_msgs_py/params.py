@@ -2,9 +2,9 @@
 
 Each field has a default and `metadata={"help": ...}`; `declare` turns the fields into
 ROS parameters with that text as their description, `add_arguments` into argparse
-flags, and `to_ros_args` writes a config back as `-p name:=value` for a child process, and
-`describe` lists them for a node's `--help`. Only bool, int, float and str fields are used,
-so ROS types map one to one.
+flags, `to_ros_args` writes a config back as `-p name:=value` for a child process, and
+`describe` lists the parameters for a node's `--help`. Only bool, int, float and str fields
+are used, so ROS types map one to one.
 """
 
 from __future__ import annotations
