@@ -37,6 +37,7 @@ setup(
             "dhc-imitate = dhc_ros.training.imitation:main",
             "dhc-plot-training = dhc_ros.training.plot:main",
             "dhc-average-checkpoints = dhc_ros.training.average:main",
+            "dhc-widen-checkpoint = dhc_ros.training.widen:main",
             "dhc-record = dhc_ros.record:main",
             "dhc-render = dhc_ros.render:main",
             "dhc-failures = dhc_ros.failure_report:main",
