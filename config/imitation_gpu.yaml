@@ -2,6 +2,8 @@
 # by 14 Ray workers on the CPUs of a 16-core GPU machine. For a few lent minutes: checkpoints every
 # minute and a stop after 9, so the run folder resumes anywhere (dhc-imitate --resume RUN_DIR, with
 # --device cpu --workers 1 on a CPU machine). Untested on a GPU so far (none was lent).
+# The GPU machines lent in this workplace have no Ray, and its wheel is over what a call carries
+# (models/dhc_default.md, "Continuing from here"): there, run it with --workers 0.
 cnn_channels: 128
 hidden_dim: 256
 head_dim: 64
