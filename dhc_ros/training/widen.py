@@ -60,10 +60,10 @@ def widen_network(net: DHCNet, cnn_channels: int, seed: int = 0) -> DHCNet:
         convs += [f"obs_encoder.{2 + i}.block1", f"obs_encoder.{2 + i}.block2"]
     last = f"obs_encoder.{2 + net.config.res_blocks}"
     for name in convs:  # every layer that writes the encoder's channels copies its outputs
-        weight = old[f"{name}.weight"]
+        weight = old[f"{name}.weight"][src]
         if name != "obs_encoder.0":  # and every one after the first also reads copies
             weight = _split(weight, src, gen)
-        state[f"{name}.weight"] = weight[src].clone()
+        state[f"{name}.weight"] = weight.clone()
         state[f"{name}.bias"] = old[f"{name}.bias"][src].clone()
     state[f"{last}.weight"] = _split(old[f"{last}.weight"], src, gen)
     wide.load_state_dict(state)
