@@ -15,12 +15,16 @@ from dhc_ros.training.imitation import (
     Trainer,
     imitation_accuracy,
     load_eval_sets,
+    make_demo,
     parse_args,
+    tick_weights,
     train_batch,
 )
+from dhc_ros.training.rescue import Rescue, rescue_search, with_rescues
 from sim_world.collisions import tick
 from sim_world.grid import ACTION_DELTAS
 from sim_world.instances import make_instance
+from sim_world.world import World
 
 torch.set_num_threads(1)  # 2 cores shared with other work
 
@@ -133,6 +137,75 @@ def test_dagger_marks_the_agents_that_pushed_into_another():
     assert not demo.blocked[:2].any()
     assert demo.blocked[2:].all()
     assert not expert_demo(inst, np.random.default_rng(0)).blocked_mask().any()
+
+
+def play_with(net, inst, forced, max_steps):
+    """The greedy stand-in from the start, one agent-tick forced: (solved, ticks), via the world."""
+    world, hidden = World(inst, max_steps), net.initial_hidden(inst.num_agents)
+    while not world.finished:
+        q, hidden = net(torch.from_numpy(world.observe()), hidden, None)
+        act = q.numpy().argmax(1)
+        if world.tick == forced.tick:
+            act[forced.agent] = forced.action
+        world.step(act)
+    return world.solved, world.tick
+
+
+NO_FORCE = Rescue(tick=-1, agent=0, action=0, steps=0)
+
+
+def test_a_rescue_is_an_action_after_which_the_greedy_policy_solves_the_episode():
+    inst = corridor_head_on()
+    assert play_with(HeuristicPusher(), inst, NO_FORCE, 12) == (False, 12)
+    rescues = rescue_search(HeuristicPusher(), inst, max_steps=12)
+    assert rescues, "stepping into the lane lets the other agent pass"
+    for r in rescues:
+        assert play_with(HeuristicPusher(), inst, r, 12) == (True, r.steps)
+    # agent 0 won the contested cell at tick 0, so it was first refused at tick 1
+    assert all(r.tick >= 1 for r in rescues if r.agent == 0)
+    early = rescue_search(HeuristicPusher(), inst, max_steps=12, before=3)
+    assert early and all(r.tick < 3 for r in early)
+
+
+def test_an_episode_the_greedy_policy_solves_has_no_rescue():
+    grid = np.zeros((3, 7), dtype=np.uint8)
+    inst = make_instance(grid, [[0, 0], [2, 6]], [[0, 6], [2, 0]], "open")
+    assert play_with(HeuristicPusher(), inst, NO_FORCE, 20)[0]
+    assert rescue_search(HeuristicPusher(), inst, max_steps=20) == []
+
+
+def test_rescues_relabel_their_agent_ticks_and_are_weighted(tmp_path):
+    inst = corridor_head_on()
+    demo, solved, _ = dagger_demo(HeuristicPusher(), inst, np.random.default_rng(0), max_steps=12)
+    assert not solved
+    rescues = rescue_search(HeuristicPusher(), inst, max_steps=12, before=demo.length)
+    out = with_rescues(demo, rescues)
+    assert out.rescued_mask().sum() == len({(r.tick, r.agent) for r in rescues}) > 0
+    for r in rescues:
+        assert out.labels[r.tick, r.agent] == r.action
+    untouched = ~out.rescued_mask()
+    np.testing.assert_array_equal(out.labels[untouched], demo.labels[untouched])
+    assert not demo.rescued_mask().any()  # the original is left as it was
+    config = ImitationConfig(run_dir=str(tmp_path), rescued_weight=6.0, **TINY)
+    np.testing.assert_array_equal(tick_weights(out, config), np.where(out.rescued, 6.0, 1.0))
+
+
+def test_failed_dagger_rollouts_are_searched_for_rescues_when_asked(tmp_path):
+    config = ImitationConfig(
+        run_dir=str(tmp_path), rescue_share=1.0, rescue_candidates=1, dagger_epsilon=0.0, dagger_max_steps=40, **TINY
+    )
+    net = Trainer(config).net
+    rng = np.random.default_rng(3)
+    searched = 0
+    for _ in range(4):
+        demo, solved = make_demo(net, config, rng, 3, dagger_share=1.0)
+        if demo is not None and not solved:
+            assert demo.rescued is not None and demo.rescued.shape == demo.labels.shape
+            searched += 1
+            break
+    assert searched  # an untrained net fails these
+    with pytest.raises(Exception, match="dagger_epsilon"):
+        ImitationConfig(run_dir=str(tmp_path), rescue_share=0.5, dagger_epsilon=0.02)
 
 
 class Scripted:

@@ -51,8 +51,9 @@ class Demo:
     `blocked (T, n)` bool: at the tick before, the agent tried to move into another agent's cell
     and stayed; `returned (T, n)` bool: the agent, off its goal, just moved back onto a cell it
     stood on in the `RETURN_WINDOW` ticks before (an oscillation: A-B-A, or A-A-B-A when it
-    pushed once in between); `chosen (T, n)` int64: the rollout policy's greedy action. None:
-    never, as in a planner's own plan."""
+    pushed once in between); `chosen (T, n)` int64: the rollout policy's greedy action; `rescued
+    (T, n)` bool: the label is a rescue found by search (`rescue.with_rescues`). None: never, as in
+    a planner's own plan."""
 
     obs: np.ndarray
     comm: np.ndarray
@@ -62,12 +63,16 @@ class Demo:
     blocked: np.ndarray | None = None
     returned: np.ndarray | None = None
     chosen: np.ndarray | None = None
+    rescued: np.ndarray | None = None
 
     def blocked_mask(self) -> np.ndarray:
         return self.blocked if self.blocked is not None else np.zeros(self.labels.shape, dtype=bool)
 
     def returned_mask(self) -> np.ndarray:
         return self.returned if self.returned is not None else np.zeros(self.labels.shape, dtype=bool)
+
+    def rescued_mask(self) -> np.ndarray:
+        return self.rescued if self.rescued is not None else np.zeros(self.labels.shape, dtype=bool)
 
     def differed_mask(self) -> np.ndarray:
         """`(T, n)`: the policy's greedy action was not the label (never in a planner's own plan)."""

@@ -167,6 +167,8 @@ def plot_imitation(cols, x, figure, draw, save, title) -> list[str]:
                 ("same, told to wait off its goal", cols.get("wait_accuracy", [])),
                 ("same, told to leave its goal", cols.get("step_aside_accuracy", [])),
                 ("same, where the rollout's policy chose otherwise", cols.get("differed_accuracy", [])),
+                ("argmax Q = a rescue's action", cols.get("rescued_accuracy", [])),
+                ("searched failed rollouts with a rescue", cols.get("rescue_found", [])),
                 ("DAgger rollouts solved", cols.get("dagger_success", [])),
             ],
             "share",
