@@ -8,6 +8,7 @@ import torch
 
 from dhc_ros.checkpoint import load_checkpoint, save_checkpoint
 from dhc_ros.training.average import main as average_main
+from dhc_ros.training.config import ConfigError
 from dhc_ros.training.demos import NO_LABEL, InstanceSampler, dagger_demo, expert_demo, remember_head_on
 from dhc_ros.training.imitation import (
     METRIC_FIELDS,
@@ -196,15 +197,10 @@ def test_failed_dagger_rollouts_are_searched_for_rescues_when_asked(tmp_path):
     )
     net = Trainer(config).net
     rng = np.random.default_rng(3)
-    searched = 0
-    for _ in range(4):
-        demo, solved = make_demo(net, config, rng, 3, dagger_share=1.0)
-        if demo is not None and not solved:
-            assert demo.rescued is not None and demo.rescued.shape == demo.labels.shape
-            searched += 1
-            break
-    assert searched  # an untrained net fails these
-    with pytest.raises(Exception, match="dagger_epsilon"):
+    made = (make_demo(net, config, rng, 3, dagger_share=1.0) for _ in range(4))
+    failed = next(demo for demo, solved in made if demo is not None and not solved)  # an untrained net fails
+    assert failed.rescued is not None and failed.rescued.shape == failed.labels.shape
+    with pytest.raises(ConfigError, match="dagger_epsilon"):
         ImitationConfig(run_dir=str(tmp_path), rescue_share=0.5, dagger_epsilon=0.02)
 
 

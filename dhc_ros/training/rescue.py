@@ -81,6 +81,7 @@ def rescue_search(
     episode in the fewest ticks. `net(obs, hidden, comm) -> (q, hidden)` and `net.initial_hidden(n)`
     as in `dagger_demo`."""
     roll = _Rollout(net, instance, max_steps)
+    # the DAgger rollout keeps no hidden states and stops early on a stall: replay it to the limit
     goals = instance.goals
     positions = instance.starts.copy()
     hidden = net.initial_hidden(instance.num_agents)
