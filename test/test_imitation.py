@@ -259,6 +259,34 @@ def test_rule_3_labels_a_single_block_as_rule_2_does(rule):
     assert demo.labels[2].tolist() == [4, 2] and demo.labels[3].tolist() == [4, 2]
 
 
+def detour_instance():
+    # one agent at (1, 1), goal (1, 5) in an open 3 x 7 grid: four moves right
+    return make_instance(np.zeros((3, 7), dtype=np.uint8), [[1, 1]], [[1, 5]], "open")
+
+
+@pytest.mark.parametrize("keep", [False, True])
+def test_a_detour_and_waiting_are_corrected_when_free_moves_are_kept(keep):
+    # up first is a detour of 2 (up, then down again later); then it stays, each tick 1 more
+    demo, _, _ = dagger_demo(Scripted([[1]]), detour_instance(), np.random.default_rng(0), keep_free_moves=keep)
+    assert (demo.labels[:, 0] > 0).all()  # never told to stay
+    assert demo.labels[0, 0] == 4
+    assert (demo.tolerated is not None) == keep
+    assert not demo.tolerated_mask().any()
+
+
+def test_an_equally_short_move_is_kept_and_a_refused_push_is_corrected():
+    # agent 0 at (1, 1) to (2, 3): down first and right first are equally short. Agent 1 parks on (0, 1).
+    inst = make_instance(np.zeros((3, 7), dtype=np.uint8), [[1, 1], [0, 1]], [[2, 3], [0, 1]], "open")
+    planned, _, _ = dagger_demo(Scripted([]), inst, np.random.default_rng(0), max_steps=8)
+    other = {2: 4, 4: 2}[int(planned.labels[0, 0])]
+    demo, _, _ = dagger_demo(Scripted([[other, 0]]), inst, np.random.default_rng(0), keep_free_moves=True)
+    assert demo.labels[0].tolist() == [other, 0] and demo.tolerated[0].all()
+    # agent 0 pushes up into agent 1, is refused and loses a tick: corrected
+    demo, _, _ = dagger_demo(Scripted([[1, 0]]), inst, np.random.default_rng(0), keep_free_moves=True)
+    assert demo.blocked[1, 0] and demo.labels[0].tolist() == planned.labels[0].tolist()
+    assert not demo.tolerated[0].any()
+
+
 @pytest.mark.parametrize(
     ("moves", "marked"),
     [
@@ -601,3 +629,6 @@ def test_an_unknown_block_rule_is_refused_by_name(capsys):
     with pytest.raises(SystemExit):
         parse_args(["--dagger-resolve-blocks", "4"])
     assert "dagger_resolve_blocks must be 0, 1, 2 or 3, got 4" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse_args(["--dagger-keep-free-moves", "2"])
+    assert "dagger_keep_free_moves must be 0 or 1, got 2" in capsys.readouterr().err

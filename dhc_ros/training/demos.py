@@ -32,6 +32,7 @@ from dhc_ros.training.planner import (
     precedence_order,
 )
 from sim_world.collisions import tick
+from sim_world.grid import ACTION_DELTAS
 from sim_world.heuristic import bfs_distances, heuristic_channels
 from sim_world.instances import Instance, InstanceError, random_instance
 from sim_world.observation import observe
@@ -52,8 +53,9 @@ class Demo:
     and stayed; `returned (T, n)` bool: the agent, off its goal, just moved back onto a cell it
     stood on in the `RETURN_WINDOW` ticks before (an oscillation: A-B-A, or A-A-B-A when it
     pushed once in between); `chosen (T, n)` int64: the rollout policy's greedy action; `rescued
-    (T, n)` bool: the label is a rescue found by search (`rescue.with_rescues`). None: never, as in
-    a planner's own plan."""
+    (T, n)` bool: the label is a rescue found by search (`rescue.with_rescues`); `tolerated (T, n)`
+    bool: the label is the rollout's own move, kept because the planner found it no costlier than
+    its own plan (`dagger_demo`'s `keep_free_moves`). None: never, as in a planner's own plan."""
 
     obs: np.ndarray
     comm: np.ndarray
@@ -64,6 +66,7 @@ class Demo:
     returned: np.ndarray | None = None
     chosen: np.ndarray | None = None
     rescued: np.ndarray | None = None
+    tolerated: np.ndarray | None = None
 
     def blocked_mask(self) -> np.ndarray:
         return self.blocked if self.blocked is not None else np.zeros(self.labels.shape, dtype=bool)
@@ -73,6 +76,9 @@ class Demo:
 
     def rescued_mask(self) -> np.ndarray:
         return self.rescued if self.rescued is not None else np.zeros(self.labels.shape, dtype=bool)
+
+    def tolerated_mask(self) -> np.ndarray:
+        return self.tolerated if self.tolerated is not None else np.zeros(self.labels.shape, dtype=bool)
 
     def differed_mask(self) -> np.ndarray:
         """`(T, n)`: the policy's greedy action was not the label (never in a planner's own plan)."""
@@ -200,6 +206,7 @@ def dagger_demo(
     stall_ticks: int = 0,
     resolve_blocks: int = 0,
     rule_memory: int = 0,
+    keep_free_moves: bool = False,
 ) -> tuple[Demo | None, bool, int]:
     """Roll out the greedy policy (each agent random with prob. `epsilon`) and label every state
     with the planner's next action from there. Returns (demo, solved, steps).
@@ -221,6 +228,15 @@ def dagger_demo(
     blocked at the tick before (`Demo.blocked`) and which, off their goals, just moved back onto
     a cell they stood on a few ticks before (`Demo.returned`), so the trainer can weigh deadlocks
     and oscillations more.
+
+    With `keep_free_moves`, a tick where the agents' moves left the plan is labelled with those
+    moves instead when the plan from where they led (the next tick's) has a sum of costs, counted
+    from this tick, no higher than the plan they left (`Demo.tolerated`). Why: prioritized planning
+    settles many choices arbitrarily (which side to pass on, who waits in a symmetric meeting), and
+    a label that overrules an equally good move teaches a convention the policy cannot see and takes
+    away one it can keep; only the moves that cost something get corrected. Not even one agent-tick
+    of slack: each tick an agent stands still costs just 1, so any slack would keep a deadlock's
+    refused pushes as "stay" labels, tick after tick.
     """
     planner = planner or PlannerConfig()
     grid, goals = instance.grid, instance.goals
@@ -241,6 +257,8 @@ def dagger_demo(
     last_act = np.zeros(n, dtype=np.int64)
     remembered: dict[tuple[int, int], int] = {}  # (first, second) of a head-on block -> tick it is dropped at
     planned_for = None
+    tolerated_rows: list[np.ndarray] = []
+    pending = None  # (row, sum of costs of the plan left, positions before) of a tick that left the plan
     for t in range(max_steps):
         if (positions == goals).all():
             solved = True
@@ -263,6 +281,16 @@ def dagger_demo(
                     current = plan(grid, positions, goals, remaining, rng, dist=dist)
                 planned_for = key
             offset = 0
+        if pending is not None:
+            row, cost_before, before = pending
+            pending = None
+            if current is not None and offset == 0:
+                # an agent parked from here costs 0 if it was on its goal before, else the tick itself
+                after = current.arrivals()
+                cost = int(np.where(after > 0, after + 1, (before != goals).any(1)).sum())
+                if cost <= cost_before:
+                    labels_l[row] = moves_between(before, positions)
+                    tolerated_rows[row] = np.ones(n, dtype=bool)
         label = current.actions[offset] if current is not None and current.makespan > 0 else None
         obs = observe(grid, positions, heur)
         comm = comm_mask(positions)
@@ -275,6 +303,9 @@ def dagger_demo(
         obs_l.append(obs.astype(np.uint8))
         comm_l.append(comm)
         labels_l.append(label if label is not None else np.full(n, NO_LABEL, dtype=np.int64))
+        tolerated_rows.append(np.zeros(n, dtype=bool))
+        if keep_free_moves and label is not None and (act != label).any():
+            pending = (len(labels_l) - 1, int(current.arrivals(offset).sum()), positions)
         blocked_l.append(blocked)
         moved = (positions != history[-1]).any(1)
         seen = np.zeros(n, dtype=bool)
@@ -313,7 +344,18 @@ def dagger_demo(
             np.stack(blocked_l),
             np.stack(returned_l),
             np.stack(chosen_l).astype(np.int64),
+            tolerated=np.stack(tolerated_rows) if keep_free_moves else None,
         ),
         solved,
         steps,
     )
+
+
+def moves_between(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """`(n,)` the action that takes each agent from `before` to `after` (stay where it did not move,
+    also when its move was refused)."""
+    delta = np.asarray(after) - np.asarray(before)
+    actions = np.zeros(len(delta), dtype=np.int64)
+    for a in range(1, 5):
+        actions[(delta == ACTION_DELTAS[a]).all(-1)] = a
+    return actions

@@ -116,6 +116,15 @@ class ImitationConfig:
     rescued_weight: float = _f(
         1.0, "cross-entropy weight of an agent-tick labelled by a rescue; 1: weighted like every other tick"
     )
+    dagger_keep_free_moves: int = _f(
+        0,
+        "1: a DAgger tick whose moves left the plan keeps those moves as its labels when the plan from where "
+        "they led costs no more (sum of costs) than the plan they left, so the planner corrects only the moves "
+        "that cost something, not its own arbitrary choices; 0: every tick labelled by the plan",
+    )
+    tolerated_weight: float = _f(
+        1.0, "cross-entropy weight of an agent-tick labelled with the rollout's own move (dagger_keep_free_moves)"
+    )
     ema_decay: float = _f(
         0.0,
         "keep an exponential moving average of the weights: each update moves it (1 - decay) of the way "
@@ -215,6 +224,8 @@ class ImitationConfig:
         if self.rescue_share > 0 and self.dagger_epsilon > 0:
             # the search replays the rollout greedily: random actions would make it another episode
             raise ConfigError(f"rescue_share > 0 needs dagger_epsilon 0, got {self.dagger_epsilon!r}")
+        if self.dagger_keep_free_moves not in (0, 1):
+            raise ConfigError(f"dagger_keep_free_moves must be 0 or 1, got {self.dagger_keep_free_moves!r}")
         if self.rescue_candidates < 1:
             raise ConfigError(f"rescue_candidates must be 1 or more, got {self.rescue_candidates!r}")
 
@@ -252,6 +263,7 @@ METRIC_FIELDS = [
     "step_aside_accuracy",
     "differed_accuracy",
     "rescued_accuracy",
+    "tolerated_accuracy",
     "lr",
     "max_agents",
     "dagger_share",
@@ -265,7 +277,7 @@ METRIC_FIELDS = [
 
 # agent-ticks with their own weight (`<name>_weight`) and accuracy column: right after a block, back
 # on a recent cell, told to wait off the goal, told to leave the goal, where the rollout's policy
-# chose otherwise, labelled by a rescue
+# chose otherwise, labelled by a rescue, labelled with the rollout's own move
 MARKED_TICKS = {
     "blocked": Demo.blocked_mask,
     "returned": Demo.returned_mask,
@@ -273,6 +285,7 @@ MARKED_TICKS = {
     "step_aside": Demo.step_aside_mask,
     "differed": Demo.differed_mask,
     "rescued": Demo.rescued_mask,
+    "tolerated": Demo.tolerated_mask,
 }
 
 # --------------------------------------------------------------------------- batches
@@ -502,6 +515,7 @@ def make_demo(
             config.dagger_stall_ticks,
             config.dagger_resolve_blocks,
             config.dagger_rule_memory,
+            bool(config.dagger_keep_free_moves),
         )
         if demo is not None and not solved and config.rescue_share > 0 and rng.random() < config.rescue_share:
             rescues = rescue_search(net, inst, candidates=config.rescue_candidates, before=demo.length)

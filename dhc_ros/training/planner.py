@@ -41,10 +41,15 @@ class Plan:
     @property
     def sum_of_costs(self) -> int:
         """Sum over agents of the time of their last arrival at the goal."""
-        on_goal = (self.positions == self.positions[-1][None]).all(-1)  # (T+1, n)
+        return int(self.arrivals().sum())
+
+    def arrivals(self, offset: int = 0) -> np.ndarray:
+        """`(n,)` ticks from tick `offset` of the plan until each agent is parked for good."""
+        positions = self.positions[offset:]
+        on_goal = (positions == positions[-1][None]).all(-1)  # (T+1, n)
         # last time step at which the agent is still not parked for good
         moving = ~np.flip(np.logical_and.accumulate(np.flip(on_goal, 0), 0), 0)
-        return int(moving.sum())
+        return moving.sum(0)
 
 
 @dataclasses.dataclass
