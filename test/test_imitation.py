@@ -204,6 +204,18 @@ def test_failed_dagger_rollouts_are_searched_for_rescues_when_asked(tmp_path):
         ImitationConfig(run_dir=str(tmp_path), rescue_share=0.5, dagger_epsilon=0.02)
 
 
+def test_every_tick_of_a_failed_dagger_rollout_takes_the_failed_weight(tmp_path):
+    config = ImitationConfig(run_dir=str(tmp_path), failed_weight=3.0, dagger_max_steps=30, **TINY)
+    net = Trainer(config).net
+    rng = np.random.default_rng(3)
+    made = [make_demo(net, config, rng, 3, dagger_share=1.0) for _ in range(4)]
+    failed = next(demo for demo, solved in made if demo is not None and not solved)  # an untrained net fails
+    assert failed.failed and failed.failed_mask().all()
+    np.testing.assert_array_equal(tick_weights(failed, config), np.full(failed.labels.shape, 3.0))
+    expert, _ = make_demo(net, config, rng, 3, dagger_share=0.0)
+    assert not expert.failed and not expert.failed_mask().any()
+
+
 class Scripted:
     """Stand-in policy for `dagger_demo` that plays `actions[t]` at tick t, then stays."""
 

@@ -55,7 +55,8 @@ class Demo:
     pushed once in between); `chosen (T, n)` int64: the rollout policy's greedy action; `rescued
     (T, n)` bool: the label is a rescue found by search (`rescue.with_rescues`); `tolerated (T, n)`
     bool: the label is the rollout's own move, kept because the planner found it no costlier than
-    its own plan (`dagger_demo`'s `keep_free_moves`). None: never, as in a planner's own plan."""
+    its own plan (`dagger_demo`'s `keep_free_moves`). None: never, as in a planner's own plan.
+    `failed`: a DAgger rollout the policy did not solve (set by the trainer)."""
 
     obs: np.ndarray
     comm: np.ndarray
@@ -67,6 +68,7 @@ class Demo:
     chosen: np.ndarray | None = None
     rescued: np.ndarray | None = None
     tolerated: np.ndarray | None = None
+    failed: bool = False
 
     def blocked_mask(self) -> np.ndarray:
         return self.blocked if self.blocked is not None else np.zeros(self.labels.shape, dtype=bool)
@@ -79,6 +81,9 @@ class Demo:
 
     def tolerated_mask(self) -> np.ndarray:
         return self.tolerated if self.tolerated is not None else np.zeros(self.labels.shape, dtype=bool)
+
+    def failed_mask(self) -> np.ndarray:
+        return np.full(self.labels.shape, self.failed)
 
     def differed_mask(self) -> np.ndarray:
         """`(T, n)`: the policy's greedy action was not the label (never in a planner's own plan)."""

@@ -122,6 +122,11 @@ class ImitationConfig:
         "they led costs no more (sum of costs) than the plan they left, so the planner corrects only the moves "
         "that cost something, not its own arbitrary choices; 0: every tick labelled by the plan",
     )
+    failed_weight: float = _f(
+        1.0,
+        "cross-entropy weight of every agent-tick of a DAgger rollout the policy did not solve (its "
+        "deadlocks and swings, and the moves around them that led there); 1: weighted like every other tick",
+    )
     tolerated_weight: float = _f(
         1.0, "cross-entropy weight of an agent-tick labelled with the rollout's own move (dagger_keep_free_moves)"
     )
@@ -264,6 +269,7 @@ METRIC_FIELDS = [
     "differed_accuracy",
     "rescued_accuracy",
     "tolerated_accuracy",
+    "failed_accuracy",
     "lr",
     "max_agents",
     "dagger_share",
@@ -277,7 +283,7 @@ METRIC_FIELDS = [
 
 # agent-ticks with their own weight (`<name>_weight`) and accuracy column: right after a block, back
 # on a recent cell, told to wait off the goal, told to leave the goal, where the rollout's policy
-# chose otherwise, labelled by a rescue, labelled with the rollout's own move
+# chose otherwise, labelled by a rescue, labelled with the rollout's own move, in a failed rollout
 MARKED_TICKS = {
     "blocked": Demo.blocked_mask,
     "returned": Demo.returned_mask,
@@ -286,6 +292,7 @@ MARKED_TICKS = {
     "differed": Demo.differed_mask,
     "rescued": Demo.rescued_mask,
     "tolerated": Demo.tolerated_mask,
+    "failed": Demo.failed_mask,
 }
 
 # --------------------------------------------------------------------------- batches
@@ -520,6 +527,8 @@ def make_demo(
         if demo is not None and not solved and config.rescue_share > 0 and rng.random() < config.rescue_share:
             rescues = rescue_search(net, inst, candidates=config.rescue_candidates, before=demo.length)
             demo = with_rescues(demo, rescues)
+        if demo is not None and not solved:
+            demo = dataclasses.replace(demo, failed=True)
         net.train(was_training)
     else:
         demo = expert_demo(inst, rng, config.planner_config())
