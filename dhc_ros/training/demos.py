@@ -26,13 +26,13 @@ from dhc_ros.training.planner import (
     PlannerConfig,
     blocked_pairs,
     head_on_precedence,
+    moves_between,
     plan,
     plan_head_on_rule,
     plan_resolving,
     precedence_order,
 )
 from sim_world.collisions import tick
-from sim_world.grid import ACTION_DELTAS
 from sim_world.heuristic import bfs_distances, heuristic_channels
 from sim_world.instances import Instance, InstanceError, random_instance
 from sim_world.observation import observe
@@ -354,13 +354,3 @@ def dagger_demo(
         solved,
         steps,
     )
-
-
-def moves_between(before: np.ndarray, after: np.ndarray) -> np.ndarray:
-    """`(n,)` the action that takes each agent from `before` to `after` (stay where it did not move,
-    also when its move was refused)."""
-    delta = np.asarray(after) - np.asarray(before)
-    actions = np.zeros(len(delta), dtype=np.int64)
-    for a in range(1, 5):
-        actions[(delta == ACTION_DELTAS[a]).all(-1)] = a
-    return actions

@@ -351,8 +351,14 @@ def _to_plan(paths: list[list[int]], width: int, restarts: int) -> Plan:
     makespan = max(len(p) for p in paths) - 1
     cells = np.array([p + [p[-1]] * (makespan + 1 - len(p)) for p in paths], dtype=np.int64).T  # (T+1, n)
     positions = np.stack([cells // width, cells % width], axis=-1)
-    delta = positions[1:] - positions[:-1]  # (T, n, 2)
-    actions = np.zeros(delta.shape[:2], dtype=np.int64)
+    return Plan(positions, moves_between(positions[:-1], positions[1:]), restarts)
+
+
+def moves_between(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """`(..., n)` the action that takes each agent from `before (..., n, 2)` to `after` (stay where
+    it did not move, also when its move was refused)."""
+    delta = np.asarray(after) - np.asarray(before)
+    actions = np.zeros(delta.shape[:-1], dtype=np.int64)
     for a in range(1, 5):
         actions[(delta == ACTION_DELTAS[a]).all(-1)] = a
-    return Plan(positions, actions, restarts)
+    return actions
