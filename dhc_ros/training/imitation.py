@@ -122,13 +122,13 @@ class ImitationConfig:
         "they led costs no more (sum of costs) than the plan they left, so the planner corrects only the moves "
         "that cost something, not its own arbitrary choices; 0: every tick labelled by the plan",
     )
+    tolerated_weight: float = _f(
+        1.0, "cross-entropy weight of an agent-tick labelled with the rollout's own move (dagger_keep_free_moves)"
+    )
     failed_weight: float = _f(
         1.0,
         "cross-entropy weight of every agent-tick of a DAgger rollout the policy did not solve (its "
         "deadlocks and swings, and the moves around them that led there); 1: weighted like every other tick",
-    )
-    tolerated_weight: float = _f(
-        1.0, "cross-entropy weight of an agent-tick labelled with the rollout's own move (dagger_keep_free_moves)"
     )
     ema_decay: float = _f(
         0.0,
