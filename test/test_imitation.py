@@ -21,6 +21,7 @@ from dhc_ros.training.imitation import (
     tick_weights,
     train_batch,
 )
+from dhc_ros.training.planner import plan
 from dhc_ros.training.rescue import Rescue, rescue_search, with_rescues
 from sim_world.collisions import tick
 from sim_world.grid import ACTION_DELTAS
@@ -297,6 +298,20 @@ def test_an_equally_short_move_is_kept_and_a_refused_push_is_corrected():
     demo, _, _ = dagger_demo(Scripted([[1, 0]]), inst, np.random.default_rng(0), keep_free_moves=True)
     assert demo.blocked[1, 0] and demo.labels[0].tolist() == planned.labels[0].tolist()
     assert not demo.tolerated[0].any()
+
+
+@pytest.mark.parametrize("repair", [False, True])
+def test_with_repaired_plans_an_agent_that_follows_its_labels_keeps_its_plan(repair):
+    # agent 0 crosses an open 4 x 7 grid (many equally short paths) and obeys; agent 1 should go
+    # right along row 3 and stands still instead, so every tick is replanned
+    inst = make_instance(np.zeros((4, 7), dtype=np.uint8), [[0, 1], [3, 0]], [[2, 5], [3, 3]], "open")
+    planned = plan(inst.grid, inst.starts, inst.goals).actions[:, 0]
+    script = Scripted([[int(a), 0] for a in planned])
+    demo, solved, _ = dagger_demo(script, inst, np.random.default_rng(0), max_steps=8, repair_plans=repair)
+    if repair:
+        assert demo.labels[:6, 0].tolist() == planned.tolist()
+    assert (demo.labels[:6, 1] == 4).all()  # agent 1 is always told to get going
+    assert not solved
 
 
 @pytest.mark.parametrize(
@@ -644,3 +659,6 @@ def test_an_unknown_block_rule_is_refused_by_name(capsys):
     with pytest.raises(SystemExit):
         parse_args(["--dagger-keep-free-moves", "2"])
     assert "dagger_keep_free_moves must be 0 or 1, got 2" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse_args(["--dagger-repair-plans", "-1"])
+    assert "dagger_repair_plans must be 0 or 1, got -1" in capsys.readouterr().err

@@ -5,11 +5,14 @@ import numpy as np
 import pytest
 
 from dhc_ros.training.planner import (
+    Plan,
     PlannerConfig,
     blocked_pairs,
     head_on_precedence,
+    moves_between,
     plan,
     plan_head_on_rule,
+    plan_repair,
     plan_resolving,
     precedence_order,
 )
@@ -171,3 +174,48 @@ def test_fewest_moves_waits_where_plain_a_star_swings():
         assert sols[True].makespan == sols[False].makespan
     (swings_plain, waits_plain), (swings_fewest, waits_fewest) = totals[False], totals[True]
     assert swings_fewest < swings_plain / 2 and waits_fewest > 2 * waits_plain
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_a_repaired_plan_keeps_the_agents_on_the_plan_and_is_collision_free(seed):
+    rng = np.random.default_rng(seed)
+    inst = random_instance(rng, 15, 10, 0.2)
+    sol = plan(inst.grid, inst.starts, inst.goals, rng=seed)
+    # two ticks of the plan, except that agents 0 and 1 stand still (others may bump into them)
+    pos = inst.starts
+    for t in range(2):
+        act = sol.actions[t].copy()
+        act[:2] = 0
+        pos = tick(inst.grid, pos, act, inst.goals).positions
+    repaired = plan_repair(inst.grid, pos, inst.goals, sol, 2, rng=seed)
+    assert repaired is not None
+    moved = make_instance(inst.grid, pos, inst.goals, "repaired")
+    trace = execute(moved, repaired.actions)
+    np.testing.assert_array_equal(trace[-1], inst.goals)
+    on_plan = (sol.positions[2] == pos).all(1)
+    for i in np.flatnonzero(on_plan):  # the kept agents move on exactly as planned
+        rest = sol.positions[2:, i]
+        np.testing.assert_array_equal(trace[: len(rest), i], rest)
+        np.testing.assert_array_equal(trace[len(rest) :, i], np.broadcast_to(rest[-1], trace[len(rest) :, i].shape))
+
+
+def test_repair_needs_agents_both_on_and_off_the_plan():
+    inst = make_instance(np.zeros((3, 7), dtype=np.uint8), [[1, 1], [0, 1]], [[2, 3], [0, 5]], "open")
+    sol = plan(inst.grid, inst.starts, inst.goals)
+    assert plan_repair(inst.grid, sol.positions[1], inst.goals, sol, 1) is None  # all on the plan
+    assert plan_repair(inst.grid, inst.starts, inst.goals, sol, 1) is None  # none of them
+
+
+def test_repair_keeps_a_path_that_a_full_replan_would_change():
+    # agent 0 goes (0, 0) -> (2, 2) down first, one of six equally short paths; A* from scratch
+    # goes right first. Agent 1 was to go right along row 2 from (2, 4) and stood still instead.
+    inst = make_instance(np.zeros((3, 7), dtype=np.uint8), [[0, 0], [2, 4]], [[2, 2], [2, 6]], "open")
+    path0 = [[0, 0], [1, 0], [2, 0], [2, 1], [2, 2]]
+    path1 = [[2, 4], [2, 5], [2, 6], [2, 6], [2, 6]]
+    positions = np.array([path0, path1]).transpose(1, 0, 2)
+    previous = Plan(positions, moves_between(positions[:-1], positions[1:]), 0)
+    now = np.array([[1, 0], [2, 4]])
+    assert plan(inst.grid, now, inst.goals).actions[0, 0] == 4  # right first
+    repaired = plan_repair(inst.grid, now, inst.goals, previous, 1)
+    np.testing.assert_array_equal(repaired.positions[:4, 0], path0[1:])
+    assert repaired.actions[:2, 1].tolist() == [4, 4]

@@ -29,6 +29,7 @@ from dhc_ros.training.planner import (
     moves_between,
     plan,
     plan_head_on_rule,
+    plan_repair,
     plan_resolving,
     precedence_order,
 )
@@ -212,6 +213,7 @@ def dagger_demo(
     resolve_blocks: int = 0,
     rule_memory: int = 0,
     keep_free_moves: bool = False,
+    repair_plans: bool = False,
 ) -> tuple[Demo | None, bool, int]:
     """Roll out the greedy policy (each agent random with prob. `epsilon`) and label every state
     with the planner's next action from there. Returns (demo, solved, steps).
@@ -242,6 +244,10 @@ def dagger_demo(
     away one it can keep; only the moves that cost something get corrected. Not even one agent-tick
     of slack: each tick an agent stands still costs just 1, so any slack would keep a deadlock's
     refused pushes as "stay" labels, tick after tick.
+
+    With `repair_plans`, a replan keeps the rest of the plan for every agent still where it put
+    them and plans only the others around those paths (`plan_repair`), in the order the block rule
+    gives; when they find no way, the full replan above is made instead.
     """
     planner = planner or PlannerConfig()
     grid, goals = instance.grid, instance.goals
@@ -273,7 +279,14 @@ def dagger_demo(
             key = (positions.tobytes(), tuple(pairs), kept)
             if key != planned_for:  # in a deadlock the state repeats: its plan (or failure) is reused
                 remaining = dataclasses.replace(planner, max_steps=max(1, max_steps - t))
-                if resolve_blocks >= 2 and pairs:
+                repaired = None
+                if repair_plans and current is not None:
+                    precedence = [*head_on_precedence(pairs, last_act), *kept] if resolve_blocks >= 2 else []
+                    order = precedence_order(dist, positions, precedence) if precedence else None
+                    repaired = plan_repair(grid, positions, goals, current, offset, remaining, rng, dist, order)
+                if repaired is not None:
+                    current = repaired
+                elif resolve_blocks >= 2 and pairs:
                     current = plan_head_on_rule(
                         grid, positions, goals, pairs, last_act, remaining, rng, dist=dist, remembered=kept
                     )

@@ -122,6 +122,12 @@ class ImitationConfig:
         "they led costs no more (sum of costs) than the plan they left, so the planner corrects only the moves "
         "that cost something, not its own arbitrary choices; 0: every tick labelled by the plan",
     )
+    dagger_repair_plans: int = _f(
+        0,
+        "1: when the agents of a DAgger rollout left the plan, keep the plan's rest for every agent still where "
+        "it put them and plan only the others around it (planner.plan_repair; a full replan when that finds no "
+        "way), so an agent that took its label is not told to step back because of what others did; 0: replan all",
+    )
     tolerated_weight: float = _f(
         1.0, "cross-entropy weight of an agent-tick labelled with the rollout's own move (dagger_keep_free_moves)"
     )
@@ -231,6 +237,8 @@ class ImitationConfig:
             raise ConfigError(f"rescue_share > 0 needs dagger_epsilon 0, got {self.dagger_epsilon!r}")
         if self.dagger_keep_free_moves not in (0, 1):
             raise ConfigError(f"dagger_keep_free_moves must be 0 or 1, got {self.dagger_keep_free_moves!r}")
+        if self.dagger_repair_plans not in (0, 1):
+            raise ConfigError(f"dagger_repair_plans must be 0 or 1, got {self.dagger_repair_plans!r}")
         if self.rescue_candidates < 1:
             raise ConfigError(f"rescue_candidates must be 1 or more, got {self.rescue_candidates!r}")
 
@@ -523,6 +531,7 @@ def make_demo(
             config.dagger_resolve_blocks,
             config.dagger_rule_memory,
             bool(config.dagger_keep_free_moves),
+            bool(config.dagger_repair_plans),
         )
         if demo is not None and not solved and config.rescue_share > 0 and rng.random() < config.rescue_share:
             rescues = rescue_search(net, inst, candidates=config.rescue_candidates, before=demo.length)

@@ -201,11 +201,13 @@ def plan(
     rng: np.random.Generator | int | None = 0,
     dist: np.ndarray | None = None,
     order: list[int] | None = None,
+    fixed: dict[int, list[int]] | None = None,
 ) -> Plan | None:
     """Prioritized plan for all agents from `starts`, or None when every order tried failed.
 
     `dist` may pass precomputed `bfs_distances(grid, goals)`; `order` the first priority order
-    (default: longest distance first).
+    (default: longest distance first). `fixed` maps agents to cell paths (flat cells from t = 0
+    until parking) that are kept as they are, ahead of every planned agent.
     """
     config = config or PlannerConfig()
     if not isinstance(rng, np.random.Generator):
@@ -220,11 +222,16 @@ def plan(
     flat = [d.ravel().tolist() for d in np.asarray(dist)]
     s_cells = (starts[:, 0] * g.w + starts[:, 1]).tolist()
     g_cells = (goals[:, 0] * g.w + goals[:, 1]).tolist()
+    fixed = fixed or {}
     if order is None:
         order = _default_order(np.asarray(dist), starts)
+    order = [i for i in order if i not in fixed]
     for attempt in range(config.restarts):
         res = _Reservations(g.size)
         paths: list[list[int] | None] = [None] * n
+        for i, path in fixed.items():
+            paths[i] = path
+            res.add(path)
         failed = None
         for i in order:
             path = space_time_astar(
@@ -241,6 +248,39 @@ def plan(
         rng.shuffle(rest)
         order = ([failed] if failed is not None else []) + rest
     return None
+
+
+def plan_repair(
+    grid: np.ndarray,
+    positions: np.ndarray,
+    goals: np.ndarray,
+    previous: Plan,
+    offset: int,
+    config: PlannerConfig | None = None,
+    rng: np.random.Generator | int | None = 0,
+    dist: np.ndarray | None = None,
+    order: list[int] | None = None,
+) -> Plan | None:
+    """A plan from `positions` that keeps the rest of `previous` (from its tick `offset`) for every
+    agent standing where `previous` put it and plans only the others, after them; None when those
+    find no way around the kept paths.
+
+    Why: a full replan after a few agents left the plan also redecides the agents that followed
+    it, so an agent that just took its label is often told to step back (the labels swing with
+    what the agents around it did, which it cannot see). Repairing keeps each label a
+    continuation of the one before for every agent that obeyed it.
+    """
+    positions = np.asarray(positions, dtype=np.int64).reshape(-1, 2)
+    width = np.asarray(grid).shape[1]
+    t0 = min(offset, previous.makespan)
+    rest = previous.positions[t0:]
+    on_plan = (rest[0] == positions).all(1)
+    if on_plan.all() or not on_plan.any():
+        return None
+    arrivals = previous.arrivals(t0)
+    cells = rest[..., 0] * width + rest[..., 1]  # (T+1, n)
+    fixed = {int(i): cells[: arrivals[i] + 1, i].tolist() for i in np.flatnonzero(on_plan)}
+    return plan(grid, positions, goals, config, rng, dist=dist, order=order, fixed=fixed)
 
 
 def blocked_pairs(positions: np.ndarray, actions: np.ndarray, new_positions: np.ndarray) -> list[tuple[int, int]]:
