@@ -262,8 +262,9 @@ def plan_repair(
     order: list[int] | None = None,
 ) -> Plan | None:
     """A plan from `positions` that keeps the rest of `previous` (from its tick `offset`) for every
-    agent standing where `previous` put it and plans only the others, after them; None when those
-    find no way around the kept paths.
+    agent standing where `previous` put it and plans only the others, after them. None when all
+    agents or none stand where it put them (nothing to repair), or when the others find no way
+    around the kept paths.
 
     Why: a full replan after a few agents left the plan also redecides the agents that followed
     it, so an agent that just took its label is often told to step back (the labels swing with
