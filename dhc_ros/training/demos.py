@@ -25,13 +25,13 @@ from dhc_ros.training.planner import (
     Plan,
     PlannerConfig,
     blocked_pairs,
+    head_on_order,
     head_on_precedence,
     moves_between,
     plan,
     plan_head_on_rule,
     plan_repair,
     plan_resolving,
-    precedence_order,
 )
 from sim_world.collisions import tick
 from sim_world.heuristic import bfs_distances, heuristic_channels
@@ -279,10 +279,9 @@ def dagger_demo(
             key = (positions.tobytes(), tuple(pairs), kept)
             if key != planned_for:  # in a deadlock the state repeats: its plan (or failure) is reused
                 remaining = dataclasses.replace(planner, max_steps=max(1, max_steps - t))
+                order = head_on_order(dist, positions, pairs, last_act, kept) if resolve_blocks >= 2 else None
                 repaired = None
                 if repair_plans and current is not None:
-                    precedence = [*head_on_precedence(pairs, last_act), *kept] if resolve_blocks >= 2 else []
-                    order = precedence_order(dist, positions, precedence) if precedence else None
                     repaired = plan_repair(grid, positions, goals, current, offset, remaining, rng, dist, order)
                 if repaired is not None:
                     current = repaired
@@ -291,7 +290,6 @@ def dagger_demo(
                         grid, positions, goals, pairs, last_act, remaining, rng, dist=dist, remembered=kept
                     )
                 elif resolve_blocks >= 2 and kept:
-                    order = precedence_order(dist, positions, list(kept))
                     current = plan(grid, positions, goals, remaining, rng, dist=dist, order=order)
                 elif resolve_blocks and pairs:
                     current = plan_resolving(grid, positions, goals, pairs, remaining, rng, dist=dist)

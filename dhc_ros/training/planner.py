@@ -351,7 +351,7 @@ def plan_head_on_rule(
     if dist is None:
         dist = bfs_distances(grid, goals)
     starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
-    order = precedence_order(dist, starts, [*head_on_precedence(pairs, actions), *remembered])
+    order = head_on_order(dist, starts, pairs, actions, remembered)
     sol = plan(grid, starts, goals, config, rng, dist=dist, order=order)
     return sol if sol is not None else plan_resolving(grid, starts, goals, pairs, config, rng, dist)
 
@@ -363,6 +363,18 @@ def head_on_precedence(pairs: list[tuple[int, int]], actions: np.ndarray) -> lis
     for i, j in sorted(p for p in given if p[0] < p[1] and (p[1], p[0]) in given):
         out.append((i, j) if int(actions[i]) in (2, 4) else (j, i))
     return out
+
+
+def head_on_order(
+    dist: np.ndarray,
+    starts: np.ndarray,
+    pairs: list[tuple[int, int]],
+    actions: np.ndarray,
+    remembered: tuple[tuple[int, int], ...] = (),
+) -> list[int]:
+    """The priority order of the head-on rule: the default one, with the first of each head-on pair
+    among `pairs` and of each `remembered` (first, second) pair before the second."""
+    return precedence_order(dist, starts, [*head_on_precedence(pairs, actions), *remembered])
 
 
 def precedence_order(dist: np.ndarray, starts: np.ndarray, precedence: list[tuple[int, int]]) -> list[int]:
