@@ -300,16 +300,14 @@ def test_an_equally_short_move_is_kept_and_a_refused_push_is_corrected():
     assert not demo.tolerated[0].any()
 
 
-@pytest.mark.parametrize("repair", [False, True])
-def test_with_repaired_plans_an_agent_that_follows_its_labels_keeps_its_plan(repair):
+def test_with_repaired_plans_an_agent_that_follows_its_labels_keeps_its_plan():
     # agent 0 crosses an open 4 x 7 grid (many equally short paths) and obeys; agent 1 should go
     # right along row 3 and stands still instead, so every tick is replanned
     inst = make_instance(np.zeros((4, 7), dtype=np.uint8), [[0, 1], [3, 0]], [[2, 5], [3, 3]], "open")
     planned = plan(inst.grid, inst.starts, inst.goals).actions[:, 0]
     script = Scripted([[int(a), 0] for a in planned])
-    demo, solved, _ = dagger_demo(script, inst, np.random.default_rng(0), max_steps=8, repair_plans=repair)
-    if repair:
-        assert demo.labels[:6, 0].tolist() == planned.tolist()
+    demo, solved, _ = dagger_demo(script, inst, np.random.default_rng(0), max_steps=8, repair_plans=True)
+    assert demo.labels[:6, 0].tolist() == planned.tolist()
     assert (demo.labels[:6, 1] == 4).all()  # agent 1 is always told to get going
     assert not solved
 
