@@ -21,6 +21,7 @@ import torch
 from dhc_ros.neighbours import neighbour_mask
 from dhc_ros.network import DHCNet
 from dhc_ros.policy import greedy
+from dhc_ros.training.local_expert import NO_PLAN, LocalExpert
 from dhc_ros.training.planner import (
     Plan,
     PlannerConfig,
@@ -36,9 +37,9 @@ from dhc_ros.training.planner import (
 from sim_world.collisions import tick
 from sim_world.heuristic import bfs_distances, heuristic_channels
 from sim_world.instances import Instance, InstanceError, random_instance
-from sim_world.observation import observe
+from sim_world.observation import FOV_RADIUS, observe
 
-NO_LABEL = -1
+NO_LABEL = NO_PLAN  # no label: the planner found no answer, or the episode already ended
 # Failed test runs end in pairs of agents swinging between two cells with a period of 2 or 3
 # ticks; 4 ticks of history catch both.
 RETURN_WINDOW = 4
@@ -181,6 +182,52 @@ def expert_demo(instance: Instance, rng: np.random.Generator, planner: PlannerCo
     )
 
 
+def local_expert_demo(
+    instance: Instance,
+    rng: np.random.Generator,
+    planner: PlannerConfig | None = None,
+    radius: int = FOV_RADIUS,
+    max_steps: int = 256,
+    stall_ticks: int = 0,
+) -> tuple[Demo | None, bool]:
+    """The local expert (`local_expert.LocalExpert`) drives every agent; each agent-tick is
+    labelled with its action, and with the discounted return where the episode was solved.
+    Returns (demo or None, solved). An agent whose plan failed stays, unlabelled. With
+    `stall_ticks` > 0 the episode ends once no agent has moved for that many ticks (the expert
+    can deadlock too, and its stays there are not worth hundreds of labels)."""
+    grid, goals = instance.grid, instance.goals
+    dist = bfs_distances(grid, goals)
+    heur = heuristic_channels(dist)
+    positions = instance.starts.copy()
+    expert = LocalExpert(grid, goals, dist, rng, radius, planner)
+    obs, comm, labels, rewards = [], [], [], []
+    solved = False
+    stalled = 0
+    for _ in range(max_steps):
+        if (positions == goals).all():
+            solved = True
+            break
+        act = expert.actions(positions)
+        obs.append(observe(grid, positions, heur).astype(np.uint8))
+        comm.append(comm_mask(positions))
+        labels.append(act)
+        result = tick(grid, positions, np.where(act == NO_LABEL, 0, act), goals)
+        rewards.append(result.rewards)
+        stalled = 0 if (result.positions != positions).any() else stalled + 1
+        positions = result.positions
+        if stall_ticks and stalled >= stall_ticks:
+            break
+    else:
+        solved = bool((positions == goals).all())
+    if not labels:
+        return None, solved
+    lab = np.stack(labels).astype(np.int64)
+    # an episode cut at the step limit has an unknown rest: no returns for it
+    returns = discounted_returns(np.stack(rewards)) if solved else np.full(lab.shape, np.nan, np.float32)
+    returns[lab == NO_LABEL] = np.nan
+    return Demo(np.stack(obs), np.stack(comm), lab, returns, "local"), solved
+
+
 def remember_head_on(
     remembered: dict[tuple[int, int], int],
     blocks: list[tuple[int, int]],
@@ -214,6 +261,7 @@ def dagger_demo(
     rule_memory: int = 0,
     keep_free_moves: bool = False,
     repair_plans: bool = False,
+    local_radius: int = 0,
 ) -> tuple[Demo | None, bool, int]:
     """Roll out the greedy policy (each agent random with prob. `epsilon`) and label every state
     with the planner's next action from there. Returns (demo, solved, steps).
@@ -248,6 +296,10 @@ def dagger_demo(
     With `repair_plans`, a replan keeps the rest of the plan for every agent still where it put
     them and plans only the others around those paths (`plan_repair`), in the order the block rule
     gives; when they find no way, the full replan above is made instead.
+
+    With `local_radius` > 0 the labels come from the decentralised expert instead
+    (`local_expert.LocalExpert`: each agent's plan among the agents within that distance), and
+    the options of the centralized plan above do not apply.
     """
     planner = planner or PlannerConfig()
     grid, goals = instance.grid, instance.goals
@@ -268,46 +320,50 @@ def dagger_demo(
     last_act = np.zeros(n, dtype=np.int64)
     remembered: dict[tuple[int, int], int] = {}  # (first, second) of a head-on block -> tick it is dropped at
     planned_for = None
+    local = LocalExpert(grid, goals, dist, rng, local_radius, planner) if local_radius else None
     tolerated_rows: list[np.ndarray] = []
     pending = None  # (row, sum of costs of the plan left, positions before) of a tick that left the plan
     for t in range(max_steps):
         if (positions == goals).all():
             solved = True
             break
-        if current is None or offset >= current.makespan or not (current.positions[offset] == positions).all():
-            kept = tuple(sorted(remembered))
-            key = (positions.tobytes(), tuple(pairs), kept)
-            if key != planned_for:  # in a deadlock the state repeats: its plan (or failure) is reused
-                remaining = dataclasses.replace(planner, max_steps=max(1, max_steps - t))
-                order = head_on_order(dist, positions, pairs, last_act, kept) if resolve_blocks >= 2 else None
-                repaired = None
-                if repair_plans and current is not None:
-                    repaired = plan_repair(grid, positions, goals, current, offset, remaining, rng, dist, order)
-                if repaired is not None:
-                    current = repaired
-                elif resolve_blocks >= 2 and pairs:
-                    current = plan_head_on_rule(
-                        grid, positions, goals, pairs, last_act, remaining, rng, dist=dist, remembered=kept
-                    )
-                elif resolve_blocks >= 2 and kept:
-                    current = plan(grid, positions, goals, remaining, rng, dist=dist, order=order)
-                elif resolve_blocks and pairs:
-                    current = plan_resolving(grid, positions, goals, pairs, remaining, rng, dist=dist)
-                else:
-                    current = plan(grid, positions, goals, remaining, rng, dist=dist)
-                planned_for = key
-            offset = 0
-        if pending is not None:
-            row, cost_before, before = pending
-            pending = None
-            if current is not None and offset == 0:
-                # an agent parked from here costs 0 if it was on its goal before, else the tick itself
-                after = current.arrivals()
-                cost = int(np.where(after > 0, after + 1, (before != goals).any(1)).sum())
-                if cost <= cost_before:
-                    labels_l[row] = moves_between(before, positions)
-                    tolerated_rows[row] = np.ones(n, dtype=bool)
-        label = current.actions[offset] if current is not None and current.makespan > 0 else None
+        if local_radius:
+            label = local.actions(positions)
+        else:
+            if current is None or offset >= current.makespan or not (current.positions[offset] == positions).all():
+                kept = tuple(sorted(remembered))
+                key = (positions.tobytes(), tuple(pairs), kept)
+                if key != planned_for:  # in a deadlock the state repeats: its plan (or failure) is reused
+                    remaining = dataclasses.replace(planner, max_steps=max(1, max_steps - t))
+                    order = head_on_order(dist, positions, pairs, last_act, kept) if resolve_blocks >= 2 else None
+                    repaired = None
+                    if repair_plans and current is not None:
+                        repaired = plan_repair(grid, positions, goals, current, offset, remaining, rng, dist, order)
+                    if repaired is not None:
+                        current = repaired
+                    elif resolve_blocks >= 2 and pairs:
+                        current = plan_head_on_rule(
+                            grid, positions, goals, pairs, last_act, remaining, rng, dist=dist, remembered=kept
+                        )
+                    elif resolve_blocks >= 2 and kept:
+                        current = plan(grid, positions, goals, remaining, rng, dist=dist, order=order)
+                    elif resolve_blocks and pairs:
+                        current = plan_resolving(grid, positions, goals, pairs, remaining, rng, dist=dist)
+                    else:
+                        current = plan(grid, positions, goals, remaining, rng, dist=dist)
+                    planned_for = key
+                offset = 0
+            if pending is not None:
+                row, cost_before, before = pending
+                pending = None
+                if current is not None and offset == 0:
+                    # an agent parked from here costs 0 if it was on its goal before, else the tick itself
+                    after = current.arrivals()
+                    cost = int(np.where(after > 0, after + 1, (before != goals).any(1)).sum())
+                    if cost <= cost_before:
+                        labels_l[row] = moves_between(before, positions)
+                        tolerated_rows[row] = np.ones(n, dtype=bool)
+            label = current.actions[offset] if current is not None and current.makespan > 0 else None
         obs = observe(grid, positions, heur)
         comm = comm_mask(positions)
         q, hidden = net(torch.from_numpy(obs), hidden, torch.from_numpy(comm))

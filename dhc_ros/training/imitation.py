@@ -49,7 +49,15 @@ from dhc_ros.network import DHCNet, NetConfig
 from dhc_ros.policy import DHCPolicy
 from dhc_ros.runner import run_episode
 from dhc_ros.training.config import ConfigError, check_scalar, read_config_file
-from dhc_ros.training.demos import NO_LABEL, RETURN_WINDOW, Demo, InstanceSampler, dagger_demo, expert_demo
+from dhc_ros.training.demos import (
+    NO_LABEL,
+    RETURN_WINDOW,
+    Demo,
+    InstanceSampler,
+    dagger_demo,
+    expert_demo,
+    local_expert_demo,
+)
 from dhc_ros.training.learner import pick_device
 from dhc_ros.training.planner import PlannerConfig
 from dhc_ros.training.rescue import rescue_search, with_rescues
@@ -127,6 +135,14 @@ class ImitationConfig:
         "1: when the agents of a DAgger rollout left the plan, keep the plan's rest for every agent still where "
         "it put them and plan only the others around it (planner.plan_repair; a full replan when that finds no "
         "way), so an agent that took its label is not told to step back because of what others did; 0: replan all",
+    )
+    local_radius: int = _f(
+        0,
+        "0: labels from the centralized planner; r > 0: from the decentralised expert (training.local_expert), "
+        "each agent's first move of a plan among the agents within Chebyshev distance r of it (4: its field of "
+        "view), for the DAgger rollouts and, as its own rollouts, for the demonstrations; the centralized "
+        "plan's options (dagger_resolve_blocks, dagger_rule_memory, dagger_keep_free_moves, dagger_repair_plans, "
+        "rescue_share) must then be 0",
     )
     tolerated_weight: float = _f(
         1.0, "cross-entropy weight of an agent-tick labelled with the rollout's own move (dagger_keep_free_moves)"
@@ -239,6 +255,16 @@ class ImitationConfig:
             raise ConfigError(f"dagger_keep_free_moves must be 0 or 1, got {self.dagger_keep_free_moves!r}")
         if self.dagger_repair_plans not in (0, 1):
             raise ConfigError(f"dagger_repair_plans must be 0 or 1, got {self.dagger_repair_plans!r}")
+        if self.local_radius < 0:
+            raise ConfigError(f"local_radius must be 0 or more, got {self.local_radius!r}")
+        if self.local_radius:
+            central = ("dagger_resolve_blocks", "dagger_rule_memory", "dagger_keep_free_moves", "dagger_repair_plans")
+            set_ = [k for k in (*central, "rescue_share") if getattr(self, k)]
+            if set_:
+                raise ConfigError(
+                    f"local_radius {self.local_radius} labels with the decentralised expert, which has no "
+                    f"{', '.join(set_)}: set them to 0"
+                )
         if self.rescue_candidates < 1:
             raise ConfigError(f"rescue_candidates must be 1 or more, got {self.rescue_candidates!r}")
 
@@ -513,7 +539,8 @@ def make_demo(
     net: DHCNet, config: ImitationConfig, rng: np.random.Generator, max_agents: int, dagger_share: float
 ) -> tuple[Demo | None, bool | None]:
     """One new demonstration: a DAgger rollout with probability `dagger_share` (a failed one
-    searched for rescues with probability `config.rescue_share`), else the planner's plan. Returns
+    searched for rescues with probability `config.rescue_share`), else the planner's plan (with
+    `config.local_radius`, the local expert's own rollout). Returns
     (demo or None when it holds no label, solved for DAgger rollouts else None)."""
     inst = config.instance_sampler().sample(rng, max_agents)
     solved = None
@@ -532,6 +559,7 @@ def make_demo(
             config.dagger_rule_memory,
             bool(config.dagger_keep_free_moves),
             bool(config.dagger_repair_plans),
+            config.local_radius,
         )
         if demo is not None and not solved and config.rescue_share > 0 and rng.random() < config.rescue_share:
             rescues = rescue_search(net, inst, candidates=config.rescue_candidates, before=demo.length)
@@ -539,6 +567,10 @@ def make_demo(
         if demo is not None and not solved:
             demo = dataclasses.replace(demo, failed=True)
         net.train(was_training)
+    elif config.local_radius:
+        demo, _ = local_expert_demo(
+            inst, rng, config.planner_config(), config.local_radius, config.dagger_max_steps, config.dagger_stall_ticks
+        )
     else:
         demo = expert_demo(inst, rng, config.planner_config())
     if demo is None or not (demo.labels != NO_LABEL).any():
