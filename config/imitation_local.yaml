@@ -1,7 +1,8 @@
 # Imitation of the decentralised expert (dhc_ros.training.local_expert: each agent plans among the
 # agents in its field of view) on a 2-core CPU machine, from models/dhc_default.pt:
 #   dhc-imitate --config config/imitation_local.yaml --init-from models/dhc_default.pt --run-dir runs/NEW
-# The rest is config/imitation_cpu.yaml without the centralized plan's head-on rule. Fields: dhc-imitate --help.
+# The rest is config/imitation_cpu.yaml, its head-on rule included (a new plan of a view holding a
+# blocked pair orders it by the rule). Fields: dhc-imitate --help.
 cnn_channels: 64
 hidden_dim: 256
 head_dim: 64
@@ -25,8 +26,8 @@ dagger_frac: 0.7
 dagger_epsilon: 0.0
 dagger_max_steps: 200
 dagger_stall_ticks: 32
-dagger_resolve_blocks: 0
-dagger_rule_memory: 0
+dagger_resolve_blocks: 2
+dagger_rule_memory: 16
 workers: 2
 eval_seconds: 0
 snapshot_seconds: 900

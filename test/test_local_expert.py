@@ -58,6 +58,24 @@ def test_agents_that_see_each_other_share_one_plan_and_pass_only_if_it_is_kept(k
     assert (positions == inst.goals).all() == keep_plans
 
 
+@pytest.mark.parametrize("first", [0, 1])
+def test_a_head_on_precedence_orders_the_pairs_new_plan(first):
+    # the first of the pair keeps to the corridor, the second takes the lane beside it
+    grid = np.ones((3, 7), dtype=np.uint8)
+    grid[1, :] = 0
+    grid[2, 2:5] = 0
+    inst = make_instance(grid, [[1, 1], [1, 5]], [[1, 6], [1, 0]], "lane")
+    expert = LocalExpert(inst.grid, inst.goals, bfs_distances(inst.grid, inst.goals), np.random.default_rng(0))
+    positions, rows = inst.starts.copy(), []
+    for t in range(12):
+        act = expert.actions(positions, [(first, 1 - first)] if t == 0 else [])
+        positions = tick(inst.grid, positions, act, inst.goals).positions
+        rows.append(positions[:, 0].copy())
+    assert (positions == inst.goals).all()
+    rows = np.array(rows)
+    assert (rows[:, first] == 1).all() and (rows[:, 1 - first] == 2).any()
+
+
 def test_the_local_experts_demo_replays_to_the_goals():
     rng = np.random.default_rng(3)
     inst = InstanceSampler(sizes=(15,), size_weights=(1,)).sample(rng, 8)
@@ -105,7 +123,7 @@ def test_make_demo_uses_the_local_expert_for_both_kinds(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "flag", ["--dagger-resolve-blocks 2", "--dagger-repair-plans 1", "--rescue-share 0.5 --dagger-epsilon 0"]
+    "flag", ["--dagger-resolve-blocks 1", "--dagger-repair-plans 1", "--rescue-share 0.5 --dagger-epsilon 0"]
 )
 def test_the_centralized_plans_options_are_refused_with_the_local_expert(flag, capsys):
     with pytest.raises(SystemExit):

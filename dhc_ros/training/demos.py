@@ -189,12 +189,15 @@ def local_expert_demo(
     radius: int = FOV_RADIUS,
     max_steps: int = 256,
     stall_ticks: int = 0,
+    resolve_blocks: int = 0,
+    rule_memory: int = 0,
 ) -> tuple[Demo | None, bool]:
     """The local expert (`local_expert.LocalExpert`) drives every agent; each agent-tick is
     labelled with its action, and with the discounted return where the episode was solved.
     Returns (demo or None, solved). An agent whose plan failed stays, unlabelled. With
     `stall_ticks` > 0 the episode ends once no agent has moved for that many ticks (the expert
-    can deadlock too, and its stays there are not worth hundreds of labels)."""
+    can deadlock too, and its stays there are not worth hundreds of labels). `resolve_blocks` 2
+    or 3 and `rule_memory` apply the head-on rule to its own blocks, as in `dagger_demo`."""
     grid, goals = instance.grid, instance.goals
     dist = bfs_distances(grid, goals)
     heur = heuristic_channels(dist)
@@ -203,16 +206,22 @@ def local_expert_demo(
     obs, comm, labels, rewards = [], [], [], []
     solved = False
     stalled = 0
-    for _ in range(max_steps):
+    precedence: list[tuple[int, int]] = []
+    remembered: dict[tuple[int, int], int] = {}
+    for t in range(max_steps):
         if (positions == goals).all():
             solved = True
             break
-        act = expert.actions(positions)
+        act = expert.actions(positions, [*precedence, *sorted(remembered)])
         obs.append(observe(grid, positions, heur).astype(np.uint8))
         comm.append(comm_mask(positions))
         labels.append(act)
         result = tick(grid, positions, np.where(act == NO_LABEL, 0, act), goals)
         rewards.append(result.rewards)
+        if resolve_blocks >= 2:
+            precedence = head_on_precedence(blocked_pairs(positions, act, result.positions), act)
+            if rule_memory > 0:
+                remembered = remember_head_on(remembered, precedence, t, rule_memory, resolve_blocks == 3)
         stalled = 0 if (result.positions != positions).any() else stalled + 1
         positions = result.positions
         if stall_ticks and stalled >= stall_ticks:
@@ -298,8 +307,9 @@ def dagger_demo(
     gives; when they find no way, the full replan above is made instead.
 
     With `local_radius` > 0 the labels come from the decentralised expert instead
-    (`local_expert.LocalExpert`: each agent's plan among the agents within that distance), and
-    the options of the centralized plan above do not apply.
+    (`local_expert.LocalExpert`: each agent's plan among the agents within that distance). Of the
+    options above only the head-on rule applies (`resolve_blocks` 2 or 3, with `rule_memory`): a
+    new plan of a view holding a blocked or remembered pair orders that pair by the rule.
     """
     planner = planner or PlannerConfig()
     grid, goals = instance.grid, instance.goals
@@ -328,7 +338,8 @@ def dagger_demo(
             solved = True
             break
         if local_radius:
-            label = local.actions(positions)
+            precedence = [*head_on_precedence(pairs, last_act), *sorted(remembered)] if resolve_blocks >= 2 else []
+            label = local.actions(positions, precedence)
         else:
             if current is None or offset >= current.makespan or not (current.positions[offset] == positions).all():
                 kept = tuple(sorted(remembered))

@@ -140,9 +140,9 @@ class ImitationConfig:
         0,
         "0: labels from the centralized planner; r > 0: from the decentralised expert (training.local_expert), "
         "each agent's first move of a plan among the agents within Chebyshev distance r of it (4: its field of "
-        "view), for the DAgger rollouts and, as its own rollouts, for the demonstrations; the centralized "
-        "plan's options (dagger_resolve_blocks, dagger_rule_memory, dagger_keep_free_moves, dagger_repair_plans, "
-        "rescue_share) must then be 0",
+        "view), for the DAgger rollouts and, as its own rollouts, for the demonstrations; of the centralized "
+        "plan's options only the head-on rule applies (dagger_resolve_blocks 0, 2 or 3, dagger_rule_memory); "
+        "dagger_keep_free_moves, dagger_repair_plans and rescue_share must then be 0",
     )
     tolerated_weight: float = _f(
         1.0, "cross-entropy weight of an agent-tick labelled with the rollout's own move (dagger_keep_free_moves)"
@@ -258,8 +258,10 @@ class ImitationConfig:
         if self.local_radius < 0:
             raise ConfigError(f"local_radius must be 0 or more, got {self.local_radius!r}")
         if self.local_radius:
-            central = ("dagger_resolve_blocks", "dagger_rule_memory", "dagger_keep_free_moves", "dagger_repair_plans")
-            set_ = [k for k in (*central, "rescue_share") if getattr(self, k)]
+            central = ("dagger_keep_free_moves", "dagger_repair_plans", "rescue_share")
+            set_ = [k for k in central if getattr(self, k)]
+            if self.dagger_resolve_blocks == 1:
+                set_.insert(0, "dagger_resolve_blocks 1 (plan_resolving)")
             if set_:
                 raise ConfigError(
                     f"local_radius {self.local_radius} labels with the decentralised expert, which has no "
@@ -569,7 +571,14 @@ def make_demo(
         net.train(was_training)
     elif config.local_radius:
         demo, _ = local_expert_demo(
-            inst, rng, config.planner_config(), config.local_radius, config.dagger_max_steps, config.dagger_stall_ticks
+            inst,
+            rng,
+            config.planner_config(),
+            config.local_radius,
+            config.dagger_max_steps,
+            config.dagger_stall_ticks,
+            config.dagger_resolve_blocks,
+            config.dagger_rule_memory,
         )
     else:
         demo = expert_demo(inst, rng, config.planner_config())

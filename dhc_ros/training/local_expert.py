@@ -19,7 +19,7 @@ import dataclasses
 
 import numpy as np
 
-from dhc_ros.training.planner import Plan, PlannerConfig, plan
+from dhc_ros.training.planner import Plan, PlannerConfig, plan, precedence_order
 from sim_world.observation import FOV_RADIUS
 
 NO_PLAN = -1  # the same value as demos.NO_LABEL: an agent-tick without a label
@@ -50,18 +50,26 @@ class LocalExpert:
         self.grid, self.goals, self.dist, self.rng, self.radius = grid, goals, dist, rng, radius
         self.plans: dict[tuple[int, ...], tuple[Plan | None, int]] = {}  # view -> (plan, its tick now)
 
-    def _plan_of(self, view: tuple[int, ...], positions: np.ndarray) -> tuple[Plan | None, int]:
+    def _plan_of(
+        self, view: tuple[int, ...], positions: np.ndarray, precedence: list[tuple[int, int]]
+    ) -> tuple[Plan | None, int]:
         idx = list(view)
         kept = self.plans.get(view)
         if kept is not None and kept[0] is not None:
             sol, offset = kept[0], kept[1] + 1
             if offset < sol.makespan and (sol.positions[offset] == positions[idx]).all():
                 return sol, offset
-        return plan(self.grid, positions[idx], self.goals[idx], self.config, self.rng, dist=self.dist[idx]), 0
+        local = [(idx.index(a), idx.index(b)) for a, b in precedence if a in view and b in view]
+        order = precedence_order(self.dist[idx], positions[idx], local) if local else None
+        return plan(
+            self.grid, positions[idx], self.goals[idx], self.config, self.rng, dist=self.dist[idx], order=order
+        ), 0
 
-    def actions(self, positions: np.ndarray) -> np.ndarray:
+    def actions(self, positions: np.ndarray, precedence: list[tuple[int, int]] = ()) -> np.ndarray:
         """`(n,)` each agent's next move of the plan among the agents within `radius` of it
-        (`NO_PLAN` where that plan failed). An agent on its goal with nobody in view stays."""
+        (`NO_PLAN` where that plan failed). An agent on its goal with nobody in view stays.
+        `precedence`: (first, second) agent pairs that a new plan of a view holding both orders so
+        (the head-on rule of `planner.head_on_precedence`); otherwise longest distance first."""
         n = len(positions)
         on_goal = (positions == self.goals).all(1)
         near = np.abs(positions[:, None] - positions[None]).max(-1) <= self.radius  # the diagonal included
@@ -72,7 +80,7 @@ class LocalExpert:
             if len(view) == 1 and on_goal[i]:
                 continue
             if view not in plans:
-                plans[view] = self._plan_of(view, positions)
+                plans[view] = self._plan_of(view, positions, list(precedence))
             sol, offset = plans[view]
             if sol is None:
                 out[i] = NO_PLAN
