@@ -792,8 +792,13 @@ class Trainer:
 
     def _metadata(self) -> dict:
         c = self.config
+        expert = (
+            f"a decentralised expert (prioritized space-time A* among the agents within {c.local_radius} cells)"
+            if c.local_radius
+            else "a prioritized space-time A* planner"
+        )
         return {
-            "method": "imitation (behaviour cloning + DAgger) of a prioritized space-time A* planner",
+            "method": f"imitation (behaviour cloning + DAgger) of {expert}",
             "trainer": "dhc_ros.training.imitation",
             "updates": self.counters["update"],
             "samples": self.counters["samples"],
