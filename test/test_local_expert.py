@@ -8,13 +8,18 @@ from test_imitation import TINY
 from dhc_ros.training.config import ConfigError
 from dhc_ros.training.demos import NO_LABEL, InstanceSampler, dagger_demo, local_expert_demo
 from dhc_ros.training.imitation import ImitationConfig, Trainer, make_demo, parse_args
-from dhc_ros.training.local_expert import LocalExpert, local_actions
+from dhc_ros.training.local_expert import LocalExpert
 from sim_world.collisions import tick
 from sim_world.grid import ACTION_DELTAS
 from sim_world.heuristic import bfs_distances
 from sim_world.instances import make_instance
 
 torch.set_num_threads(1)
+
+
+def local_actions(grid, positions, goals, dist, rng):
+    """A fresh expert's actions: every view planned from here."""
+    return LocalExpert(grid, goals, dist, rng).actions(positions)
 
 
 def open_room(starts, goals, size=12):

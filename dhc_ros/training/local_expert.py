@@ -88,16 +88,3 @@ class LocalExpert:
                 out[i] = sol.actions[offset][view.index(i)]
         self.plans = plans
         return out
-
-
-def local_actions(
-    grid: np.ndarray,
-    positions: np.ndarray,
-    goals: np.ndarray,
-    dist: np.ndarray,
-    rng: np.random.Generator,
-    radius: int = FOV_RADIUS,
-    planner: PlannerConfig | None = None,
-) -> np.ndarray:
-    """`LocalExpert.actions` of a fresh expert, which plans every view from here."""
-    return LocalExpert(grid, goals, dist, rng, radius, planner).actions(positions)
