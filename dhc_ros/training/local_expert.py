@@ -1,13 +1,13 @@
 """A decentralised expert: each agent plans only among the agents it can see.
 
 The centralized planner's label for an agent depends on every agent of the map: where agents out
-of view are going decides who gives way to whom. A policy that sees a 9x9 window cannot learn
-that, and on the 16-agent selection sets the policy imitating it stays near 82% solved. Here
-agent i's action is the first move of its prioritized plan for the sub-problem of the agents
-within Chebyshev distance `radius` of it (their cells and goals, the whole static map), so its
-label depends on what is inside its field of view. Driving all agents this way solved 90 of the
-first 100 16-agent selection instances (seed 4242; the imitating policy: 82), so as an expert it
-is both nearer the paper's figures and learnable from the agent's own view.
+of view are going decides who gives way to whom, which a policy that sees a 9x9 window cannot
+know. Here agent i's action is the next move of a prioritized plan for the sub-problem of the
+agents within Chebyshev distance `radius` of it (their cells and goals, the whole static map).
+Driving every agent itself, it solved all 200 instances of the shared 4-, 8- and 16-agent sets
+near their lower bounds (models/dhc_default.md, section "A decentralised expert"). Its labels
+still depend on the other agents' goals and on the priority order (distances to goals), which
+the network does not observe either.
 
 Two agents that see the same set of agents solve the same sub-problem and get one plan, so they
 agree on who gives way; that plan is computed once, and kept while they follow it.
