@@ -139,8 +139,9 @@ class ImitationConfig:
     local_radius: int = _f(
         0,
         "0: labels from the centralized planner; r > 0: from the decentralised expert (training.local_expert), "
-        "each agent's first move of a plan among the agents within Chebyshev distance r of it (4: its field of "
-        "view), for the DAgger rollouts and, as its own rollouts, for the demonstrations; of the centralized "
+        "each agent's next move of a plan among the agents within Chebyshev distance r of it (4: its field of "
+        "view), kept while they follow it, for the DAgger rollouts and, as its own rollouts, for the "
+        "demonstrations; of the centralized "
         "plan's options only the head-on rule applies (dagger_resolve_blocks 0, 2 or 3, dagger_rule_memory); "
         "dagger_keep_free_moves, dagger_repair_plans and rescue_share must then be 0",
     )
