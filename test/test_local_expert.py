@@ -9,6 +9,7 @@ from dhc_ros.training.config import ConfigError
 from dhc_ros.training.demos import NO_LABEL, InstanceSampler, dagger_demo, local_expert_demo
 from dhc_ros.training.imitation import ImitationConfig, Trainer, make_demo, parse_args
 from dhc_ros.training.local_expert import LocalExpert
+from dhc_ros.training.planner import PlannerConfig
 from sim_world.collisions import tick
 from sim_world.grid import ACTION_DELTAS
 from sim_world.heuristic import bfs_distances
@@ -114,6 +115,25 @@ def test_local_dagger_labels_come_from_the_local_expert(tmp_path):
     assert demo.length == steps
     expected = local_actions(inst.grid, inst.starts, inst.goals, bfs_distances(inst.grid, inst.goals), rng)
     np.testing.assert_array_equal(demo.labels[0], expected)
+
+
+def test_the_local_expert_lets_the_agent_higher_up_cross_first_with_cell_priority():
+    # agent 0 crosses left to right, agent 1 top to bottom; both reach cell (5, 5) at tick 1
+    inst = open_room([[5, 4], [4, 5]], [[5, 8], [8, 5]])
+    dist = bfs_distances(inst.grid, inst.goals)
+    for priority, first in (("distance", 0), ("cell", 1)):
+        expert = LocalExpert(
+            inst.grid, inst.goals, dist, np.random.default_rng(0), planner=PlannerConfig(priority=priority)
+        )
+        act = expert.actions(inst.starts)
+        assert act[first] == (4, 2)[first], priority  # the first one moves on towards its goal
+        assert act[1 - first] != (4, 2)[1 - first], priority
+
+
+def test_the_imitation_config_names_an_unknown_priority():
+    with pytest.raises(ConfigError, match="planner_priority must be one of distance, cell"):
+        ImitationConfig(planner_priority="random")
+    assert ImitationConfig(planner_priority="cell").planner_config().priority == "cell"
 
 
 def test_make_demo_uses_the_local_expert_for_both_kinds(tmp_path):

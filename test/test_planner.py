@@ -15,6 +15,7 @@ from dhc_ros.training.planner import (
     plan_repair,
     plan_resolving,
     precedence_order,
+    priority_order,
 )
 from sim_world.collisions import tick
 from sim_world.heuristic import bfs_distances
@@ -149,6 +150,33 @@ def test_precedence_moves_the_first_agent_before_the_second_and_nothing_else():
     actions = np.array([4, 3, 1, 2])
     assert head_on_precedence([(0, 1), (1, 0), (2, 3)], actions) == [(0, 1)]
     assert head_on_precedence([(2, 3), (3, 2)], actions) == [(3, 2)]
+
+
+def test_cell_priority_puts_upper_left_agents_first_and_agents_on_their_goals_last():
+    grid = np.zeros((6, 6), dtype=np.uint8)
+    starts = np.array([[3, 1], [0, 5], [3, 0], [1, 1]])
+    goals = np.array([[5, 5], [0, 5], [0, 0], [5, 0]])  # agent 1 is on its goal
+    dist = bfs_distances(grid, goals)
+    assert priority_order(dist, starts, "cell") == [3, 2, 0, 1]
+    assert priority_order(dist, starts, "distance") == [0, 3, 2, 1]
+    assert precedence_order(dist, starts, [(0, 3)], "cell") == [0, 2, 3, 1]
+
+
+def test_the_first_agent_of_the_priority_order_crosses_first():
+    # agent 0 crosses the room left to right, agent 1 top to bottom; both reach the centre at tick 1
+    grid = np.zeros((3, 3), dtype=np.uint8)
+    inst = make_instance(grid, [[1, 0], [0, 1]], [[1, 2], [2, 1]], "cross")
+    by_index = plan(inst.grid, inst.starts, inst.goals, PlannerConfig())  # equal distances: index order
+    by_cell = plan(inst.grid, inst.starts, inst.goals, PlannerConfig(priority="cell"))  # agent 1 is higher up
+    assert by_index.arrivals().tolist() == [2, 3]
+    assert by_cell.arrivals().tolist() == [3, 2]
+    for sol in (by_index, by_cell):
+        np.testing.assert_array_equal(execute(inst, sol.actions)[-1], inst.goals)
+
+
+def test_an_unknown_priority_is_refused():
+    with pytest.raises(ValueError, match="priority must be one of"):
+        PlannerConfig(priority="random")
 
 
 def swings_and_waits(sol):

@@ -346,7 +346,11 @@ def dagger_demo(
                 key = (positions.tobytes(), tuple(pairs), kept)
                 if key != planned_for:  # in a deadlock the state repeats: its plan (or failure) is reused
                     remaining = dataclasses.replace(planner, max_steps=max(1, max_steps - t))
-                    order = head_on_order(dist, positions, pairs, last_act, kept) if resolve_blocks >= 2 else None
+                    order = (
+                        head_on_order(dist, positions, pairs, last_act, kept, planner.priority)
+                        if resolve_blocks >= 2
+                        else None
+                    )
                     repaired = None
                     if repair_plans and current is not None:
                         repaired = plan_repair(grid, positions, goals, current, offset, remaining, rng, dist, order)

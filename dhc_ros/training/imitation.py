@@ -59,7 +59,7 @@ from dhc_ros.training.demos import (
     local_expert_demo,
 )
 from dhc_ros.training.learner import pick_device
-from dhc_ros.training.planner import PlannerConfig
+from dhc_ros.training.planner import PRIORITIES, PlannerConfig
 from dhc_ros.training.rescue import rescue_search, with_rescues
 from sim_world.instances import Instance, load_npz, random_instance
 
@@ -205,6 +205,12 @@ class ImitationConfig:
         "1: among equally early paths the planner takes one with the fewest moves, so its demonstrations wait "
         "where plain A* steps towards the goal and back (a swing); 0: plain A*",
     )
+    planner_priority: str = _f(
+        "distance",
+        "the planner's first priority order (centralized and local expert alike): 'distance', longest distance "
+        "to the goal first; 'cell', agents off their goals by cell (upper rows, then left columns, first) and "
+        "agents on their goals last, an order that two agents meeting can both tell from what they see",
+    )
     device: str = _f("cpu", "where the optimizer runs: cpu, cuda, or auto (cuda when torch sees one)")
     workers: int = _f(
         0,
@@ -268,6 +274,8 @@ class ImitationConfig:
                     f"local_radius {self.local_radius} labels with the decentralised expert, which has no "
                     f"{', '.join(set_)}: set them to 0"
                 )
+        if self.planner_priority not in PRIORITIES:
+            raise ConfigError(f"planner_priority must be one of {', '.join(PRIORITIES)}, got {self.planner_priority!r}")
         if self.rescue_candidates < 1:
             raise ConfigError(f"rescue_candidates must be 1 or more, got {self.rescue_candidates!r}")
 
@@ -280,7 +288,9 @@ class ImitationConfig:
         )
 
     def planner_config(self) -> PlannerConfig:
-        return PlannerConfig(256, self.planner_restarts, self.planner_expansions, bool(self.planner_fewest_moves))
+        return PlannerConfig(
+            256, self.planner_restarts, self.planner_expansions, bool(self.planner_fewest_moves), self.planner_priority
+        )
 
     def instance_sampler(self) -> InstanceSampler:
         return InstanceSampler(
@@ -797,7 +807,7 @@ class Trainer:
             f"a decentralised expert (prioritized space-time A* among the agents within {c.local_radius} cells)"
             if c.local_radius
             else "a prioritized space-time A* planner"
-        )
+        ) + (f", priority order '{c.planner_priority}'" if c.planner_priority != "distance" else "")
         return {
             "method": f"imitation (behaviour cloning + DAgger) of {expert}",
             "trainer": "dhc_ros.training.imitation",

@@ -6,8 +6,8 @@ know. Here agent i's action is the next move of a prioritized plan for the sub-p
 agents within Chebyshev distance `radius` of it (their cells and goals, the whole static map).
 Driving every agent itself, it solved all 200 instances of the shared 4-, 8- and 16-agent sets
 near their lower bounds (models/dhc_default.md, section "A decentralised expert"). Its labels
-still depend on the other agents' goals and on the priority order (distances to goals), which
-the network does not observe either.
+still depend on the other agents' goals and, with the default priority order (distances to goals),
+on what the network does not observe either; `PlannerConfig.priority` 'cell' orders by what it sees.
 
 Two agents that see the same set of agents solve the same sub-problem and get one plan, so they
 agree on who gives way; that plan is computed once, and kept while they follow it.
@@ -60,7 +60,7 @@ class LocalExpert:
             if offset < sol.makespan and (sol.positions[offset] == positions[idx]).all():
                 return sol, offset
         local = [(idx.index(a), idx.index(b)) for a, b in precedence if a in view and b in view]
-        order = precedence_order(self.dist[idx], positions[idx], local) if local else None
+        order = precedence_order(self.dist[idx], positions[idx], local, self.config.priority) if local else None
         return plan(
             self.grid, positions[idx], self.goals[idx], self.config, self.rng, dist=self.dist[idx], order=order
         ), 0

@@ -65,6 +65,17 @@ class PlannerConfig:
         default=False,
         metadata={"help": "among paths arriving at the same time, take one with the fewest moves (waits, not detours)"},
     )
+    priority: str = dataclasses.field(
+        default="distance",
+        metadata={
+            "help": "first priority order: 'distance' (longest distance to the goal first) or 'cell' (agents off "
+            "their goals first, upper rows before lower, then left columns before right; agents on their goals last)"
+        },
+    )
+
+    def __post_init__(self):
+        if self.priority not in PRIORITIES:
+            raise ValueError(f"planner priority must be one of {sorted(PRIORITIES)}, got {self.priority!r}")
 
 
 class _Grid:
@@ -224,7 +235,7 @@ def plan(
     g_cells = (goals[:, 0] * g.w + goals[:, 1]).tolist()
     fixed = fixed or {}
     if order is None:
-        order = _default_order(np.asarray(dist), starts)
+        order = priority_order(np.asarray(dist), starts, config.priority)
     order = [i for i in order if i not in fixed]
     for attempt in range(config.restarts):
         res = _Reservations(g.size)
@@ -313,7 +324,7 @@ def plan_resolving(
     if dist is None:
         dist = bfs_distances(grid, goals)
     starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
-    base = _default_order(dist, starts)
+    base = priority_order(dist, starts, (config or PlannerConfig()).priority)
     orders = [base]
     for i, j in dict.fromkeys(tuple(sorted(p)) for p in pairs):
         order = list(base)
@@ -351,7 +362,7 @@ def plan_head_on_rule(
     if dist is None:
         dist = bfs_distances(grid, goals)
     starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
-    order = head_on_order(dist, starts, pairs, actions, remembered)
+    order = head_on_order(dist, starts, pairs, actions, remembered, (config or PlannerConfig()).priority)
     sol = plan(grid, starts, goals, config, rng, dist=dist, order=order)
     return sol if sol is not None else plan_resolving(grid, starts, goals, pairs, config, rng, dist)
 
@@ -371,15 +382,18 @@ def head_on_order(
     pairs: list[tuple[int, int]],
     actions: np.ndarray,
     remembered: tuple[tuple[int, int], ...] = (),
+    priority: str = "distance",
 ) -> list[int]:
-    """The priority order of the head-on rule: the default one, with the first of each head-on pair
-    among `pairs` and of each `remembered` (first, second) pair before the second."""
-    return precedence_order(dist, starts, [*head_on_precedence(pairs, actions), *remembered])
+    """The priority order of the head-on rule: the `priority` one, with the first of each head-on
+    pair among `pairs` and of each `remembered` (first, second) pair before the second."""
+    return precedence_order(dist, starts, [*head_on_precedence(pairs, actions), *remembered], priority)
 
 
-def precedence_order(dist: np.ndarray, starts: np.ndarray, precedence: list[tuple[int, int]]) -> list[int]:
-    """The default order (longest distance first) with `first` moved before `second` for each pair."""
-    order = _default_order(dist, starts)
+def precedence_order(
+    dist: np.ndarray, starts: np.ndarray, precedence: list[tuple[int, int]], priority: str = "distance"
+) -> list[int]:
+    """The `priority` order with `first` moved before `second` for each pair."""
+    order = priority_order(dist, starts, priority)
     for first, second in precedence:
         a, b = order.index(first), order.index(second)
         if a > b:
@@ -387,10 +401,18 @@ def precedence_order(dist: np.ndarray, starts: np.ndarray, precedence: list[tupl
     return order
 
 
-def _default_order(dist: np.ndarray, starts: np.ndarray) -> list[int]:
-    """Longest distance to the goal first."""
+def priority_order(dist: np.ndarray, starts: np.ndarray, priority: str = "distance") -> list[int]:
+    """The first priority order of the agents at `starts` (see `PlannerConfig.priority`)."""
     d0 = [int(dist[i][tuple(starts[i])]) for i in range(len(starts))]
+    if priority == "cell":
+        # Why: two agents that meet both see where the other stands, so who goes first is a function
+        # of what each observes (distance is seen by neither). Agents on their goals go last, as they
+        # do under distance order: given priority, a parked agent walls off a corridor for good.
+        return sorted(range(len(starts)), key=lambda i: (d0[i] == 0, int(starts[i][0]), int(starts[i][1])))
     return sorted(range(len(starts)), key=lambda i: -d0[i])
+
+
+PRIORITIES = ("distance", "cell")
 
 
 def _parked_ok(paths, g_cells) -> bool:
