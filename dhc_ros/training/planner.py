@@ -24,6 +24,7 @@ from sim_world.grid import ACTION_DELTAS
 from sim_world.heuristic import UNREACHABLE, bfs_distances
 
 NEVER = 1 << 30
+PRIORITIES = ("distance", "cell")  # first priority orders, see PlannerConfig.priority
 
 
 @dataclasses.dataclass
@@ -75,7 +76,7 @@ class PlannerConfig:
 
     def __post_init__(self):
         if self.priority not in PRIORITIES:
-            raise ValueError(f"planner priority must be one of {sorted(PRIORITIES)}, got {self.priority!r}")
+            raise ValueError(f"planner priority must be one of {', '.join(PRIORITIES)}, got {self.priority!r}")
 
 
 class _Grid:
@@ -410,9 +411,6 @@ def priority_order(dist: np.ndarray, starts: np.ndarray, priority: str = "distan
         # do under distance order: given priority, a parked agent walls off a corridor for good.
         return sorted(range(len(starts)), key=lambda i: (d0[i] == 0, int(starts[i][0]), int(starts[i][1])))
     return sorted(range(len(starts)), key=lambda i: -d0[i])
-
-
-PRIORITIES = ("distance", "cell")
 
 
 def _parked_ok(paths, g_cells) -> bool:
