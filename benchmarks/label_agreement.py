@@ -105,13 +105,12 @@ def main() -> None:
             for name, m in zip(KINDS, kinds_of(labels, chosen, shortens), strict=True):
                 kinds[where, outcome, name] += int(m.sum())
     print(f"{args.checkpoint} on {len(insts)} instances of {args.instances}: {solved_count} solved")
-    print("\n| off-goal agent-ticks at | " + " | ".join(k for w, k in agree if w == "encounters") + " |")
-    print("|---|" + "---:|" * sum(1 for w, _ in agree if w == "encounters"))
+    columns = [f"policy = {p} label" for p in args.priorities] + (["labels agree"] if len(args.priorities) > 1 else [])
+    print("\n| off-goal agent-ticks at | agent-ticks | " + " | ".join(columns) + " |")
+    print("|---|" + "---:|" * (1 + len(columns)))
     for where in ("encounters", "elsewhere"):
         n = agree[where, "agent-ticks"]
-        cells = [str(n)] + [
-            f"{100 * v / max(n, 1):.1f}%" for (w, k), v in agree.items() if w == where and k != "agent-ticks"
-        ]
+        cells = [str(n)] + [f"{100 * agree[where, k] / max(n, 1):.1f}%" for k in columns]
         print(f"| {where} | " + " | ".join(cells) + " |")
     print(f"\nDifferences from the {args.priorities[0]} labels, by kind:\n")
     print("| where | rollouts | agent-ticks | differ | " + " | ".join(KINDS) + " |")
