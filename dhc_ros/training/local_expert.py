@@ -69,7 +69,7 @@ class LocalExpert:
         """`(n,)` each agent's next move of the plan among the agents within `radius` of it
         (`NO_PLAN` where that plan failed). An agent on its goal with nobody in view stays.
         `precedence`: (first, second) agent pairs that a new plan of a view holding both orders so
-        (the head-on rule of `planner.head_on_precedence`); otherwise longest distance first."""
+        (the head-on rule of `planner.head_on_precedence`); otherwise the planner config's priority order."""
         n = len(positions)
         on_goal = (positions == self.goals).all(1)
         near = np.abs(positions[:, None] - positions[None]).max(-1) <= self.radius  # the diagonal included
