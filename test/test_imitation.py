@@ -25,6 +25,7 @@ from dhc_ros.training.planner import plan
 from dhc_ros.training.rescue import Rescue, rescue_search, with_rescues
 from sim_world.collisions import tick
 from sim_world.grid import ACTION_DELTAS
+from sim_world.heuristic import bfs_distances
 from sim_world.instances import make_instance
 from sim_world.world import World
 
@@ -432,6 +433,30 @@ def test_marked_ticks_are_weighted_and_counted(tmp_path):
     assert stats["wait_count"] == int(waits.sum())
     assert stats["step_aside_count"] == int(demo.step_aside_mask().sum())
     assert stats["differed_count"] == demo.num_agents
+
+
+def test_detour_ticks_are_the_planners_moves_that_give_way_and_are_weighted(tmp_path):
+    rng = np.random.default_rng(0)
+    assert not expert_demo(detour_instance(), rng).detour_mask().any()  # alone: every move shortens the way
+    inst = corridor_head_on()
+    demo = expert_demo(inst, rng)
+    detour = demo.detour_mask()
+    assert detour.any()
+    dist = bfs_distances(inst.grid, inst.goals)
+    moves = ACTION_DELTAS[demo.labels]
+    pos = inst.starts[None] + np.concatenate([np.zeros_like(moves[:1]), np.cumsum(moves, axis=0)[:-1]])
+    for t, i in np.argwhere(demo.labels > 0):
+        before, after = dist[i][tuple(pos[t, i])], dist[i][tuple(pos[t, i] + moves[t, i])]
+        assert detour[t, i] == (after >= before)
+    torch.manual_seed(0)
+    config = ImitationConfig(run_dir=str(tmp_path), detour_weight=6.0, step_per_batch=1, **TINY)
+    net = Trainer(config).net
+    w = np.where(detour, 6.0, 1.0)
+    stats = train_batch(net, torch.optim.SGD(net.parameters(), lr=0.0), [demo], config)
+    assert stats["ce"] == pytest.approx(float((per_tick_cross_entropy(net, demo) * w).sum() / w.sum()), rel=1e-4)
+    assert stats["detour_count"] == int(detour.sum())
+    demo.labels[:] = 0
+    assert not demo.detour_mask().any()  # waiting is not a detour
 
 
 def test_a_resumed_run_gets_the_new_metric_columns(tmp_path):

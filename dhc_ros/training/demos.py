@@ -107,6 +107,14 @@ class Demo:
         """`(T, n)`: labelled a move while on the goal (making way for another agent)."""
         return ~self.off_goal() & (self.labels > 0)
 
+    def detour_mask(self) -> np.ndarray:
+        """`(T, n)`: labelled a move that does not shorten the way, while off the goal. Alone, the
+        planner only takes moves that shorten it, so these are where it gives way to another agent."""
+        c = self.obs.shape[-1] // 2
+        moves = (self.labels >= 1) & (self.labels <= 4)
+        shortens = np.take_along_axis(self.obs[:, :, 2:6, c, c], np.clip(self.labels - 1, 0, 3)[..., None], axis=2)
+        return self.off_goal() & moves & (shortens[..., 0] <= 0)
+
     @property
     def length(self) -> int:
         return int(self.labels.shape[0])

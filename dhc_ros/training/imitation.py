@@ -108,6 +108,12 @@ class ImitationConfig:
         "cross-entropy weight of an agent-tick labelled a move while the agent is on its goal (a parked agent "
         "making way, which the policy often refuses); 1: weighted like every other tick",
     )
+    detour_weight: float = _f(
+        1.0,
+        "cross-entropy weight of an agent-tick labelled a move that does not shorten the agent's way to its "
+        "goal, while it is off the goal: giving way (the policy's commonest miss at encounters, and a miss "
+        "there can cost a deadlock where a needless detour costs two steps); 1: weighted like every other tick",
+    )
     differed_weight: float = _f(
         1.0,
         "cross-entropy weight of a DAgger agent-tick where the policy's greedy action was not the label "
@@ -313,6 +319,7 @@ METRIC_FIELDS = [
     "returned_accuracy",
     "wait_accuracy",
     "step_aside_accuracy",
+    "detour_accuracy",
     "differed_accuracy",
     "rescued_accuracy",
     "tolerated_accuracy",
@@ -329,13 +336,15 @@ METRIC_FIELDS = [
 
 
 # agent-ticks with their own weight (`<name>_weight`) and accuracy column: right after a block, back
-# on a recent cell, told to wait off the goal, told to leave the goal, where the rollout's policy
-# chose otherwise, labelled by a rescue, labelled with the rollout's own move, in a failed rollout
+# on a recent cell, told to wait off the goal, told to leave the goal, told to give way off it, where
+# the rollout's policy chose otherwise, labelled by a rescue, labelled with the rollout's own move, in
+# a failed rollout
 MARKED_TICKS = {
     "blocked": Demo.blocked_mask,
     "returned": Demo.returned_mask,
     "wait": Demo.wait_mask,
     "step_aside": Demo.step_aside_mask,
+    "detour": Demo.detour_mask,
     "differed": Demo.differed_mask,
     "rescued": Demo.rescued_mask,
     "tolerated": Demo.tolerated_mask,

@@ -166,6 +166,7 @@ def plot_imitation(cols, x, figure, draw, save, title) -> list[str]:
                 ("same, just back on a cell it recently left", cols.get("returned_accuracy", [])),
                 ("same, told to wait off its goal", cols.get("wait_accuracy", [])),
                 ("same, told to leave its goal", cols.get("step_aside_accuracy", [])),
+                ("same, told to give way (a move that does not shorten its way)", cols.get("detour_accuracy", [])),
                 ("same, where the rollout's policy chose otherwise", cols.get("differed_accuracy", [])),
                 ("argmax Q = a rescue's action", cols.get("rescued_accuracy", [])),
                 ("same, labelled with the rollout's own move", cols.get("tolerated_accuracy", [])),
