@@ -1,5 +1,6 @@
 """Imitation pre-training: a tiny net learns to imitate the planner, and a run resumes exactly."""
 
+import dataclasses
 import os
 
 import numpy as np
@@ -457,6 +458,22 @@ def test_detour_ticks_are_the_planners_moves_that_give_way_and_are_weighted(tmp_
     assert stats["detour_count"] == int(detour.sum())
     demo.labels[:] = 0
     assert not demo.detour_mask().any()  # waiting is not a detour
+
+
+def test_communication_dropout_leaves_messages_out_of_the_training_rounds(tmp_path):
+    demo = held_out(1)[0]
+    ce = {}
+    for p in (0.0, 0.5, 1 - 1e-9):  # the last keeps no message: float32 uniforms stay below 1 - 2**-24
+        torch.manual_seed(0)
+        config = ImitationConfig(run_dir=str(tmp_path / str(p)), comm_dropout=p, step_per_batch=1, **TINY)
+        net = Trainer(config).net
+        ce[p] = train_batch(net, torch.optim.SGD(net.parameters(), lr=0.0), [demo], config)["ce"]
+    alone = dataclasses.replace(demo, comm=np.repeat(np.eye(demo.num_agents, dtype=bool)[None], demo.length, axis=0))
+    assert demo.comm.sum() > alone.comm.sum()  # the agents of the demo do talk
+    assert ce[1 - 1e-9] == pytest.approx(float(per_tick_cross_entropy(net, alone).mean()), rel=1e-4)
+    assert ce[0.5] != pytest.approx(ce[0.0], rel=1e-6)
+    with pytest.raises(ConfigError, match="comm_dropout"):
+        ImitationConfig(run_dir=str(tmp_path), comm_dropout=1.0)
 
 
 def test_a_resumed_run_gets_the_new_metric_columns(tmp_path):

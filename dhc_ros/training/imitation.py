@@ -85,6 +85,12 @@ class ImitationConfig:
     lr_decay_updates: int = _f(20000, "updates over which the learning rate decays")
     grad_clip: float = _f(40.0, "gradient norm clip")
     td_weight: float = _f(0.1, "weight of the Huber term on Q(s, a_demo) vs the demo's return")
+    comm_dropout: float = _f(
+        0.0,
+        "in training only, each neighbour's message is left out of each communication round with this "
+        "probability, as a ROS agent node leaves out one that misses its timeout (the rollouts and the shipped "
+        "network communicate in full). 0: off",
+    )
     blocked_weight: float = _f(
         1.0,
         "cross-entropy weight of an agent-tick right after the agent pushed into another agent and stayed "
@@ -282,6 +288,8 @@ class ImitationConfig:
                 )
         if self.planner_priority not in PRIORITIES:
             raise ConfigError(f"planner_priority must be one of {', '.join(PRIORITIES)}, got {self.planner_priority!r}")
+        if not 0.0 <= self.comm_dropout < 1.0:
+            raise ConfigError(f"comm_dropout must be in [0, 1), got {self.comm_dropout!r}")
         if self.rescue_candidates < 1:
             raise ConfigError(f"rescue_candidates must be 1 or more, got {self.rescue_candidates!r}")
 
@@ -420,7 +428,16 @@ def train_batch(
                     marked[k].append(marks[i][k][tt])
                 wt.append(weights[i][tt])
             x = torch.from_numpy(np.concatenate(obs).astype(np.float32)).to(device)
-            q, h = net(x, h, torch.from_numpy(block_mask(masks)).to(device))
+            comm = torch.from_numpy(block_mask(masks)).to(device)
+            if config.comm_dropout > 0:
+                h = net.encode(x, h)
+                eye = torch.eye(len(comm), dtype=torch.bool, device=device)
+                for _ in range(net.config.comm_rounds):
+                    kept = comm & (torch.rand(comm.shape, device=device) >= config.comm_dropout)
+                    h = net.comm.round(h, kept | eye)
+                q = net.q_values(h)
+            else:
+                q, h = net(x, h, comm)
             lab = torch.from_numpy(np.concatenate(labels)).to(device)
             ret = torch.from_numpy(np.concatenate(rets)).to(device)
             valid = lab != NO_LABEL
