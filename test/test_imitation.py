@@ -476,6 +476,38 @@ def test_communication_dropout_leaves_messages_out_of_the_training_rounds(tmp_pa
         ImitationConfig(run_dir=str(tmp_path), comm_dropout=1.0)
 
 
+def test_the_push_again_term_names_the_blocked_move_and_only_where_the_label_is_another(tmp_path):
+    demo, _, _ = dagger_demo(HeuristicPusher(), corridor_head_on(), np.random.default_rng(0), max_steps=6)
+    again = demo.pushed_again()
+    before = np.concatenate([np.full((1, 2), NO_LABEL), demo.chosen[:-1]])
+    expected = demo.blocked & (demo.labels != before)
+    assert expected.any()
+    np.testing.assert_array_equal(again != NO_LABEL, expected)
+    np.testing.assert_array_equal(again[expected], before[expected])
+    assert (expert_demo(corridor_head_on(), np.random.default_rng(0)).pushed_again() == NO_LABEL).all()
+    grads, stats = {}, {}
+    for weight in (0.0, 2.0, 4.0):
+        torch.manual_seed(0)
+        config = ImitationConfig(
+            run_dir=str(tmp_path / str(weight)), push_again_weight=weight, dagger_epsilon=0.0, step_per_batch=1, **TINY
+        )
+        net = Trainer(config).net
+        stats[weight] = train_batch(net, torch.optim.SGD(net.parameters(), lr=0.0), [demo], config)
+        grads[weight] = torch.cat([p.grad.flatten() for p in net.parameters()])
+    h, hits = net.initial_hidden(2), 0
+    with torch.no_grad():
+        for t in range(demo.length):
+            q, h = net(torch.from_numpy(demo.obs[t].astype(np.float32)), h, torch.from_numpy(demo.comm[t]))
+            hits += int(((q.argmax(-1).numpy() == again[t]) & expected[t]).sum())
+    assert stats[4.0]["push_count"] == int(expected.sum()) and stats[4.0]["push_again"] == hits
+    assert stats[2.0]["ce"] == pytest.approx(stats[0.0]["ce"])  # an extra term, not a reweighting
+    extra = grads[2.0] - grads[0.0]
+    assert extra.abs().max() > 1e-6
+    torch.testing.assert_close(grads[4.0] - grads[0.0], 2 * extra, rtol=1e-3, atol=1e-6)
+    with pytest.raises(ConfigError, match="dagger_epsilon"):
+        ImitationConfig(run_dir=str(tmp_path), push_again_weight=1.0, dagger_epsilon=0.1)
+
+
 def test_a_resumed_run_gets_the_new_metric_columns(tmp_path):
     run = tmp_path / "run"
     run.mkdir()

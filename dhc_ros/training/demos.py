@@ -107,6 +107,18 @@ class Demo:
         """`(T, n)`: labelled a move while on the goal (making way for another agent)."""
         return ~self.off_goal() & (self.labels > 0)
 
+    def pushed_again(self) -> np.ndarray:
+        """`(T, n)` int64: where the agent was blocked pushing into another agent at the tick before
+        and the label is another action, the move it pushed with (`chosen` the tick before);
+        `NO_LABEL` elsewhere. Needs rollouts without random actions, where `chosen` was taken."""
+        out = np.full(self.labels.shape, NO_LABEL, dtype=np.int64)
+        if self.blocked is None or self.chosen is None:
+            return out
+        before = np.concatenate([np.full((1, self.num_agents), NO_LABEL), self.chosen[:-1]])
+        mask = self.blocked & (self.labels != NO_LABEL) & (self.labels != before) & (before > 0)
+        out[mask] = before[mask]
+        return out
+
     def detour_mask(self) -> np.ndarray:
         """`(T, n)`: labelled a move that does not shorten the way, while off the goal. Alone, the
         planner only takes moves that shorten it, so these are where it gives way to another agent."""

@@ -85,6 +85,13 @@ class ImitationConfig:
     lr_decay_updates: int = _f(20000, "updates over which the learning rate decays")
     grad_clip: float = _f(40.0, "gradient norm clip")
     td_weight: float = _f(0.1, "weight of the Huber term on Q(s, a_demo) vs the demo's return")
+    push_again_weight: float = _f(
+        0.0,
+        "weight of an unlikelihood term, -log(1 - p(a)) with p the softmax of Q, on the move an agent was blocked "
+        "with at the tick before (it pushed into another agent and stayed) where the label is another action: "
+        "it asks only that the agent not push the same way again, which any other move satisfies; needs "
+        "dagger_epsilon 0. 0: off",
+    )
     comm_dropout: float = _f(
         0.0,
         "in training only, each neighbour's message is left out of each communication round with this "
@@ -288,6 +295,11 @@ class ImitationConfig:
                 )
         if self.planner_priority not in PRIORITIES:
             raise ConfigError(f"planner_priority must be one of {', '.join(PRIORITIES)}, got {self.planner_priority!r}")
+        if self.push_again_weight < 0:
+            raise ConfigError(f"push_again_weight must be 0 or more, got {self.push_again_weight!r}")
+        if self.push_again_weight > 0 and self.dagger_epsilon > 0:
+            # with random actions in the rollouts, `chosen` is not always the move that was blocked
+            raise ConfigError(f"push_again_weight > 0 needs dagger_epsilon 0, got {self.dagger_epsilon!r}")
         if not 0.0 <= self.comm_dropout < 1.0:
             raise ConfigError(f"comm_dropout must be in [0, 1), got {self.comm_dropout!r}")
         if self.rescue_candidates < 1:
@@ -332,6 +344,7 @@ METRIC_FIELDS = [
     "rescued_accuracy",
     "tolerated_accuracy",
     "failed_accuracy",
+    "pushed_again",
     "lr",
     "max_agents",
     "dagger_share",
@@ -400,6 +413,7 @@ def train_batch(
     device = next(net.parameters()).device
     marks = [marked_ticks(d) for d in demos]
     weights = [tick_weights(d, config, m) for d, m in zip(demos, marks, strict=True)]
+    pushes = [d.pushed_again() for d in demos]
     labelled = sum(float(w[d.labels != NO_LABEL].sum()) for d, w in zip(demos, weights, strict=True))
     td_labelled = sum(int(((d.labels != NO_LABEL) & np.isfinite(d.returns)).sum()) for d in demos)
     if per_batch:
@@ -412,10 +426,10 @@ def train_batch(
         active = [i for i, d in enumerate(demos) if d.length > start]
         h = torch.cat([hidden[i] for i in active])
         stop = min(start + config.chunk, longest)
-        ce_sum = td_sum = torch.zeros(())
+        ce_sum = td_sum = push_sum = torch.zeros(())
         count = correct = td_count = weight_sum = 0
         for t in range(start, stop):
-            obs, masks, labels, rets, wt = [], [], [], [], []
+            obs, masks, labels, rets, wt, pushed = [], [], [], [], [], []
             marked = {k: [] for k in MARKED_TICKS}
             for i in active:
                 d = demos[i]
@@ -423,6 +437,7 @@ def train_batch(
                 obs.append(d.obs[tt])
                 masks.append(d.comm[tt])
                 labels.append(d.labels[tt] if t < d.length else np.full(d.num_agents, NO_LABEL))
+                pushed.append(pushes[i][tt] if t < d.length else np.full(d.num_agents, NO_LABEL))
                 rets.append(d.returns[tt] if t < d.length else np.full(d.num_agents, np.nan, np.float32))
                 for k in MARKED_TICKS:
                     marked[k].append(marks[i][k][tt])
@@ -454,6 +469,17 @@ def train_batch(
                     m = np.concatenate(marked[k])[vv]
                     totals[f"{k}_correct"] += int(hit[m].sum())
                     totals[f"{k}_count"] += int(m.sum())
+                again = np.concatenate(pushed)
+                if (again != NO_LABEL).any():
+                    rows = torch.from_numpy(np.flatnonzero(again != NO_LABEL)).to(device)
+                    a = torch.from_numpy(again[again != NO_LABEL]).to(device)
+                    logp = F.log_softmax(q[rows], -1)
+                    totals["push_count"] += len(a)
+                    totals["push_again"] += int((q[rows].argmax(-1) == a).sum())
+                    if config.push_again_weight > 0:
+                        # -log(1 - p), from log-probabilities: log1p(-exp(log p)), p kept below 1
+                        p_a = logp.gather(1, a[:, None])[:, 0].exp().clamp(max=1 - 1e-6)
+                        push_sum = push_sum - torch.log1p(-p_a).sum()
                 has_ret = torch.isfinite(ret[valid])
                 if has_ret.any():
                     q_demo = qv.gather(1, lv[:, None])[:, 0][has_ret]
@@ -462,9 +488,12 @@ def train_batch(
         if count:
             ce = ce_sum / max(weight_sum, 1e-12)  # weight 0 on every tick of a chunk: 0, not NaN
             td = td_sum / max(td_count, 1)
-            loss = ce + config.td_weight * td
+            loss = ce + config.td_weight * td + config.push_again_weight * push_sum / max(weight_sum, 1e-12)
             if per_batch:
-                (ce_sum / max(labelled, 1) + config.td_weight * td_sum / max(td_labelled, 1)).backward()
+                (
+                    (ce_sum + config.push_again_weight * push_sum) / max(labelled, 1)
+                    + config.td_weight * td_sum / max(td_labelled, 1)
+                ).backward()
             else:
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -496,6 +525,8 @@ def train_batch(
         "ce": ce_mean,
         "td": td_mean,
         "accuracy": totals["correct"] / c,
+        "push_count": totals["push_count"],
+        "push_again": totals["push_again"],
         **{f"{k}_{v}": totals[f"{k}_{v}"] for k in MARKED_TICKS for v in ("correct", "count")},
         "samples": totals["count"],
         "steps": totals["steps"],
@@ -993,6 +1024,8 @@ class Trainer:
                 window[f"{k}_correct"] += stats[f"{k}_correct"]
                 window[f"{k}_count"] += stats[f"{k}_count"]
             window["count"] += stats["samples"]
+            window["push_count"] += stats["push_count"]
+            window["push_again"] += stats["push_again"]
             now = time.time()
             do_eval = bool(eval_sets) and c.eval_seconds > 0 and now - last_eval >= c.eval_seconds
             if now - last_log >= c.log_seconds or do_eval or self.counters["update"] >= c.max_updates:
@@ -1011,6 +1044,10 @@ class Trainer:
                         )
                         for k in MARKED_TICKS
                     },
+                    # where the label says otherwise, how often the policy would push the blocked way again
+                    "pushed_again": (
+                        round(window["push_again"] / window["push_count"], 4) if window["push_count"] else ""
+                    ),
                     "lr": f"{self.lr():.2e}",
                     "max_agents": self.max_agents(),
                     "dagger_share": round(self.dagger_share(), 3),

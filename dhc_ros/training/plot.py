@@ -171,6 +171,7 @@ def plot_imitation(cols, x, figure, draw, save, title) -> list[str]:
                 ("argmax Q = a rescue's action", cols.get("rescued_accuracy", [])),
                 ("same, labelled with the rollout's own move", cols.get("tolerated_accuracy", [])),
                 ("same, in a DAgger rollout that failed", cols.get("failed_accuracy", [])),
+                ("blocked, told otherwise, would push the same way again", cols.get("pushed_again", [])),
                 ("searched failed rollouts with a rescue", cols.get("rescue_found", [])),
                 ("DAgger rollouts solved", cols.get("dagger_success", [])),
             ],
