@@ -73,8 +73,15 @@ def main() -> None:
                 count[place, key, "before"] += int((pre == demo.labels)[mask].sum())
                 count[place, key, "after"] += int((post == demo.labels)[mask].sum())
     print(f"{args.checkpoint} on {len(insts)} instances of {args.instances}: {solved_count} solved\n")
-    header = ("off-goal agent-ticks", "rollouts", "agent-ticks", "rounds change the action", "before = label")
-    print("| " + " | ".join(header) + " | after = label |")
+    header = (
+        "off-goal agent-ticks",
+        "rollouts",
+        "agent-ticks",
+        "rounds change the action",
+        "before = label",
+        "after = label",
+    )
+    print("| " + " | ".join(header) + " |")
     print("|---|---|---:|---:|---:|---:|")
     for place in PLACES:
         for key in ("solved", "failed", "all"):
