@@ -473,12 +473,11 @@ def train_batch(
                 if (again != NO_LABEL).any():
                     rows = torch.from_numpy(np.flatnonzero(again != NO_LABEL)).to(device)
                     a = torch.from_numpy(again[again != NO_LABEL]).to(device)
-                    logp = F.log_softmax(q[rows], -1)
                     totals["push_count"] += len(a)
                     totals["push_again"] += int((q[rows].argmax(-1) == a).sum())
                     if config.push_again_weight > 0:
-                        # -log(1 - p), from log-probabilities: log1p(-exp(log p)), p kept below 1
-                        p_a = logp.gather(1, a[:, None])[:, 0].exp().clamp(max=1 - 1e-6)
+                        # clamped: a confident push rounds p to 1 in float32, and -log(0) is inf
+                        p_a = F.softmax(q[rows], -1).gather(1, a[:, None])[:, 0].clamp(max=1 - 1e-6)
                         push_sum = push_sum - torch.log1p(-p_a).sum()
                 has_ret = torch.isfinite(ret[valid])
                 if has_ret.any():
