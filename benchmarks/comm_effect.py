@@ -15,14 +15,14 @@ move decisions towards the expert's.
 
 from __future__ import annotations
 
-import argparse
 import collections
 
 import numpy as np
 import torch
+from rollout_args import checkpoint_parser, local_rollout, near_another  # beside this script
 
 from dhc_ros.policy import DHCPolicy
-from dhc_ros.training.demos import NO_LABEL, dagger_demo
+from dhc_ros.training.demos import NO_LABEL
 from dhc_ros.training.planner import PlannerConfig
 from sim_world.instances import load_npz
 
@@ -43,26 +43,19 @@ def before_and_after(net, demo) -> tuple[np.ndarray, np.ndarray]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", required=True, help="project checkpoint whose greedy policy drives")
-    parser.add_argument("--instances", required=True, help=".npz instance set (dhc-make-instances or the test sets)")
-    parser.add_argument("--limit", type=int, default=12, help="instances from the start of the set (default 12)")
-    args = parser.parse_args()
+    args = checkpoint_parser(__doc__, limit=12).parse_args()
     torch.set_num_threads(1)
     net = DHCPolicy.from_checkpoint(args.checkpoint).net
     count = collections.Counter()
     insts = load_npz(args.instances, limit=args.limit)
     solved_count = 0
     for inst in insts:
-        demo, solved, _ = dagger_demo(
-            net, inst, np.random.default_rng(0), PlannerConfig(restarts=10), 200, 0.0, 32, 2, 16, local_radius=4
-        )
+        demo, solved = local_rollout(net, inst, PlannerConfig(restarts=10))
         solved_count += solved
         pre, post = before_and_after(net, demo)
         if not np.array_equal(post, demo.chosen):
             raise SystemExit(f"{inst.name}: the actions after the rounds are not the rollout's; the benchmark is wrong")
-        c = demo.obs.shape[-1] // 2
-        near = demo.obs[:, :, 0, c - 2 : c + 3, c - 2 : c + 3].reshape(*demo.obs.shape[:2], -1).any(-1)
+        near = near_another(demo)
         talks = demo.comm.sum(-1) > 1
         off = demo.off_goal() & (demo.labels != NO_LABEL)
         outcome = "solved" if solved else "failed"

@@ -12,14 +12,14 @@ figures say which decisions the policy gets wrong (models/dhc_default.md, sectio
 order the agents can see"), and nothing in training prints them.
 """
 
-import argparse
 import collections
 
 import numpy as np
 import torch
+from rollout_args import checkpoint_parser, local_rollout, near_another  # beside this script
 
 from dhc_ros.policy import DHCPolicy
-from dhc_ros.training.demos import NO_LABEL, dagger_demo
+from dhc_ros.training.demos import NO_LABEL
 from dhc_ros.training.planner import PRIORITIES, PlannerConfig
 from sim_world.instances import load_npz
 
@@ -55,10 +55,7 @@ def kinds_of(labels: np.ndarray, chosen: np.ndarray, shortens: np.ndarray) -> li
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", required=True, help="project checkpoint whose greedy policy drives")
-    parser.add_argument("--instances", required=True, help=".npz instance set (dhc-make-instances or the test sets)")
-    parser.add_argument("--limit", type=int, default=30, help="instances from the start of the set (default 30)")
+    parser = checkpoint_parser(__doc__, limit=30)
     parser.add_argument(
         "--priorities", nargs="+", default=list(PRIORITIES), choices=PRIORITIES, help="orders to label with"
     )
@@ -77,9 +74,7 @@ def main() -> None:
         demos = []
         for priority in args.priorities:
             planner = PlannerConfig(restarts=10, priority=priority)
-            demo, solved, _ = dagger_demo(
-                net, inst, np.random.default_rng(0), planner, args.max_steps, 0.0, 32, 2, 16, local_radius=4
-            )
+            demo, solved = local_rollout(net, inst, planner, args.max_steps)
             demos.append(demo)
         first = demos[0]
         if any(not np.array_equal(d.chosen, first.chosen) for d in demos):
@@ -88,7 +83,7 @@ def main() -> None:
         labelled = np.logical_and.reduce([d.labels != NO_LABEL for d in demos])
         off = first.off_goal() & labelled
         c = first.obs.shape[-1] // 2
-        near = first.obs[:, :, 0, c - 2 : c + 3, c - 2 : c + 3].reshape(*first.obs.shape[:2], -1).any(-1)
+        near = near_another(first)
         for where, mask in (("encounters", off & near), ("elsewhere", off & ~near)):
             agree[where, "agent-ticks"] += int(mask.sum())
             for p, d in zip(args.priorities, demos, strict=True):

@@ -15,11 +15,11 @@ no test can state.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 import torch
+from rollout_args import checkpoint_parser  # beside this script
 
 from dhc_ros.neighbours import neighbour_mask
 from dhc_ros.policy import DHCPolicy, greedy
@@ -49,10 +49,7 @@ def lossy_episode(policy: DHCPolicy, instance: Instance, drop: float, rng: np.ra
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", required=True, help="project checkpoint")
-    parser.add_argument("--instances", required=True, help=".npz instance set (dhc-make-instances or the test sets)")
-    parser.add_argument("--limit", type=int, default=100, help="instances from the start of the set (default 100)")
+    parser = checkpoint_parser(__doc__, limit=100)
     parser.add_argument(
         "--drop", type=float, nargs="+", default=[0.0, 0.1, 0.3, 1.0], help="message loss probabilities"
     )
