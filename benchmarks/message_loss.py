@@ -23,29 +23,34 @@ from rollout_args import checkpoint_parser  # beside this script
 
 from dhc_ros.neighbours import neighbour_mask
 from dhc_ros.policy import DHCPolicy, greedy
-from dhc_ros.runner import run_episode
+from dhc_ros.runner import EpisodeResult, run_episode, run_world
 from sim_world.instances import Instance, load_npz
 from sim_world.world import World
 
 
 @torch.inference_mode()
-def lossy_episode(policy: DHCPolicy, instance: Instance, drop: float, rng: np.random.Generator) -> tuple[World, int]:
-    """Greedy episode with lost messages; returns the finished world and the messages delivered."""
+def lossy_episode(
+    policy: DHCPolicy, instance: Instance, drop: float, rng: np.random.Generator
+) -> tuple[EpisodeResult, int]:
+    """Greedy episode with lost messages; returns its result and the messages delivered."""
     net, cfg = policy.net, policy.config
-    world = World(instance, 256)
-    hidden = torch.from_numpy(policy.initial_hidden(world.num_agents))
-    eye = np.eye(world.num_agents, dtype=bool)
+    hidden = torch.from_numpy(policy.initial_hidden(instance.num_agents))
+    eye = np.eye(instance.num_agents, dtype=bool)
     delivered = 0
-    while not world.finished:
+
+    def choose(world: World) -> np.ndarray:
+        nonlocal hidden, delivered
         nbr = neighbour_mask(world.positions, cfg.max_neighbours, cfg.fov_radius)
         e = net.encode(torch.from_numpy(world.observe(cfg.fov_radius).astype(np.float32)), hidden)
         for _ in range(cfg.comm_rounds):
             kept = nbr & (rng.random(nbr.shape) >= drop)
             delivered += int(kept.sum())
             e = net.comm.round(e, torch.from_numpy(kept | eye))
-        world.step(greedy(net.q_values(e).numpy()))
         hidden = e
-    return world, delivered
+        return greedy(net.q_values(e).numpy())
+
+    result = run_world(World(instance, 256), choose)
+    return result, delivered
 
 
 def main() -> None:
@@ -68,15 +73,15 @@ def main() -> None:
         t0 = time.perf_counter()
         solved = steps = delivered = agent_ticks = 0
         for k, inst in enumerate(insts):
-            world, sent = lossy_episode(policy, inst, p, rng)
+            result, sent = lossy_episode(policy, inst, p, rng)
             if p == 0 and k == 0:
                 ref = run_episode(policy, inst)
-                if (ref.success, ref.steps) != (world.solved, world.tick):
+                if not np.array_equal(ref.actions, result.actions):
                     raise SystemExit(f"{inst.name}: drop 0 differs from run_episode; the benchmark is wrong")
-            solved += world.solved
-            steps += world.tick
+            solved += result.success
+            steps += result.steps
             delivered += sent
-            agent_ticks += world.tick * world.num_agents
+            agent_ticks += result.steps * inst.num_agents
         n = len(insts)
         rate = delivered / max(agent_ticks, 1)
         print(f"| {p:.2f} | {solved / n:.3f} | {steps / n:.2f} | {rate:.2f} | {time.perf_counter() - t0:.0f} |")

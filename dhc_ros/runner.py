@@ -28,7 +28,8 @@ class EpisodeResult:
         return {"index": index, "success": self.success, "steps": self.steps}
 
 
-def _run(world: World, choose) -> EpisodeResult:
+def run_world(world: World, choose) -> EpisodeResult:
+    """Step `world` with `choose(world) -> actions` until it is finished."""
     positions = [world.positions.copy()]
     actions = []
     while not world.finished:
@@ -56,7 +57,7 @@ def run_episode(policy: DHCPolicy, instance: Instance, max_steps: int = 256) -> 
         hidden = out.hidden
         return out.actions
 
-    return _run(world, choose)
+    return run_world(world, choose)
 
 
 def replay_episode(instance: Instance, actions: np.ndarray, max_steps: int = 256) -> EpisodeResult:
@@ -68,4 +69,4 @@ def replay_episode(instance: Instance, actions: np.ndarray, max_steps: int = 256
     if actions.ndim != 2 or actions.shape[1] != instance.num_agents:
         raise ValueError(f"{instance.name}: recorded actions must be (T, {instance.num_agents}), got {actions.shape}")
     world = World(instance, max_steps)
-    return _run(world, lambda w: actions[w.tick] if w.tick < len(actions) else np.zeros(w.num_agents, np.int64))
+    return run_world(world, lambda w: actions[w.tick] if w.tick < len(actions) else np.zeros(w.num_agents, np.int64))

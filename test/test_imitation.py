@@ -380,6 +380,13 @@ def test_returned_ticks_are_weighted_and_a_tick_that_is_both_takes_the_larger_we
     assert stats["returned_count"] == int(demo.returned.sum())
 
 
+def plan_positions(inst, demo):
+    """`(T, n, 2)` positions before each tick of a planner's demo: a plan is collision-free, so they
+    are the starts plus the labelled moves."""
+    moves = ACTION_DELTAS[demo.labels]
+    return inst.starts[None] + np.concatenate([np.zeros_like(moves[:1]), np.cumsum(moves, axis=0)[:-1]])
+
+
 def test_wait_and_step_aside_masks_follow_the_goal_and_the_label():
     rng = np.random.default_rng(5)
     on_goal = np.zeros(1, dtype=bool)
@@ -388,9 +395,7 @@ def test_wait_and_step_aside_masks_follow_the_goal_and_the_label():
         demo = expert_demo(inst, rng)
         if demo is None:
             continue
-        # a plan is collision-free, so the positions are the starts plus the labelled moves
-        moves = ACTION_DELTAS[demo.labels]
-        pos = inst.starts[None] + np.concatenate([np.zeros_like(moves[:1]), np.cumsum(moves, axis=0)[:-1]])
+        pos = plan_positions(inst, demo)
         on_goal = (pos == inst.goals[None]).all(axis=2)
     np.testing.assert_array_equal(demo.step_aside_mask(), on_goal & (demo.labels > 0))
     demo.labels[:] = 0
@@ -445,7 +450,7 @@ def test_detour_ticks_are_the_planners_moves_that_give_way_and_are_weighted(tmp_
     assert detour.any()
     dist = bfs_distances(inst.grid, inst.goals)
     moves = ACTION_DELTAS[demo.labels]
-    pos = inst.starts[None] + np.concatenate([np.zeros_like(moves[:1]), np.cumsum(moves, axis=0)[:-1]])
+    pos = plan_positions(inst, demo)
     for t, i in np.argwhere(demo.labels > 0):
         before, after = dist[i][tuple(pos[t, i])], dist[i][tuple(pos[t, i] + moves[t, i])]
         assert detour[t, i] == (after >= before)
