@@ -513,6 +513,56 @@ def test_the_push_again_term_names_the_blocked_move_and_only_where_the_label_is_
         ImitationConfig(run_dir=str(tmp_path), push_again_weight=1.0, dagger_epsilon=0.1)
 
 
+def test_the_blocked_memory_head_learns_the_refused_move_and_stays_out_of_the_shipped_weights(tmp_path):
+    demo, _, _ = dagger_demo(HeuristicPusher(), corridor_head_on(), np.random.default_rng(0), max_steps=6)
+    moved = demo.blocked_move()
+    before = np.concatenate([np.zeros((1, 2), dtype=np.int64), demo.chosen[:-1]])
+    np.testing.assert_array_equal(moved, np.where(demo.blocked, before, 0))
+    assert (moved > 0).any() and (moved == 0).any()
+    assert (expert_demo(corridor_head_on(), np.random.default_rng(0)).blocked_move() == NO_LABEL).all()
+    grads, stats = {}, {}
+    for weight in (0.0, 1.0):
+        torch.manual_seed(0)
+        config = ImitationConfig(
+            run_dir=str(tmp_path / str(weight)),
+            blocked_memory_weight=weight,
+            dagger_epsilon=0.0,
+            step_per_batch=1,
+            **TINY,
+        )
+        trainer = Trainer(config)
+        assert (trainer.memory is None) == (weight == 0)
+        stats[weight] = train_batch(
+            trainer.net, torch.optim.SGD(trainer.net.parameters(), lr=0.0), [demo], config, trainer.memory
+        )
+        grads[weight] = torch.cat([p.grad.flatten() for p in trainer.net.parameters()])
+    assert stats[1.0]["ce"] == pytest.approx(stats[0.0]["ce"])  # an extra term, not a reweighting
+    assert (grads[1.0] - grads[0.0]).abs().max() > 1e-6  # it reaches the encoder and the GRU
+    assert stats[1.0]["memory_pos_count"] == int((moved > 0).sum())
+    assert stats[1.0]["memory_neg_count"] == int((moved == 0).sum())
+    config = ImitationConfig(
+        run_dir=str(tmp_path / "learn"),
+        blocked_memory_weight=1.0,
+        dagger_epsilon=0.0,
+        step_per_batch=1,
+        **{**TINY, "lr": 1e-2},
+    )
+    trainer = Trainer(config)
+    for _ in range(80):
+        last = train_batch(trainer.net, trainer.opt, [demo], config, trainer.memory)
+    assert last["memory_pos_correct"] == last["memory_pos_count"]
+    assert last["memory_neg_correct"] == last["memory_neg_count"]
+    trainer.save(trainer.latest_path)
+    resumed = Trainer(config, resume=True)
+    for k, v in trainer.memory[0].state_dict().items():
+        assert torch.equal(v, resumed.memory[0].state_dict()[k]), k
+    assert resumed.memory[1].state_dict()["state"][0]["step"] == trainer.memory[1].state_dict()["state"][0]["step"]
+    snap = load_checkpoint(trainer.snapshot())
+    assert snap.net.state_dict().keys() == trainer.net.state_dict().keys()
+    with pytest.raises(ConfigError, match="dagger_epsilon"):
+        ImitationConfig(run_dir=str(tmp_path), blocked_memory_weight=1.0, dagger_epsilon=0.1)
+
+
 def test_a_resumed_run_gets_the_new_metric_columns(tmp_path):
     run = tmp_path / "run"
     run.mkdir()

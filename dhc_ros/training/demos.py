@@ -107,17 +107,21 @@ class Demo:
         """`(T, n)`: labelled a move while on the goal (making way for another agent)."""
         return ~self.off_goal() & (self.labels > 0)
 
+    def blocked_move(self) -> np.ndarray:
+        """`(T, n)` int64: the move the agent was blocked with at the tick before (`chosen` then) where
+        it pushed into another agent and stayed, 0 where it was not blocked; all `NO_LABEL` in a demo
+        without `blocked` or `chosen`. Needs rollouts without random actions, where `chosen` was taken."""
+        if self.blocked is None or self.chosen is None:
+            return np.full(self.labels.shape, NO_LABEL, dtype=np.int64)
+        before = np.concatenate([np.zeros((1, self.num_agents), dtype=np.int64), self.chosen[:-1]])
+        return np.where(self.blocked & (before > 0), before, 0)
+
     def pushed_again(self) -> np.ndarray:
         """`(T, n)` int64: where the agent was blocked pushing into another agent at the tick before
-        and the label is another action, the move it pushed with (`chosen` the tick before);
-        `NO_LABEL` elsewhere. Needs rollouts without random actions, where `chosen` was taken."""
-        out = np.full(self.labels.shape, NO_LABEL, dtype=np.int64)
-        if self.blocked is None or self.chosen is None:
-            return out
-        before = np.concatenate([np.full((1, self.num_agents), NO_LABEL), self.chosen[:-1]])
-        mask = self.blocked & (self.labels != NO_LABEL) & (self.labels != before) & (before > 0)
-        out[mask] = before[mask]
-        return out
+        and the label is another action, the move it pushed with; `NO_LABEL` elsewhere."""
+        moved = self.blocked_move()
+        mask = (moved > 0) & (self.labels != NO_LABEL) & (self.labels != moved)
+        return np.where(mask, moved, NO_LABEL)
 
     def detour_mask(self) -> np.ndarray:
         """`(T, n)`: labelled a move that does not shorten the way, while off the goal. Alone, the

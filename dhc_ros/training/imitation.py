@@ -92,6 +92,15 @@ class ImitationConfig:
         "it asks only that the agent not push the same way again, which any other move satisfies; needs "
         "dagger_epsilon 0. 0: off",
     )
+    blocked_memory_weight: float = _f(
+        0.0,
+        "weight of an auxiliary loss, kept in the trainer and out of the shipped weights: a linear head reads "
+        "each agent's message before the communication rounds and names the move it was blocked with at the "
+        "tick before (it pushed into another agent and stayed), or 'not blocked'; blocked and unblocked "
+        "agent-ticks weigh half each. The view is egocentric, so a blocked agent sees the window of the tick "
+        "before: only its recurrent state can hold that its move was refused, and this asks it to. Needs "
+        "dagger_epsilon 0. 0: off",
+    )
     comm_dropout: float = _f(
         0.0,
         "in training only, each neighbour's message is left out of each communication round with this "
@@ -300,6 +309,11 @@ class ImitationConfig:
         if self.push_again_weight > 0 and self.dagger_epsilon > 0:
             # with random actions in the rollouts, `chosen` is not always the move that was blocked
             raise ConfigError(f"push_again_weight > 0 needs dagger_epsilon 0, got {self.dagger_epsilon!r}")
+        if self.blocked_memory_weight < 0:
+            raise ConfigError(f"blocked_memory_weight must be 0 or more, got {self.blocked_memory_weight!r}")
+        if self.blocked_memory_weight > 0 and self.dagger_epsilon > 0:
+            # its target is the move taken at the tick before, which `chosen` is only without random actions
+            raise ConfigError(f"blocked_memory_weight > 0 needs dagger_epsilon 0, got {self.dagger_epsilon!r}")
         if not 0.0 <= self.comm_dropout < 1.0:
             raise ConfigError(f"comm_dropout must be in [0, 1), got {self.comm_dropout!r}")
         if self.rescue_candidates < 1:
@@ -345,6 +359,8 @@ METRIC_FIELDS = [
     "tolerated_accuracy",
     "failed_accuracy",
     "pushed_again",
+    "memory_recall",
+    "memory_specificity",
     "lr",
     "max_agents",
     "dagger_share",
@@ -404,20 +420,48 @@ def tick_weights(demo: Demo, config: ImitationConfig, marks: dict[str, np.ndarra
     return w
 
 
+class BlockedMemoryHead(torch.nn.Module):
+    """The trainer's auxiliary head of `blocked_memory_weight`: a message before the rounds -> logits
+    of 'not blocked' (0) and of the move (1-4) the agent was blocked with at the tick before. It
+    never enters a checkpoint's network, so the shipped state_dict keeps the spec's layout."""
+
+    def __init__(self, hidden_dim: int):
+        super().__init__()
+        self.linear = torch.nn.Linear(hidden_dim, 5)
+
+    def forward(self, e: torch.Tensor) -> torch.Tensor:
+        return self.linear(e)
+
+
 def train_batch(
-    net: DHCNet, opt: torch.optim.Optimizer, demos: list[Demo], config: ImitationConfig
+    net: DHCNet,
+    opt: torch.optim.Optimizer,
+    demos: list[Demo],
+    config: ImitationConfig,
+    memory: tuple[BlockedMemoryHead, torch.optim.Optimizer] | None = None,
 ) -> dict[str, float]:
     """Run `demos` together through time, one optimizer step per chunk (or per batch with
-    `config.step_per_batch`). Returns mean metrics."""
+    `config.step_per_batch`). `memory`: the blocked-memory head and its optimizer, trained beside
+    the network when `config.blocked_memory_weight` > 0. Returns mean metrics."""
     per_batch = bool(config.step_per_batch)
     device = next(net.parameters()).device
     marks = [marked_ticks(d) for d in demos]
     weights = [tick_weights(d, config, m) for d, m in zip(demos, marks, strict=True)]
     pushes = [d.pushed_again() for d in demos]
+    moved = [d.blocked_move() for d in demos]
     labelled = sum(float(w[d.labels != NO_LABEL].sum()) for d, w in zip(demos, weights, strict=True))
     td_labelled = sum(int(((d.labels != NO_LABEL) & np.isfinite(d.returns)).sum()) for d in demos)
+    # each half of the memory loss is a mean over its own agent-ticks: blocked ones are a few percent
+    memory_ticks = {
+        "pos": max(sum(int((m > 0).sum()) for m in moved), 1),
+        "neg": max(sum(int((m == 0).sum()) for m in moved), 1),
+    }
+    if memory is not None and config.blocked_memory_weight <= 0:
+        memory = None
     if per_batch:
         opt.zero_grad(set_to_none=True)
+        if memory is not None:
+            memory[1].zero_grad(set_to_none=True)
     sizes = [d.num_agents for d in demos]
     hidden = [torch.zeros(n, config.hidden_dim, device=device) for n in sizes]
     longest = max(d.length for d in demos)
@@ -427,9 +471,11 @@ def train_batch(
         h = torch.cat([hidden[i] for i in active])
         stop = min(start + config.chunk, longest)
         ce_sum = td_sum = push_sum = torch.zeros(())
+        memory_sums = {"pos": torch.zeros(()), "neg": torch.zeros(())}
+        memory_counts = {"pos": 0, "neg": 0}
         count = correct = td_count = weight_sum = 0
         for t in range(start, stop):
-            obs, masks, labels, rets, wt, pushed = [], [], [], [], [], []
+            obs, masks, labels, rets, wt, pushed, was_blocked = [], [], [], [], [], [], []
             marked = {k: [] for k in MARKED_TICKS}
             for i in active:
                 d = demos[i]
@@ -438,17 +484,31 @@ def train_batch(
                 masks.append(d.comm[tt])
                 labels.append(d.labels[tt] if t < d.length else np.full(d.num_agents, NO_LABEL))
                 pushed.append(pushes[i][tt] if t < d.length else np.full(d.num_agents, NO_LABEL))
+                was_blocked.append(moved[i][tt] if t < d.length else np.full(d.num_agents, NO_LABEL))
                 rets.append(d.returns[tt] if t < d.length else np.full(d.num_agents, np.nan, np.float32))
                 for k in MARKED_TICKS:
                     marked[k].append(marks[i][k][tt])
                 wt.append(weights[i][tt])
             x = torch.from_numpy(np.concatenate(obs).astype(np.float32)).to(device)
             comm = torch.from_numpy(block_mask(masks)).to(device)
-            if config.comm_dropout > 0:
+            if config.comm_dropout > 0 or memory is not None:
                 h = net.encode(x, h)
+                if memory is not None:
+                    target = torch.from_numpy(np.concatenate(was_blocked)).to(device)
+                    logits = memory[0](h)
+                    for half, rows in (("pos", target > 0), ("neg", target == 0)):
+                        if rows.any():
+                            memory_sums[half] = memory_sums[half] + F.cross_entropy(
+                                logits[rows], target[rows], reduction="sum"
+                            )
+                            memory_counts[half] += int(rows.sum())
+                            totals[f"memory_{half}_correct"] += int((logits[rows].argmax(-1) == target[rows]).sum())
+                            totals[f"memory_{half}_count"] += int(rows.sum())
                 eye = torch.eye(len(comm), dtype=torch.bool, device=device)
                 for _ in range(net.config.comm_rounds):
-                    kept = comm & (torch.rand(comm.shape, device=device) >= config.comm_dropout)
+                    kept = comm
+                    if config.comm_dropout > 0:
+                        kept = comm & (torch.rand(comm.shape, device=device) >= config.comm_dropout)
                     h = net.comm.round(h, kept | eye)
                 q = net.q_values(h)
             else:
@@ -488,16 +548,25 @@ def train_batch(
             ce = ce_sum / max(weight_sum, 1e-12)  # weight 0 on every tick of a chunk: 0, not NaN
             td = td_sum / max(td_count, 1)
             loss = ce + config.td_weight * td + config.push_again_weight * push_sum / max(weight_sum, 1e-12)
+            if memory is not None:
+                per = memory_ticks if per_batch else {k: max(v, 1) for k, v in memory_counts.items()}
+                memory_loss = 0.5 * (memory_sums["pos"] / per["pos"] + memory_sums["neg"] / per["neg"])
             if per_batch:
                 (
                     (ce_sum + config.push_again_weight * push_sum) / max(labelled, 1)
                     + config.td_weight * td_sum / max(td_labelled, 1)
+                    + (config.blocked_memory_weight * memory_loss if memory is not None else 0.0)
                 ).backward()
             else:
                 opt.zero_grad(set_to_none=True)
+                if memory is not None:
+                    memory[1].zero_grad(set_to_none=True)
+                    loss = loss + config.blocked_memory_weight * memory_loss
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
                 opt.step()
+                if memory is not None:
+                    memory[1].step()
             totals["ce_sum"] += float(ce_sum.detach())
             totals["weight"] += weight_sum
             totals["td_sum"] += float(td_sum.detach())
@@ -513,6 +582,8 @@ def train_batch(
     if per_batch and totals["count"]:
         torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
         opt.step()
+        if memory is not None:
+            memory[1].step()
         totals["steps"] = 1
     c = max(totals["count"], 1)
     # over the whole batch, as the per-batch step weighs them: ce the weighted mean, td
@@ -526,6 +597,7 @@ def train_batch(
         "accuracy": totals["correct"] / c,
         "push_count": totals["push_count"],
         "push_again": totals["push_again"],
+        **{f"memory_{h}_{v}": totals[f"memory_{h}_{v}"] for h in ("pos", "neg") for v in ("correct", "count")},
         **{f"{k}_{v}": totals[f"{k}_{v}"] for k in MARKED_TICKS for v in ("correct", "count")},
         "samples": totals["count"],
         "steps": totals["steps"],
@@ -707,6 +779,10 @@ class Trainer:
         self.net = DHCNet(config.net_config()).to(self.device)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=config.lr)
         self.ema: DHCNet | None = None
+        self.memory: tuple[BlockedMemoryHead, torch.optim.Optimizer] | None = None
+        if config.blocked_memory_weight > 0:
+            head = BlockedMemoryHead(config.hidden_dim).to(self.device)
+            self.memory = (head, torch.optim.Adam(head.parameters(), lr=config.lr))
         if resume:
             self._restore()
         elif config.init_from:
@@ -898,6 +974,14 @@ class Trainer:
                 if self.ema is not None
                 else {}
             ),
+            **(
+                {
+                    "memory_head": {k: v.detach().cpu() for k, v in self.memory[0].state_dict().items()},
+                    "memory_optimizer": self.memory[1].state_dict(),
+                }
+                if self.memory is not None
+                else {}
+            ),
         )
 
     def snapshot(self) -> str:
@@ -926,6 +1010,13 @@ class Trainer:
                 self.ema = self._copy_for_ema(raw["ema_state_dict"])
             except RuntimeError as exc:
                 raise CheckpointError(f"{self.latest_path}: key 'ema_state_dict': {exc}") from None
+        if self.memory is not None and isinstance(raw.get("memory_head"), dict):
+            # a run that turns the head on later starts it fresh
+            try:
+                self.memory[0].load_state_dict(raw["memory_head"])
+                self.memory[1].load_state_dict(raw["memory_optimizer"])
+            except (RuntimeError, KeyError, ValueError) as exc:
+                raise CheckpointError(f"{self.latest_path}: key 'memory_head': {exc}") from None
 
     def _init_from(self, path: str) -> None:
         """Weights of a shipped checkpoint (which carries no optimizer state); counters from its metadata."""
@@ -1008,9 +1099,9 @@ class Trainer:
                 self.new_demo()
             if stop:
                 break
-            for group in self.opt.param_groups:
+            for group in self.opt.param_groups + (self.memory[1].param_groups if self.memory else []):
                 group["lr"] = self.lr()
-            stats = train_batch(self.net, self.opt, self.sample_batch(), c)
+            stats = train_batch(self.net, self.opt, self.sample_batch(), c, self.memory)
             self.update_ema(stats["steps"])
             self.counters["update"] += stats["steps"]
             self.counters["samples"] += stats["samples"]
@@ -1025,6 +1116,8 @@ class Trainer:
             window["count"] += stats["samples"]
             window["push_count"] += stats["push_count"]
             window["push_again"] += stats["push_again"]
+            for k in ("memory_pos_correct", "memory_pos_count", "memory_neg_correct", "memory_neg_count"):
+                window[k] += stats[k]
             now = time.time()
             do_eval = bool(eval_sets) and c.eval_seconds > 0 and now - last_eval >= c.eval_seconds
             if now - last_log >= c.log_seconds or do_eval or self.counters["update"] >= c.max_updates:
@@ -1046,6 +1139,17 @@ class Trainer:
                     # where the label says otherwise, how often the policy would push the blocked way again
                     "pushed_again": (
                         round(window["push_again"] / window["push_count"], 4) if window["push_count"] else ""
+                    ),
+                    # how well the blocked-memory head reads the last tick's block off the message
+                    "memory_recall": (
+                        round(window["memory_pos_correct"] / window["memory_pos_count"], 4)
+                        if window["memory_pos_count"]
+                        else ""
+                    ),
+                    "memory_specificity": (
+                        round(window["memory_neg_correct"] / window["memory_neg_count"], 4)
+                        if window["memory_neg_count"]
+                        else ""
                     ),
                     "lr": f"{self.lr():.2e}",
                     "max_agents": self.max_agents(),
