@@ -101,6 +101,11 @@ class ImitationConfig:
         "before: only its recurrent state can hold that its move was refused, and this asks it to. Needs "
         "dagger_epsilon 0. 0: off",
     )
+    blocked_memory_lr: float = _f(
+        1e-3,
+        "Adam learning rate of the blocked-memory head, constant: it starts fresh beside a trained network "
+        "whose learning rate is low, and its gradient into the network means little until it reads well",
+    )
     comm_dropout: float = _f(
         0.0,
         "in training only, each neighbour's message is left out of each communication round with this "
@@ -311,6 +316,8 @@ class ImitationConfig:
             raise ConfigError(f"push_again_weight > 0 needs dagger_epsilon 0, got {self.dagger_epsilon!r}")
         if self.blocked_memory_weight < 0:
             raise ConfigError(f"blocked_memory_weight must be 0 or more, got {self.blocked_memory_weight!r}")
+        if self.blocked_memory_lr <= 0:
+            raise ConfigError(f"blocked_memory_lr must be above 0, got {self.blocked_memory_lr!r}")
         if self.blocked_memory_weight > 0 and self.dagger_epsilon > 0:
             # its target is the move taken at the tick before, which `chosen` is only without random actions
             raise ConfigError(f"blocked_memory_weight > 0 needs dagger_epsilon 0, got {self.dagger_epsilon!r}")
@@ -782,7 +789,7 @@ class Trainer:
         self.memory: tuple[BlockedMemoryHead, torch.optim.Optimizer] | None = None
         if config.blocked_memory_weight > 0:
             head = BlockedMemoryHead(config.hidden_dim).to(self.device)
-            self.memory = (head, torch.optim.Adam(head.parameters(), lr=config.lr))
+            self.memory = (head, torch.optim.Adam(head.parameters(), lr=config.blocked_memory_lr))
         if resume:
             self._restore()
         elif config.init_from:
@@ -1099,7 +1106,7 @@ class Trainer:
                 self.new_demo()
             if stop:
                 break
-            for group in self.opt.param_groups + (self.memory[1].param_groups if self.memory else []):
+            for group in self.opt.param_groups:
                 group["lr"] = self.lr()
             stats = train_batch(self.net, self.opt, self.sample_batch(), c, self.memory)
             self.update_ema(stats["steps"])
