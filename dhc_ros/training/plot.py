@@ -172,6 +172,8 @@ def plot_imitation(cols, x, figure, draw, save, title) -> list[str]:
                 ("same, labelled with the rollout's own move", cols.get("tolerated_accuracy", [])),
                 ("same, in a DAgger rollout that failed", cols.get("failed_accuracy", [])),
                 ("blocked, told otherwise, would push the same way again", cols.get("pushed_again", [])),
+                ("memory head names the refused move", cols.get("memory_recall", [])),
+                ("memory head says not blocked, where it was not", cols.get("memory_specificity", [])),
                 ("searched failed rollouts with a rescue", cols.get("rescue_found", [])),
                 ("DAgger rollouts solved", cols.get("dagger_success", [])),
             ],
