@@ -511,12 +511,13 @@ def train_batch(
                             memory_counts[half] += int(rows.sum())
                             totals[f"memory_{half}_correct"] += int((logits[rows].argmax(-1) == target[rows]).sum())
                             totals[f"memory_{half}_count"] += int(rows.sum())
-                eye = torch.eye(len(comm), dtype=torch.bool, device=device)
-                for _ in range(net.config.comm_rounds):
-                    kept = comm
-                    if config.comm_dropout > 0:
+                if config.comm_dropout > 0:
+                    eye = torch.eye(len(comm), dtype=torch.bool, device=device)
+                    for _ in range(net.config.comm_rounds):
                         kept = comm & (torch.rand(comm.shape, device=device) >= config.comm_dropout)
-                    h = net.comm.round(h, kept | eye)
+                        h = net.comm.round(h, kept | eye)
+                else:
+                    h = net.communicate(h, comm)
                 q = net.q_values(h)
             else:
                 q, h = net(x, h, comm)
