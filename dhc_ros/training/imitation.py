@@ -765,6 +765,11 @@ class DemoWorker:
 # --------------------------------------------------------------------------- the run
 
 
+def window_share(window: collections.Counter, hits: str, count: str) -> float | str:
+    """`window[hits] / window[count]` for a metric row, empty where nothing was counted."""
+    return round(window[hits] / window[count], 4) if window[count] else ""
+
+
 class Trainer:
     """State of one imitation run; `run()` trains until a budget ends."""
 
@@ -1138,27 +1143,12 @@ class Trainer:
                     "td": round(window["td"] / n, 4),
                     "accuracy": round(window["correct"] / n, 4),
                     # the ticks a deadlock is made of: what the overall accuracy hides
-                    **{
-                        f"{k}_accuracy": (
-                            round(window[f"{k}_correct"] / window[f"{k}_count"], 4) if window[f"{k}_count"] else ""
-                        )
-                        for k in MARKED_TICKS
-                    },
+                    **{f"{k}_accuracy": window_share(window, f"{k}_correct", f"{k}_count") for k in MARKED_TICKS},
                     # where the label says otherwise, how often the policy would push the blocked way again
-                    "pushed_again": (
-                        round(window["push_again"] / window["push_count"], 4) if window["push_count"] else ""
-                    ),
+                    "pushed_again": window_share(window, "push_again", "push_count"),
                     # how well the blocked-memory head reads the last tick's block off the message
-                    "memory_recall": (
-                        round(window["memory_pos_correct"] / window["memory_pos_count"], 4)
-                        if window["memory_pos_count"]
-                        else ""
-                    ),
-                    "memory_specificity": (
-                        round(window["memory_neg_correct"] / window["memory_neg_count"], 4)
-                        if window["memory_neg_count"]
-                        else ""
-                    ),
+                    "memory_recall": window_share(window, "memory_pos_correct", "memory_pos_count"),
+                    "memory_specificity": window_share(window, "memory_neg_correct", "memory_neg_count"),
                     "lr": f"{self.lr():.2e}",
                     "max_agents": self.max_agents(),
                     "dagger_share": round(self.dagger_share(), 3),
