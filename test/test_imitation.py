@@ -563,6 +563,26 @@ def test_the_blocked_memory_head_learns_the_refused_move_and_stays_out_of_the_sh
         ImitationConfig(run_dir=str(tmp_path), blocked_memory_weight=1.0, dagger_epsilon=0.1)
 
 
+def test_bf16_autocast_gives_the_float32_loss_and_gradient_and_float32_weights(tmp_path):
+    demos = held_out(count=4)
+    stats, grads = {}, {}
+    for mode in (0, 1):
+        torch.manual_seed(0)
+        config = ImitationConfig(run_dir=str(tmp_path / str(mode)), bf16_autocast=mode, step_per_batch=1, **TINY)
+        trainer = Trainer(config)
+        stats[mode] = train_batch(trainer.net, torch.optim.SGD(trainer.net.parameters(), lr=0.0), demos, config)
+        grads[mode] = torch.cat([p.grad.flatten() for p in trainer.net.parameters()])
+        assert all(p.dtype == torch.float32 for p in trainer.net.parameters())
+        assert all(p.grad.dtype == torch.float32 for p in trainer.net.parameters())
+    assert stats[1]["ce"] == pytest.approx(stats[0]["ce"], rel=0.02)
+    assert stats[1]["samples"] == stats[0]["samples"] > 0
+    cosine = float(grads[0] @ grads[1] / grads[0].norm() / grads[1].norm())
+    assert cosine > 0.99, cosine
+    assert not torch.equal(grads[0], grads[1])  # it did run in bfloat16
+    with pytest.raises(ConfigError, match="bf16_autocast"):
+        ImitationConfig(run_dir=str(tmp_path), bf16_autocast=2)
+
+
 def test_a_resumed_run_gets_the_new_metric_columns(tmp_path):
     run = tmp_path / "run"
     run.mkdir()

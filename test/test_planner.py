@@ -59,6 +59,17 @@ def test_single_agent_path_is_a_shortest_path():
         assert sol.makespan == d == sol.sum_of_costs
 
 
+def test_a_map_changed_in_place_gets_its_own_adjacency():
+    # the adjacency is kept per map's cells, not per array: a wall added to the same array must count
+    grid = np.zeros((3, 5), dtype=np.uint8)
+    starts, goals = np.array([[1, 0]]), np.array([[1, 4]])
+    assert plan(grid, starts, goals).makespan == 4
+    grid[1, 2] = 1
+    sol = plan(grid, starts, goals)
+    assert sol.makespan == 6
+    assert not (sol.positions[:, 0] == [1, 2]).all(-1).any()
+
+
 def test_corridor_swap_needs_a_side_pocket():
     # Two agents must pass each other in a corridor with one pocket: a swap is forbidden,
     # so one of them waits in the pocket. (With the pocket in the middle prioritized planning

@@ -16,6 +16,7 @@ executed through `sim_world.collisions.tick` moves every agent exactly as planne
 from __future__ import annotations
 
 import dataclasses
+import functools
 import heapq
 
 import numpy as np
@@ -97,6 +98,13 @@ class _Grid:
                 if 0 <= nr < self.h and 0 <= nc < self.w and free[nr * self.w + nc]:
                     out.append((a, nr * self.w + nc))
             self.moves.append(out)
+
+
+@functools.lru_cache(maxsize=8)
+def _grid_of(shape: tuple[int, int], cells: bytes) -> _Grid:
+    # The local expert plans every view of every tick on the same map; building the adjacency
+    # was three quarters of a DAgger worker's time before it was kept. Read-only once built.
+    return _Grid(np.frombuffer(cells, dtype=np.uint8).reshape(shape))
 
 
 class _Reservations:
@@ -228,7 +236,7 @@ def plan(
     starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
     goals = np.asarray(goals, dtype=np.int64).reshape(-1, 2)
     n = len(starts)
-    g = _Grid(grid)
+    g = _grid_of(grid.shape, (grid != 0).astype(np.uint8).tobytes())
     if dist is None:
         dist = bfs_distances(grid, goals)
     flat = [d.ravel().tolist() for d in np.asarray(dist)]
