@@ -35,3 +35,4 @@ planner_priority: cell
 workers: 1
 eval_seconds: 0
 snapshot_seconds: 900
+bf16_autocast: 1  # from update 1,952 on: 1.8x the trained agent-ticks/s on a CPU with AMX (README)
