@@ -794,7 +794,13 @@ def test_config_file_then_flags(tmp_path, capsys):
 
 def test_shipped_imitation_configs_parse():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    for name in ("imitation_cpu.yaml", "imitation_gpu.yaml", "imitation_local.yaml", "imitation_local_scratch.yaml"):
+    for name in (
+        "imitation_cpu.yaml",
+        "imitation_gpu.yaml",
+        "imitation_local.yaml",
+        "imitation_local_scratch.yaml",
+        "imitation_local_dagger.yaml",
+    ):
         config, _ = parse_args(["--config", os.path.join(root, "config", name)])
         assert config.workers >= 1 and config.eval_dir == "", name
 
