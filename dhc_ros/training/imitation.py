@@ -248,7 +248,8 @@ class ImitationConfig:
     bf16_autocast: int = _f(
         0,
         "1: the optimizer's forward and backward run under bfloat16 autocast (weights, Adam and losses stay "
-        "float32); about 2.3x faster on CPUs with AMX or AVX512-BF16. Rollouts and shipped weights are unchanged",
+        "float32); 1.8x the trained agent-ticks/s on a 2-core CPU with AMX (README), maybe slower on a CPU without "
+        "bfloat16 units. Rollouts and shipped weights are unchanged",
     )
     workers: int = _f(
         0,
