@@ -7,6 +7,8 @@ Learner: one process, `--threads` torch threads, updates on replayed windows (ra
 observations; the cost does not depend on their content), for the paper-size network (the
 baseline, printed first) and a small one, over batch sizes and sequence lengths. Windows
 are single-agent or multi-agent (then every agent has neighbours and the attention runs).
+The bfloat16 table runs the same updates with the learner's encoder under bfloat16 autocast,
+beside float32 (the baseline), for both nets.
 Actor: one process, one thread, real curriculum episodes (untrained greedy network, which
 mostly runs to the step limit), env steps per second.
 """
@@ -49,8 +51,12 @@ def synthetic_episode(length: int, agents: int, seq_len: int, hidden: int, rng) 
     )
 
 
-def learner_rate(net: NetConfig, batch: int, seq: int, agents: int, repeats: int, threads: int) -> float:
-    cfg = TrainConfig(net=net.to_dict(), batch_size=batch, seq_len=seq, learner_threads=threads, device="cpu")
+def learner_rate(
+    net: NetConfig, batch: int, seq: int, agents: int, repeats: int, threads: int, bf16: bool = False
+) -> float:
+    cfg = TrainConfig(
+        net=net.to_dict(), batch_size=batch, seq_len=seq, learner_threads=threads, device="cpu", bf16_autocast=bf16
+    )
     rep = SequenceReplay(capacity=100_000, seq_len=seq, n_step=2, gamma=0.99)
     rng = np.random.default_rng(0)
     for _ in range(max(4, batch // 8)):
@@ -104,6 +110,14 @@ def main() -> None:
                     f"  {small * batch * seq:>8.0f}",
                     flush=True,
                 )
+
+    print("\nlearner updates/s with the encoder in bfloat16 (--bf16-autocast; float32 is the baseline)")
+    print(f"{'net':>6} {'agents':>6} {'batch':>5} {'seq':>4} {'float32':>9} {'bf16':>9} {'x':>6}")
+    for name, net in NETS.items():
+        for agents in agents_list:
+            fp32 = learner_rate(net, 32, 8, agents, 2, args.threads)
+            bf16 = learner_rate(net, 32, 8, agents, 2, args.threads, bf16=True)
+            print(f"{name:>6} {agents:>6} {32:>5} {8:>4} {fp32:>9.3f} {bf16:>9.3f} {bf16 / fp32:>6.2f}", flush=True)
 
     print("\nactor env steps/s (one process, one thread; episodes of <= 64 steps)")
     tasks = [(1, 10), (4, 20)] if args.quick else [(1, 10), (4, 20), (8, 30), (12, 40)]

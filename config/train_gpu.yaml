@@ -5,6 +5,7 @@ name: gpu
 num_actors: 14
 actor_cpus: 1.0
 device: auto
+bf16_autocast: true      # the learner's encoder in bfloat16 (Q-values, TD and Adam stay float32); not yet timed on a GPU
 net: {}
 batch_size: 192
 seq_len: 16

@@ -241,3 +241,27 @@ def test_td_targets_double_and_plain_by_hand():
 def test_learning_rate_halves_at_milestones():
     learner = Learner(TrainConfig(net=TINY, lr=1e-3, lr_milestones=(10, 30), lr_decay=0.5))
     assert [learner.lr_at(s) for s in (0, 9, 10, 29, 30, 10**6)] == [1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4]
+
+
+def test_bf16_encoder_gives_the_float32_q_values_and_gradient_and_float32_weights():
+    rep = SequenceReplay(capacity=1000, seq_len=4, n_step=2, gamma=0.99)
+    for seed in range(4):
+        ep = fake_episode(11, 3, 4, seed % 2 == 0, seed=seed)
+        rep.add(ep)
+    batch = rep.sample(8)
+    qs, grads = {}, {}
+    for bf16 in (False, True):
+        torch.manual_seed(0)
+        learner = Learner(TrainConfig(net=TINY, seq_len=4, bf16_autocast=bf16))
+        t = learner.to_tensors(batch)
+        q = learner.unroll(learner.net, t)
+        assert q.dtype == torch.float32
+        q.square().sum().backward()
+        qs[bf16] = q.detach()
+        grads[bf16] = torch.cat([p.grad.flatten() for p in learner.net.parameters()])
+        learner.update(batch)
+        assert all(p.dtype == torch.float32 for p in learner.net.parameters())
+    torch.testing.assert_close(qs[True], qs[False], atol=0.02, rtol=0.02)
+    assert not torch.equal(qs[True], qs[False])  # the encoder did run in bfloat16
+    cosine = float(grads[False] @ grads[True] / grads[False].norm() / grads[True].norm())
+    assert cosine > 0.99, cosine

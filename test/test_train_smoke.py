@@ -59,6 +59,12 @@ def test_config_errors_name_the_field(tmp_path, capsys):
         load_config(SMOKE).replace(density_mode=0.6).validate()
 
 
+def test_shipped_train_configs_parse():
+    for name in ("train_cpu.yaml", "train_gpu.yaml", "train_paper.yaml", "train_smoke.yaml"):
+        load_config(os.path.join(ROOT, "config", name)).validate()
+    assert load_config(os.path.join(ROOT, "config", "train_gpu.yaml")).bf16_autocast is True
+
+
 def test_file_then_flags(capsys):
     assert cli.main(["--config", SMOKE, "--batch-size", "12", "--net.hidden-dim", "48", "--print-config"]) == 0
     cfg = json.loads(capsys.readouterr().out)

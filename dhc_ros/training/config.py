@@ -66,6 +66,12 @@ class TrainConfig:
     double_dqn: bool = _f(True, "double DQN target (online argmax, target value); false = plain max over target")
     device: str = _f("auto", "learner device: auto (cuda when available), cpu or cuda", choices=("auto", "cpu", "cuda"))
     learner_threads: int = _f(1, "torch threads of the learner on CPU", lo=1, hi=256)
+    bf16_autocast: bool = _f(
+        False,
+        "run the learner's convolutional encoder (nearly all of an update's time) under bfloat16 autocast; "
+        "the GRU, messages, Q-values, TD targets and Adam stay float32. Worth it on CPUs with bfloat16 units "
+        "(AMX, AVX512-BF16) and on GPUs; actors are unchanged",
+    )
     learner_chunk: int = _f(50, "learner updates per call; actors get new weights after each call", lo=1)
 
     # --- replay

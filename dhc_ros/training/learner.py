@@ -147,7 +147,11 @@ class Learner:
         n = batch["agent_valid"].shape[1]
         valid = batch["step_valid"][:, :, None] & batch["agent_valid"][:, None, :]
         latent = torch.zeros(b, l_len, n, net.config.latent_dim, device=self.device)
-        latent[valid] = net.obs_encoder(batch["obs"])
+        # Only the encoder in bfloat16: Q-values of one state differ by ~1e-2 at |Q| ~ 1, about
+        # bfloat16's resolution there, so the recurrent part and the head keep float32.
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.bf16_autocast):
+            codes = net.obs_encoder(batch["obs"])
+        latent[valid] = codes.float()
         comm = batch["comm"]
         h = batch["hidden"]
         rows = torch.arange(b, device=self.device)
