@@ -11,6 +11,9 @@ step through time. The TD target of step t is
 Huber TD error weighted by the importance weights, averaged over the windows' valid
 steps; new window priorities go back to the replay.
 
+With `bf16_autocast` the encoder's pass over the batch runs in bfloat16 (its convolutions are
+nearly all of an update's time); the recurrent part, the head and the TD target stay float32.
+
 The learning rate follows a step function of the learner step (halved at each
 milestone), so a resumed run has exactly the same schedule. `Learner` is plain Python;
 `cli.py` runs it as a Ray actor (on a GPU when the cluster has one).
