@@ -150,8 +150,8 @@ class Learner:
         n = batch["agent_valid"].shape[1]
         valid = batch["step_valid"][:, :, None] & batch["agent_valid"][:, None, :]
         latent = torch.zeros(b, l_len, n, net.config.latent_dim, device=self.device)
-        # Only the encoder in bfloat16: Q-values of one state differ by ~1e-2 at |Q| ~ 1, about
-        # bfloat16's resolution there, so the recurrent part and the head keep float32.
+        # Only the encoder in bfloat16: under the spec's rewards one step more costs 0.075, and
+        # bfloat16's spacing at |Q| = 4 is 0.03, so the recurrent part and the head keep float32.
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.bf16_autocast):
             codes = net.obs_encoder(batch["obs"])
         latent[valid] = codes.float()
