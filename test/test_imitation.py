@@ -10,7 +10,14 @@ import torch
 from dhc_ros.checkpoint import load_checkpoint, save_checkpoint
 from dhc_ros.training.average import main as average_main
 from dhc_ros.training.config import ConfigError
-from dhc_ros.training.demos import NO_LABEL, InstanceSampler, dagger_demo, expert_demo, remember_head_on
+from dhc_ros.training.demos import (
+    NO_LABEL,
+    InstanceSampler,
+    comm_mask,
+    dagger_demo,
+    expert_demo,
+    remember_head_on,
+)
 from dhc_ros.training.imitation import (
     METRIC_FIELDS,
     ImitationConfig,
@@ -26,8 +33,9 @@ from dhc_ros.training.planner import plan
 from dhc_ros.training.rescue import Rescue, rescue_search, with_rescues
 from sim_world.collisions import tick
 from sim_world.grid import ACTION_DELTAS
-from sim_world.heuristic import bfs_distances
+from sim_world.heuristic import bfs_distances, heuristic_channels
 from sim_world.instances import make_instance
+from sim_world.observation import observe
 from sim_world.world import World
 
 torch.set_num_threads(1)  # 2 cores shared with other work
@@ -130,6 +138,49 @@ def corridor_head_on():
     grid[1, :] = 0
     grid[2, 2:5] = 0  # a longer lane beside it: the planner's way out, one the pushers never take
     return make_instance(grid, [[1, 2], [1, 4]], [[1, 5], [1, 1]], "corridor")
+
+
+def test_a_transposed_demo_is_the_episode_on_the_transposed_instance():
+    rng = np.random.default_rng(7)
+    inst = InstanceSampler(sizes=(10,), size_weights=(1,)).sample(rng, 4)
+    demo = expert_demo(inst, rng)
+    swapped = make_instance(inst.grid.T.copy(), inst.starts[:, ::-1], inst.goals[:, ::-1], "transposed")
+    t = demo.transposed()
+    heur = heuristic_channels(bfs_distances(swapped.grid, swapped.goals))
+    pos = swapped.starts.copy()
+    # what the agents see there, whom they talk to, and the moves that take them to their goals
+    for k in range(demo.length):
+        np.testing.assert_array_equal(t.obs[k], observe(swapped.grid, pos, heur).astype(np.uint8))
+        np.testing.assert_array_equal(t.comm[k], comm_mask(pos))
+        result = tick(swapped.grid, pos, t.labels[k], swapped.goals)
+        assert not result.collided.any()
+        pos = result.positions
+    np.testing.assert_array_equal(pos, swapped.goals)
+    assert (demo.labels > 0).any() and (t.labels != demo.labels).any()
+    np.testing.assert_array_equal(t.returns, demo.returns)
+
+
+def test_transposing_keeps_missing_labels_and_twice_is_the_identity():
+    demo = held_out(1)[0]
+    labels = demo.labels.copy()
+    labels[0, 0] = NO_LABEL
+    demo = dataclasses.replace(demo, labels=labels, chosen=demo.labels.copy())
+    t = demo.transposed()
+    assert t.labels[0, 0] == NO_LABEL
+    np.testing.assert_array_equal(t.differed_mask(), demo.differed_mask())
+    back = t.transposed()
+    for field in ("obs", "labels", "chosen", "comm"):
+        np.testing.assert_array_equal(getattr(back, field), getattr(demo, field))
+
+
+def test_batches_are_drawn_in_both_orientations_with_augment_transpose(tmp_path):
+    demo = held_out(1)[0]
+    for augment, orientations in ((0, 1), (1, 2)):
+        trainer = Trainer(ImitationConfig(run_dir=str(tmp_path / str(augment)), augment_transpose=augment, **TINY))
+        trainer.buffer.clear()
+        trainer.buffer.append(demo)
+        seen = {d.labels.tobytes() for _ in range(20) for d in trainer.sample_batch()}
+        assert len(seen) == orientations
 
 
 def test_dagger_marks_the_agents_that_pushed_into_another():

@@ -44,6 +44,12 @@ NO_LABEL = NO_PLAN  # no label: the planner found no answer, or the episode alre
 # ticks; 4 ticks of history catch both.
 RETURN_WINDOW = 4
 GAMMA = 0.99
+# Swapping rows and columns maps up <-> left and down <-> right (actions 1..4, heuristic channels
+# 2..5 in the same order). It is the only symmetry of the grid that keeps the head-on rule
+# (`dagger_resolve_blocks` 2: whoever pushed down or right goes first) and, for two agents side by
+# side, the cell order: a rotation would turn either rule into its opposite.
+TRANSPOSED_ACTION = np.array([0, 3, 4, 1, 2], dtype=np.int64)
+TRANSPOSED_CHANNELS = [0, 1, 4, 5, 2, 3]
 
 
 @dataclasses.dataclass
@@ -130,6 +136,17 @@ class Demo:
         moves = (self.labels >= 1) & (self.labels <= 4)
         shortens = np.take_along_axis(self.obs[:, :, 2:6, c, c], np.clip(self.labels - 1, 0, 3)[..., None], axis=2)
         return self.off_goal() & moves & (shortens[..., 0] <= 0)
+
+    def transposed(self) -> Demo:
+        """The same episode on the transposed instance (the map and every position with rows and
+        columns swapped): what each agent would have seen there, and the planner's moves mapped to it.
+        The neighbours, the returns and the tick marks do not change."""
+
+        def moves(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else np.where(a >= 0, TRANSPOSED_ACTION[np.clip(a, 0, 4)], a)
+
+        obs = np.ascontiguousarray(self.obs[:, :, TRANSPOSED_CHANNELS].swapaxes(-1, -2))
+        return dataclasses.replace(self, obs=obs, labels=moves(self.labels), chosen=moves(self.chosen))
 
     @property
     def length(self) -> int:

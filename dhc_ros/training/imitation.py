@@ -251,6 +251,12 @@ class ImitationConfig:
         "float32); 1.8x the trained agent-ticks/s on a 2-core CPU with AMX (README), maybe slower on a CPU without "
         "bfloat16 units. Rollouts and shipped weights are unchanged",
     )
+    augment_transpose: int = _f(
+        0,
+        "1: each episode drawn for a batch is trained on as recorded or, with probability 1/2, on the "
+        "transposed instance (rows and columns swapped, moves mapped: Demo.transposed), doubling what the "
+        "buffer shows at no planning cost. Rotations are not offered: they would reverse the head-on rule",
+    )
     workers: int = _f(
         0,
         "Ray actors that make demonstrations beside the optimizer (0: the training process makes them "
@@ -303,6 +309,8 @@ class ImitationConfig:
             raise ConfigError(f"dagger_repair_plans must be 0 or 1, got {self.dagger_repair_plans!r}")
         if self.bf16_autocast not in (0, 1):
             raise ConfigError(f"bf16_autocast must be 0 or 1, got {self.bf16_autocast!r}")
+        if self.augment_transpose not in (0, 1):
+            raise ConfigError(f"augment_transpose must be 0 or 1, got {self.augment_transpose!r}")
         if self.local_radius < 0:
             raise ConfigError(f"local_radius must be 0 or more, got {self.local_radius!r}")
         if self.local_radius:
@@ -941,6 +949,8 @@ class Trainer:
         chosen, agents = [], 0
         while agents < self.config.batch_agents:
             d = self.buffer[int(self.np_rng.integers(len(self.buffer)))]
+            if self.config.augment_transpose and self.np_rng.random() < 0.5:
+                d = d.transposed()
             chosen.append(d)
             agents += d.num_agents
         return chosen
