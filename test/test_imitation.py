@@ -634,6 +634,16 @@ def test_bf16_autocast_gives_the_float32_loss_and_gradient_and_float32_weights(t
         ImitationConfig(run_dir=str(tmp_path), bf16_autocast=2)
 
 
+def test_the_trainer_warns_when_bf16_would_be_emulated(tmp_path, monkeypatch, capsys):
+    from dhc_ros.training import learner
+
+    monkeypatch.setattr(learner, "cpu_has_bfloat16", lambda: False)
+    Trainer(ImitationConfig(run_dir=str(tmp_path / "bf16"), bf16_autocast=1, **TINY))
+    assert "no bfloat16 units" in capsys.readouterr().err
+    Trainer(ImitationConfig(run_dir=str(tmp_path / "fp32"), **TINY))
+    assert "bfloat16" not in capsys.readouterr().err
+
+
 def test_a_resumed_run_gets_the_new_metric_columns(tmp_path):
     run = tmp_path / "run"
     run.mkdir()

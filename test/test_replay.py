@@ -7,9 +7,10 @@ import torch
 
 from dhc_ros.network import DHCNet, NetConfig
 from dhc_ros.policy import DHCPolicy
+from dhc_ros.training import learner
 from dhc_ros.training.actor import RolloutActor, neighbour_ids
 from dhc_ros.training.config import TrainConfig
-from dhc_ros.training.learner import Learner, comm_masks, td_targets
+from dhc_ros.training.learner import Learner, comm_masks, cpu_has_bfloat16, td_targets, warn_if_bf16_emulated
 from dhc_ros.training.replay import Episode, SequenceReplay, nstep_targets, pack_obs, unpack_obs
 from sim_world.instances import random_instance
 from sim_world.world import World
@@ -265,3 +266,26 @@ def test_bf16_encoder_gives_the_float32_q_values_and_gradient_and_float32_weight
     assert not torch.equal(qs[True], qs[False])  # the encoder did run in bfloat16
     cosine = float(grads[False] @ grads[True] / grads[False].norm() / grads[True].norm())
     assert cosine > 0.99, cosine
+
+
+def test_bfloat16_units_are_read_from_the_cpu_flags(tmp_path):
+    amx = tmp_path / "amx"
+    amx.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx512f amx_bf16 amx_tile\n")
+    epyc = tmp_path / "epyc"
+    epyc.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f\n")
+    assert cpu_has_bfloat16(str(amx)) is True
+    assert cpu_has_bfloat16(str(epyc)) is False
+    assert cpu_has_bfloat16(str(tmp_path / "missing")) is None
+
+
+def test_bf16_on_a_cpu_that_would_emulate_it_is_warned_about(monkeypatch, capsys):
+    monkeypatch.setattr(learner, "cpu_has_bfloat16", lambda: False)
+    assert warn_if_bf16_emulated(torch.device("cpu"), True)
+    assert "no bfloat16 units" in capsys.readouterr().err
+    assert not warn_if_bf16_emulated(torch.device("cpu"), False)
+    assert not warn_if_bf16_emulated(torch.device("cuda"), True)
+    monkeypatch.setattr(learner, "cpu_has_bfloat16", lambda: True)
+    assert not warn_if_bf16_emulated(torch.device("cpu"), True)
+    monkeypatch.setattr(learner, "cpu_has_bfloat16", lambda: None)
+    assert not warn_if_bf16_emulated(torch.device("cpu"), True)
+    assert capsys.readouterr().err == ""

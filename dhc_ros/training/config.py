@@ -70,7 +70,7 @@ class TrainConfig:
         False,
         "run the learner's convolutional encoder (nearly all of an update's time) under bfloat16 autocast; "
         "the GRU, messages, Q-values, TD targets and Adam stay float32. Worth it on CPUs with bfloat16 units "
-        "(AMX, AVX512-BF16) and on GPUs; actors are unchanged",
+        "(AMX, AVX512-BF16; the learner warns on a CPU without them) and on GPUs; actors are unchanged",
     )
     learner_chunk: int = _f(50, "learner updates per call; actors get new weights after each call", lo=1)
 

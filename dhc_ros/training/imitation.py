@@ -58,7 +58,7 @@ from dhc_ros.training.demos import (
     expert_demo,
     local_expert_demo,
 )
-from dhc_ros.training.learner import pick_device
+from dhc_ros.training.learner import pick_device, warn_if_bf16_emulated
 from dhc_ros.training.planner import PRIORITIES, PlannerConfig
 from dhc_ros.training.rescue import rescue_search, with_rescues
 from sim_world.instances import Instance, load_npz, random_instance
@@ -248,8 +248,8 @@ class ImitationConfig:
     bf16_autocast: int = _f(
         0,
         "1: the optimizer's forward and backward run under bfloat16 autocast (weights, Adam and losses stay "
-        "float32); 1.8x the trained agent-ticks/s on a 2-core CPU with AMX (README), maybe slower on a CPU without "
-        "bfloat16 units. Rollouts and shipped weights are unchanged",
+        "float32); 1.8x the trained agent-ticks/s on a 2-core CPU with AMX, 1/15 on an AMD EPYC without bfloat16 "
+        "units (README; the trainer warns on such a CPU). Rollouts and shipped weights are unchanged",
     )
     augment_transpose: int = _f(
         0,
@@ -823,6 +823,7 @@ class Trainer:
         if config.device not in ("cpu", "cuda", "auto"):
             raise ValueError(f"device '{config.device}': expected cpu, cuda or auto")
         self.device = pick_device(config.device)
+        warn_if_bf16_emulated(self.device, bool(config.bf16_autocast))
         self.net = DHCNet(config.net_config()).to(self.device)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=config.lr)
         self.ema: DHCNet | None = None
