@@ -46,8 +46,8 @@ RETURN_WINDOW = 4
 GAMMA = 0.99
 # Swapping rows and columns maps up <-> left and down <-> right (actions 1..4, heuristic channels
 # 2..5 in the same order). It is the only symmetry of the grid that keeps the head-on rule
-# (`dagger_resolve_blocks` 2: whoever pushed down or right goes first) and, for two agents side by
-# side, the cell order: a rotation would turn either rule into its opposite.
+# (`dagger_resolve_blocks` 2: whoever pushed down or right goes first) and, for two agents in one
+# row or one column, the cell order: a rotation or another flip reverses the head-on rule.
 TRANSPOSED_ACTION = np.array([0, 3, 4, 1, 2], dtype=np.int64)
 TRANSPOSED_CHANNELS = [0, 1, 4, 5, 2, 3]
 
