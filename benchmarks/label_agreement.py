@@ -8,7 +8,7 @@ head-on rule and rule memory 16); the local expert labels each visited state onc
 order of `--priorities`. The first table compares the orders' labels with each other and with
 the policy; the second sorts the policy's differences from the first order's labels by kind, at
 encounters (an off-goal agent-tick with another agent within 2 cells) and away from them. Why: the
-figures say which decisions the policy gets wrong (models/dhc_default.md, section "A priority
+figures say which decisions the policy gets wrong (models/dhc_default_experiments.md, section "A priority
 order the agents can see"), and nothing in training prints them.
 """
 

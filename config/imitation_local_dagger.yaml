@@ -1,7 +1,7 @@
 # The DAgger stage of the from-scratch lineage: from the BC weights of
 # runs/imitation_local_scratch (update 1,354, committed), DAgger on the decentralised expert in the
 # order the agents can see, at a learning rate that does not wreck the greedy policy (that run's own
-# DAgger at about 9e-4 took its 8-agent success from 0.53 to 0; models/dhc_default.md). The update
+# DAgger at about 9e-4 took its 8-agent success from 0.53 to 0; models/dhc_default_experiments.md). The update
 # counter goes on from the snapshot's, so DAgger is at full share from the start. On 2 CPU cores:
 #   dhc-imitate --config config/imitation_local_dagger.yaml \
 #       --init-from runs/imitation_local_scratch/snapshots/u0001354.pt --run-dir runs/NEW

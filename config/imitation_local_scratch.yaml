@@ -4,7 +4,7 @@
 # stand. BC on the expert's own rollouts first, DAgger from update 1,500. On a 2-core CPU machine:
 #   dhc-imitate --config config/imitation_local_scratch.yaml --run-dir runs/NEW
 # Its BC phase worked; its DAgger phase at this lr (about 9e-4 at update 1,500) made the greedy
-# policy worse with every snapshot (models/dhc_default.md), so the run went on from the BC weights
+# policy worse with every snapshot (models/dhc_default_experiments.md), so the run went on from the BC weights
 # of update 1,354 at lr 3e-4 as runs/imitation_local_dagger (config/imitation_local_dagger.yaml).
 # Fields: dhc-imitate --help.
 cnn_channels: 64

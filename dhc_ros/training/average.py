@@ -6,7 +6,7 @@ Late in a low-learning-rate run the validation success still jumps from check to
 DAgger data follows the policy, so each snapshot is tuned to the states its predecessor
 reached). The mean of the weights of snapshots along one trajectory is a flatter point than
 any one of them (stochastic weight averaging), and costs nothing to try (for the shipped model
-it did not help: models/dhc_default.md). It only makes sense
+it did not help: models/dhc_default_experiments.md). It only makes sense
 for snapshots of one run, so every input must have the same architecture; the output holds
 the weights alone (no optimizer), with metadata naming its sources.
 """

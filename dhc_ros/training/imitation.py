@@ -127,7 +127,7 @@ class ImitationConfig:
         1.0,
         "cross-entropy weight of an agent-tick labelled stay while the agent is off its goal (about 1% of "
         "DAgger labels, and the policy almost never takes them; weighted 2 or 8 it learned to stand still where "
-        "waiting never ends: models/dhc_default.md); 1: weighted like every other tick. Combined with the "
+        "waiting never ends: models/dhc_default_experiments.md); 1: weighted like every other tick. Combined with the "
         "weights above, a tick takes the largest",
     )
     step_aside_weight: float = _f(

@@ -5,7 +5,7 @@ of view are going decides who gives way to whom, which a policy that sees a 9x9 
 know. Here agent i's action is the next move of a prioritized plan for the sub-problem of the
 agents within Chebyshev distance `radius` of it (their cells and goals, the whole static map).
 Driving every agent itself, it solved all 200 instances of the shared 4-, 8- and 16-agent sets
-near their lower bounds (models/dhc_default.md, section "A decentralised expert"). Its labels
+near their lower bounds (models/dhc_default_experiments.md, section "A decentralised expert"). Its labels
 still depend on the other agents' goals and, with the default priority order (distances to goals),
 on what the network does not observe either; `PlannerConfig.priority` 'cell' orders by what it sees.
 
