@@ -22,6 +22,12 @@ each such agent gets one class, read from the last ticks of the trace:
 These are the classes the model card's failure counts use. A failure is judged on the state
 at the step limit only, so an instance that ran out of time while still making progress shows
 up as `wandering`.
+
+Each failed instance also gets `cycle`: the shortest period `p` with which the joint positions
+of all agents repeat at the end of the trace (over at least `window` ticks and two periods), and
+`since`, the tick from which they repeat; `None` when they do not. Period 1 means no agent moves.
+The positions say nothing of the recurrent state, so a cycle is how the trace ends, not a proof
+that the run would never leave it.
 """
 
 from __future__ import annotations
@@ -95,6 +101,25 @@ def classify_agents(
     return records
 
 
+def joint_cycle(positions: np.ndarray, window: int = 10) -> dict | None:
+    """`{"period": p, "since": t}` when `positions[t + p] == positions[t]` for every agent from
+    tick `t` to the end, over at least max(`window`, 2p) ticks. Of all such p, the one that has
+    held the longest (then the shortest): a cycle that pauses for a while also repeats with
+    period 1 over the pause, and that is not its period."""
+    flat = np.asarray(positions).reshape(len(positions), -1)
+    best = None
+    for p in range(1, (len(flat) - 1) // 2 + 1):
+        same = (flat[p:] == flat[:-p]).all(axis=1)
+        need = max(window, 2 * p)
+        if len(same) < need or not same[-need:].all():
+            continue
+        broken = np.flatnonzero(~same)
+        since = int(broken[-1]) + 1 if len(broken) else 0
+        if best is None or since < best["since"]:
+            best = {"period": p, "since": since}
+    return best
+
+
 def _free_beside(grid: np.ndarray, taken: dict, cell: np.ndarray) -> int:
     h, w = grid.shape
     free = 0
@@ -118,7 +143,7 @@ def report(instances_path: str, trace_path: str, window: int = 10) -> dict:
             inst = instances[i]
             records = classify_agents(inst.grid, inst.goals, trace[f"positions_{i}"], trace[f"actions_{i}"], window)
             if records:
-                failed.append({"index": i, "agents": records})
+                failed.append({"index": i, "agents": records, "cycle": joint_cycle(trace[f"positions_{i}"], window)})
     counts = collections.Counter(r["class"] for f in failed for r in f["agents"])
     corridor = sum(r.get("free_beside", 2) <= 1 for f in failed for r in f["agents"] if r["class"] == "head-on")
     return {
@@ -130,6 +155,8 @@ def report(instances_path: str, trace_path: str, window: int = 10) -> dict:
         "off_goal": int(sum(counts.values())),
         "classes": {k: int(counts[k]) for k in CLASSES},
         "head_on_corridor": int(corridor),
+        "in_cycle": sum(f["cycle"] is not None for f in failed),
+        "frozen": sum(f["cycle"] is not None and f["cycle"]["period"] == 1 for f in failed),
         "failures": failed,
     }
 
@@ -142,6 +169,8 @@ def format_report(rep: dict) -> str:
         "|" + "---:|" * len(CLASSES),
         "| " + " | ".join(str(classes[k]) for k in CLASSES) + " |",
         f"head-on with at most one free cell beside: {rep['head_on_corridor']}",
+        f"failed runs ending in a cycle of the joint positions: {rep['in_cycle']} of {rep['failed']}"
+        f" ({rep['frozen']} frozen, period 1)",
     ]
     return "\n".join(lines)
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from core_helpers import parse_actions, parse_world
 
-from dhc_ros.failure_report import CLASSES, classify_agents, main
+from dhc_ros.failure_report import CLASSES, classify_agents, joint_cycle, main
 from sim_world.collisions import resolve
 from sim_world.instances import make_instance, save_npz
 
@@ -84,6 +84,22 @@ def test_solved_run_has_no_records_and_shapes_are_checked():
         classify_agents(grid, np.array([(0, 1)]), positions, actions[:1])
 
 
+def test_joint_cycle_period_and_start():
+    _, frozen, _ = roll([".01.."], ["RL"])  # a head-on push: no agent ever moves
+    assert joint_cycle(frozen) == {"period": 1, "since": 0}
+    _, swing, _ = roll(["0..."], ["R", "L"])
+    assert joint_cycle(swing) == {"period": 2, "since": 0}
+    # Walks right, then swings between two cells: the cycle starts at its first tick in one of them.
+    _, walk_then_swing, _ = roll(["0......"], ["R", "R", "R", "R", "L"] + ["R", "L"] * 20, ticks=30)
+    assert joint_cycle(walk_then_swing) == {"period": 2, "since": 3}
+    # Out and back, then 10 ticks of standing: the run ends in a pause that also repeats with
+    # period 1, but the cycle is the 12 ticks of out, back and pause.
+    _, paused, _ = roll(["0.."], ["R", "L"] + ["S"] * 10, ticks=48)
+    assert joint_cycle(paused, window=10) == {"period": 12, "since": 0}
+    _, walk, _ = roll(["0" + "." * 30], ["R"], ticks=20)
+    assert joint_cycle(walk) is None
+
+
 def test_cli_on_a_real_eval_trace(tmp_path):
     rng = np.random.default_rng(3)
     grid = np.zeros((8, 8), dtype=np.uint8)
@@ -110,6 +126,8 @@ def test_cli_on_a_real_eval_trace(tmp_path):
     assert rep["runs"] == 3 and rep["failed"] >= 1
     assert set(rep["classes"]) == set(CLASSES)
     assert sum(rep["classes"].values()) == rep["off_goal"] == sum(len(f["agents"]) for f in rep["failures"])
+    assert rep["in_cycle"] == sum(f["cycle"] is not None for f in rep["failures"])
+    assert rep["frozen"] <= rep["in_cycle"] <= rep["failed"]
     with np.load(trace) as t:
         for f in rep["failures"]:
             final = t[f"positions_{f['index']}"][-1]
