@@ -23,9 +23,10 @@ These are the classes the model card's failure counts use. A failure is judged o
 at the step limit only, so an instance that ran out of time while still making progress shows
 up as `wandering`.
 
-Each failed instance also gets `cycle`: the shortest period `p` with which the joint positions
-of all agents repeat at the end of the trace (over at least `window` ticks and two periods), and
-`since`, the tick from which they repeat; `None` when they do not. Period 1 means no agent moves.
+Each failed instance also gets `cycle`: the period `p` with which the joint positions of all
+agents repeat at the end of the trace (over at least `window` ticks and two periods; of several,
+the one repeating since the earliest tick), and `since`, that tick; `None` when they do not
+repeat. Period 1 means no agent moves.
 The positions say nothing of the recurrent state, so a cycle is how the trace ends, not a proof
 that the run would never leave it.
 """
