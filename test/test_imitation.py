@@ -388,6 +388,26 @@ def test_dagger_marks_an_agent_that_moved_back_onto_a_recent_cell(moves, marked)
     assert not expert_demo(inst, np.random.default_rng(0)).returned_mask().any()
 
 
+@pytest.mark.parametrize(
+    ("moves", "cycle_ticks", "steps"),
+    [
+        ([4, 3] * 20, 4, 5),  # a swing between cols 1 and 2: positions repeat with period 2 from tick 2 on
+        ([4, 3] * 20, 0, 30),  # without the cut it swings to the tick limit
+        ([4, 4, 0], 4, 6),  # two steps, then standing still: period 1 from tick 2 on
+        ([4, 4, 4, 4], 2, 4),  # walks onto its goal: no cycle, solved
+    ],
+)
+def test_dagger_rollout_ends_once_the_joint_positions_cycle(moves, cycle_ticks, steps):
+    grid = np.zeros((3, 7), dtype=np.uint8)
+    inst = make_instance(grid, [[1, 1], [0, 6]], [[1, 5], [0, 6]], "open")
+    demo, solved, ran = dagger_demo(
+        Scripted([[m, 0] for m in moves]), inst, np.random.default_rng(0), max_steps=30, cycle_ticks=cycle_ticks
+    )
+    assert ran == steps and demo.length == steps
+    assert solved == (moves == [4, 4, 4, 4])
+    assert (demo.labels[:, 0] != NO_LABEL).all()  # the cycle's own states keep their labels
+
+
 def per_tick_cross_entropy(net, demo):
     h = net.initial_hidden(demo.num_agents)
     out = []

@@ -312,6 +312,7 @@ def dagger_demo(
     keep_free_moves: bool = False,
     repair_plans: bool = False,
     local_radius: int = 0,
+    cycle_ticks: int = 0,
 ) -> tuple[Demo | None, bool, int]:
     """Roll out the greedy policy (each agent random with prob. `epsilon`) and label every state
     with the planner's next action from there. Returns (demo, solved, steps).
@@ -319,9 +320,15 @@ def dagger_demo(
     The plan is only recomputed when the agents left it: while they follow it, its rest is
     still a valid plan from the current state. With `stall_ticks` > 0 the rollout ends once no
     agent has moved for that many ticks: a deadlock's states are labelled a few times, not
-    until the tick limit. `resolve_blocks` sets the labels after a tick in which agents pushed
-    into each other: 0 the default order's, 1 the cheapest of the orders that let either agent
-    of each pair go first (`plan_resolving`), 2 the observable head-on rule (`plan_head_on_rule`).
+    until the tick limit. With `cycle_ticks` > 0 it also ends once the joint positions of all
+    agents have repeated with one period p <= `cycle_ticks` over the last `cycle_ticks` ticks (a
+    stall is period 1): every failure of the shipped model ends in such a cycle, entered early, and
+    a rollout caught in a swing would otherwise label the same few states until the tick limit
+    (`failure_report.joint_cycle` finds these cycles in traces).
+
+    `resolve_blocks` sets the labels after a tick in which agents pushed into each other: 0 the
+    default order's, 1 the cheapest of the orders that let either agent of each pair go first
+    (`plan_resolving`), 2 the observable head-on rule (`plan_head_on_rule`).
     With rule 2 and `rule_memory` > 0, every plan of the next `rule_memory` ticks after a head-on
     block keeps its order: the agent that gave way is not told to go first once it has stepped
     aside (a replan without the pair in view would use the default order, so an agent that steps
@@ -366,6 +373,8 @@ def dagger_demo(
     solved = False
     steps = 0
     stalled = 0
+    trail = [positions]  # joint positions at every tick so far, for the cycle cut
+    repeats = np.zeros(cycle_ticks + 1, dtype=np.int64)  # [p]: ticks in a row equal to p ticks before
     pairs: list[tuple[int, int]] = []
     blocked = np.zeros(n, dtype=bool)
     last_act = np.zeros(n, dtype=np.int64)
@@ -457,6 +466,12 @@ def dagger_demo(
         steps = t + 1
         if stall_ticks and stalled >= stall_ticks:
             break
+        if cycle_ticks:
+            trail.append(positions)
+            for p in range(1, min(cycle_ticks, len(trail) - 1) + 1):
+                repeats[p] = repeats[p] + 1 if np.array_equal(trail[-1], trail[-1 - p]) else 0
+            if repeats.max() >= cycle_ticks:
+                break
     else:
         solved = bool((positions == goals).all())
     if not labels_l:

@@ -219,6 +219,11 @@ class ImitationConfig:
     dagger_epsilon: float = _f(0.02, "per-agent random-action probability in DAgger rollouts")
     dagger_max_steps: int = _f(200, "tick limit of DAgger rollouts")
     dagger_stall_ticks: int = _f(12, "end a DAgger rollout after this many ticks without any agent moving")
+    dagger_cycle_ticks: int = _f(
+        0,
+        "end a DAgger rollout once the joint positions of all agents have repeated with one period of at most "
+        "this many ticks over the last this many ticks (a swing, not only a stall); 0: never",
+    )
     dagger_resolve_blocks: int = _f(
         0,
         "labels after a tick where agents pushed into each other: 0 the planner's default order (longest "
@@ -743,6 +748,7 @@ def make_demo(
             bool(config.dagger_keep_free_moves),
             bool(config.dagger_repair_plans),
             config.local_radius,
+            config.dagger_cycle_ticks,
         )
         if demo is not None and not solved and config.rescue_share > 0 and rng.random() < config.rescue_share:
             rescues = rescue_search(net, inst, candidates=config.rescue_candidates, before=demo.length)
