@@ -252,7 +252,7 @@ def test_failed_dagger_rollouts_are_searched_for_rescues_when_asked(tmp_path):
     net = Trainer(config).net
     rng = np.random.default_rng(3)
     made = (make_demo(net, config, rng, 3, dagger_share=1.0) for _ in range(4))
-    failed = next(demo for demo, solved in made if demo is not None and not solved)  # an untrained net fails
+    failed = next(demo for demo, solved, _ in made if demo is not None and not solved)  # an untrained net fails
     assert failed.rescued is not None and failed.rescued.shape == failed.labels.shape
     with pytest.raises(ConfigError, match="dagger_epsilon"):
         ImitationConfig(run_dir=str(tmp_path), rescue_share=0.5, dagger_epsilon=0.02)
@@ -263,10 +263,10 @@ def test_every_tick_of_a_failed_dagger_rollout_takes_the_failed_weight(tmp_path)
     net = Trainer(config).net
     rng = np.random.default_rng(3)
     made = [make_demo(net, config, rng, 3, dagger_share=1.0) for _ in range(4)]
-    failed = next(demo for demo, solved in made if demo is not None and not solved)  # an untrained net fails
+    failed = next(demo for demo, solved, _ in made if demo is not None and not solved)  # an untrained net fails
     assert failed.failed and failed.failed_mask().all()
     np.testing.assert_array_equal(tick_weights(failed, config), np.full(failed.labels.shape, 3.0))
-    expert, _ = make_demo(net, config, rng, 3, dagger_share=0.0)
+    expert, _, _ = make_demo(net, config, rng, 3, dagger_share=0.0)
     assert not expert.failed and not expert.failed_mask().any()
 
 

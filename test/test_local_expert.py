@@ -142,7 +142,7 @@ def test_make_demo_uses_the_local_expert_for_both_kinds(tmp_path):
     rng = np.random.default_rng(2)
     sources = set()
     for share in (0.0, 1.0):
-        demo, _ = make_demo(net, config, rng, 4, share)
+        demo, _, _ = make_demo(net, config, rng, 4, share)
         sources.add(demo.source)
     assert sources == {"local", "dagger"}
 

@@ -93,6 +93,10 @@ class Demo:
     def failed_mask(self) -> np.ndarray:
         return np.full(self.labels.shape, self.failed)
 
+    def lossy_mask(self) -> np.ndarray:
+        """`(T, n)`: every tick of a lossy rescue (`lossy_rescue.py`), labelled with its own moves."""
+        return np.full(self.labels.shape, self.source == "lossy")
+
     def differed_mask(self) -> np.ndarray:
         """`(T, n)`: the policy's greedy action was not the label (never in a planner's own plan)."""
         if self.chosen is None:

@@ -59,6 +59,7 @@ from dhc_ros.training.demos import (
     local_expert_demo,
 )
 from dhc_ros.training.learner import pick_device, warn_if_bf16_emulated
+from dhc_ros.training.lossy_rescue import lossy_rescue
 from dhc_ros.training.planner import PRIORITIES, PlannerConfig
 from dhc_ros.training.rescue import rescue_search, with_rescues
 from sim_world.instances import Instance, load_npz, random_instance
@@ -156,6 +157,21 @@ class ImitationConfig:
     rescue_candidates: int = _f(8, "stuck agent-ticks tried per searched rollout")
     rescued_weight: float = _f(
         1.0, "cross-entropy weight of an agent-tick labelled by a rescue; 1: weighted like every other tick"
+    )
+    lossy_rescue_share: float = _f(
+        0.0,
+        "share of the failed DAgger rollouts played again with messages lost at random (dhc_ros.training."
+        "lossy_rescue): the first of lossy_rescue_tries such episodes that solves the instance becomes a "
+        "demonstration labelled with its own moves, beside the DAgger one; needs dagger_epsilon 0",
+    )
+    lossy_rescue_tries: int = _f(4, "lossy episodes played per searched rollout")
+    lossy_rescue_drop: float = _f(
+        0.1, "probability that each neighbour's message is lost, per receiver, sender, round and tick"
+    )
+    lossy_weight: float = _f(
+        1.0,
+        "cross-entropy weight of every agent-tick of a lossy rescue (where the full-message policy would have "
+        "acted otherwise it is a differed tick too, and the larger weight counts); 1: weighted like every other tick",
     )
     dagger_keep_free_moves: int = _f(
         0,
@@ -308,6 +324,15 @@ class ImitationConfig:
         if self.rescue_share > 0 and self.dagger_epsilon > 0:
             # the search replays the rollout greedily: random actions would make it another episode
             raise ConfigError(f"rescue_share > 0 needs dagger_epsilon 0, got {self.dagger_epsilon!r}")
+        if not 0.0 <= self.lossy_rescue_share <= 1.0:
+            raise ConfigError(f"lossy_rescue_share must be in [0, 1], got {self.lossy_rescue_share!r}")
+        if self.lossy_rescue_share > 0 and self.dagger_epsilon > 0:
+            # a rescue replaces the greedy rollout that failed: with random actions that one is another policy's
+            raise ConfigError(f"lossy_rescue_share > 0 needs dagger_epsilon 0, got {self.dagger_epsilon!r}")
+        if self.lossy_rescue_tries < 1:
+            raise ConfigError(f"lossy_rescue_tries must be 1 or more, got {self.lossy_rescue_tries!r}")
+        if not 0.0 < self.lossy_rescue_drop < 1.0:
+            raise ConfigError(f"lossy_rescue_drop must be in (0, 1), got {self.lossy_rescue_drop!r}")
         if self.dagger_keep_free_moves not in (0, 1):
             raise ConfigError(f"dagger_keep_free_moves must be 0 or 1, got {self.dagger_keep_free_moves!r}")
         if self.dagger_repair_plans not in (0, 1):
@@ -386,6 +411,7 @@ METRIC_FIELDS = [
     "rescued_accuracy",
     "tolerated_accuracy",
     "failed_accuracy",
+    "lossy_accuracy",
     "pushed_again",
     "memory_recall",
     "memory_specificity",
@@ -394,6 +420,7 @@ METRIC_FIELDS = [
     "dagger_share",
     "dagger_success",
     "rescue_found",
+    "lossy_found",
     "eval_success",
     "eval_avg_steps",
     "eval_detail",
@@ -403,7 +430,7 @@ METRIC_FIELDS = [
 # agent-ticks with their own weight (`<name>_weight`) and accuracy column: right after a block, back
 # on a recent cell, told to wait off the goal, told to leave the goal, told to give way off it, where
 # the rollout's policy chose otherwise, labelled by a rescue, labelled with the rollout's own move, in
-# a failed rollout
+# a failed rollout, in a lossy rescue
 MARKED_TICKS = {
     "blocked": Demo.blocked_mask,
     "returned": Demo.returned_mask,
@@ -414,6 +441,7 @@ MARKED_TICKS = {
     "rescued": Demo.rescued_mask,
     "tolerated": Demo.tolerated_mask,
     "failed": Demo.failed_mask,
+    "lossy": Demo.lossy_mask,
 }
 
 # --------------------------------------------------------------------------- batches
@@ -725,13 +753,15 @@ def eval_score(figures: dict[int, tuple[float, float]]) -> float:
 
 def make_demo(
     net: DHCNet, config: ImitationConfig, rng: np.random.Generator, max_agents: int, dagger_share: float
-) -> tuple[Demo | None, bool | None]:
+) -> tuple[Demo | None, bool | None, Demo | None]:
     """One new demonstration: a DAgger rollout with probability `dagger_share` (a failed one
     searched for rescues with probability `config.rescue_share`), else the planner's plan (with
-    `config.local_radius`, the local expert's own rollout). Returns
-    (demo or None when it holds no label, solved for DAgger rollouts else None)."""
+    `config.local_radius`, the local expert's own rollout). Returns (demo or None when it holds no
+    label, solved for DAgger rollouts else None, the lossy rescue of a failed DAgger rollout or None:
+    one is searched for with probability `config.lossy_rescue_share`)."""
     inst = config.instance_sampler().sample(rng, max_agents)
     solved = None
+    lossy = None
     if rng.random() < dagger_share:
         was_training = net.training
         net.eval()
@@ -755,6 +785,10 @@ def make_demo(
             demo = with_rescues(demo, rescues)
         if demo is not None and not solved:
             demo = dataclasses.replace(demo, failed=True)
+        if not solved and config.lossy_rescue_share > 0 and rng.random() < config.lossy_rescue_share:
+            lossy = lossy_rescue(
+                net, inst, rng, config.lossy_rescue_drop, config.lossy_rescue_tries, config.dagger_max_steps
+            )
         net.train(was_training)
     elif config.local_radius:
         demo, _ = local_expert_demo(
@@ -770,8 +804,8 @@ def make_demo(
     else:
         demo = expert_demo(inst, rng, config.planner_config())
     if demo is None or not (demo.labels != NO_LABEL).any():
-        return None, solved
-    return demo, solved
+        return None, solved, lossy
+    return demo, solved, lossy
 
 
 class DemoWorker:
@@ -787,18 +821,17 @@ class DemoWorker:
 
     def generate(
         self, weights: dict | None, max_agents: int, dagger_share: float, agent_ticks: int
-    ) -> list[tuple[Demo, bool | None]]:
-        """Demonstrations worth at least `agent_ticks`, DAgger ones driven by `weights`."""
+    ) -> list[tuple[Demo | None, bool | None, Demo | None]]:
+        """Demonstrations worth at least `agent_ticks`, DAgger ones driven by `weights`: `make_demo`'s
+        results, lossy rescues counted in."""
         if weights is not None:
             self.net.load_state_dict({k: torch.tensor(v) for k, v in weights.items()})  # Ray's arrays are read-only
         out, made = [], 0
         while made < agent_ticks:
-            demo, solved = make_demo(self.net, self.config, self.rng, max_agents, dagger_share)
-            if demo is not None:
-                out.append((demo, solved))
-                made += demo.length * demo.num_agents
-            elif solved is not None:
-                out.append((None, solved))
+            demo, solved, lossy = make_demo(self.net, self.config, self.rng, max_agents, dagger_share)
+            if demo is not None or solved is not None or lossy is not None:
+                out.append((demo, solved, lossy))
+            made += sum(d.length * d.num_agents for d in (demo, lossy) if d is not None)
         return out
 
 
@@ -858,6 +891,7 @@ class Trainer:
         self.started_ray = False
         self.dagger_results: collections.deque[bool] = collections.deque(maxlen=50)
         self.rescue_results: collections.deque[bool] = collections.deque(maxlen=50)  # searched: found any
+        self.lossy_results: collections.deque[bool] = collections.deque(maxlen=50)  # failed DAgger: rescued
         self.generated = 0  # agent-ticks generated by this process
         self.trained = 0  # agent-ticks trained by this process
 
@@ -888,12 +922,15 @@ class Trainer:
             self._collect(block=True)
             return
         net = cpu_copy(self.net) if self.dagger_share() > 0 else self.net
-        demo, solved = make_demo(net, self.config, self.np_rng, self.max_agents(), self.dagger_share())
-        self._add(demo, solved)
+        self._add(*make_demo(net, self.config, self.np_rng, self.max_agents(), self.dagger_share()))
 
-    def _add(self, demo: Demo | None, solved: bool | None) -> None:
+    def _add(self, demo: Demo | None, solved: bool | None, lossy: Demo | None = None) -> None:
         if solved is not None:
             self.dagger_results.append(solved)
+        if solved is False:
+            self.lossy_results.append(lossy is not None)
+        if lossy is not None:
+            self._add(lossy, None)
         if demo is not None and demo.rescued is not None:
             self.rescue_results.append(bool(demo.rescued.any()))
         if demo is not None:
@@ -938,8 +975,8 @@ class Trainer:
             ready, _ = ray.wait(list(self.pending), num_returns=1, timeout=1.0)
         for ref in ready:
             worker = self.pending.pop(ref)
-            for demo, solved in ray.get(ref):
-                self._add(demo, solved)
+            for made in ray.get(ref):
+                self._add(*made)
             self._submit(worker)
 
     def stop_workers(self) -> None:
@@ -1197,6 +1234,8 @@ class Trainer:
                     "dagger_share": round(self.dagger_share(), 3),
                     "dagger_success": round(float(np.mean(self.dagger_results)), 3) if self.dagger_results else "",
                     "rescue_found": round(float(np.mean(self.rescue_results)), 3) if self.rescue_results else "",
+                    # of the last failed DAgger rollouts, the share with a lossy rescue (all searched at share 1)
+                    "lossy_found": round(float(np.mean(self.lossy_results)), 3) if self.lossy_results else "",
                 }
                 window.clear()
                 if do_eval:
