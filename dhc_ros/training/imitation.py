@@ -327,7 +327,7 @@ class ImitationConfig:
         if not 0.0 <= self.lossy_rescue_share <= 1.0:
             raise ConfigError(f"lossy_rescue_share must be in [0, 1], got {self.lossy_rescue_share!r}")
         if self.lossy_rescue_share > 0 and self.dagger_epsilon > 0:
-            # a rescue replaces the greedy rollout that failed: with random actions that one is another policy's
+            # with random actions a failed rollout need not be a failure of the greedy policy, the one to rescue
             raise ConfigError(f"lossy_rescue_share > 0 needs dagger_epsilon 0, got {self.dagger_epsilon!r}")
         if self.lossy_rescue_tries < 1:
             raise ConfigError(f"lossy_rescue_tries must be 1 or more, got {self.lossy_rescue_tries!r}")

@@ -10,7 +10,9 @@ action with every message, at the same state and recurrent state), the label is 
 network already nearly takes; everywhere else it is the policy's own move on a path that worked.
 Unlike the planner's labels, these assume nothing about the other agents: they are what worked
 with the agents this policy actually has around it (as `rescue.py`'s, but a whole episode per
-search, not one agent-tick).
+search, not one agent-tick). Tried once from the shipped model, half the failed rollouts got a
+rescue and the policy did worse (`models/dhc_default_experiments.md`, section "Rollouts cut at a
+cycle, and lossy rescues").
 """
 
 from __future__ import annotations
