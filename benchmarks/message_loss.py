@@ -42,10 +42,14 @@ def lossy_episode(
         nonlocal hidden, delivered
         nbr = neighbour_mask(world.positions, cfg.max_neighbours, cfg.fov_radius)
         e = net.encode(torch.from_numpy(world.observe(cfg.fov_radius).astype(np.float32)), hidden)
-        for _ in range(cfg.comm_rounds):
-            kept = nbr & (rng.random(nbr.shape) >= drop)
-            delivered += int(kept.sum())
-            e = net.comm.round(e, torch.from_numpy(kept | eye))
+
+        def keep() -> torch.Tensor:
+            nonlocal delivered
+            kept = rng.random(nbr.shape) >= drop
+            delivered += int((nbr & kept).sum())
+            return torch.from_numpy(kept)
+
+        e = net.communicate(e, torch.from_numpy(nbr | eye), keep)
         hidden = e
         return greedy(net.q_values(e).numpy())
 

@@ -8,6 +8,7 @@ runner, the trainer (batches of sequences) and one ROS node per agent.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import torch
 from torch import nn
@@ -145,10 +146,20 @@ class DHCNet(nn.Module):
         e = self.recurrent(latent, hidden.reshape(-1, self.config.hidden_dim))
         return e.view(*lead, self.config.hidden_dim)
 
-    def communicate(self, e: torch.Tensor, comm_mask: torch.Tensor) -> torch.Tensor:
-        """All rounds for a group: `e (..., n, D)`, `comm_mask (..., n, n)` incl. the diagonal."""
+    def communicate(
+        self, e: torch.Tensor, comm_mask: torch.Tensor, keep: Callable[[], torch.Tensor] | None = None
+    ) -> torch.Tensor:
+        """All rounds for a group: `e (..., n, D)`, `comm_mask (..., n, n)` incl. the diagonal.
+        `keep`, called once per round, gives a bool mask of the messages delivered in that round
+        (a lost one is left out, as an agent node leaves out one that misses its timeout; an agent's
+        own message is never lost); None: every message, the spec's policy."""
+        if keep is None:
+            for _ in range(self.config.comm_rounds):
+                e = self.comm.round(e, comm_mask)
+            return e
+        eye = torch.eye(comm_mask.shape[-1], dtype=torch.bool, device=comm_mask.device)
         for _ in range(self.config.comm_rounds):
-            e = self.comm.round(e, comm_mask)
+            e = self.comm.round(e, (comm_mask & keep()) | eye)
         return e
 
     def q_values(self, e: torch.Tensor) -> torch.Tensor:

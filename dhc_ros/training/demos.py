@@ -377,7 +377,7 @@ def dagger_demo(
     solved = False
     steps = 0
     stalled = 0
-    trail = [positions]  # joint positions at every tick so far, for the cycle cut
+    trail = collections.deque([positions], maxlen=cycle_ticks + 1)  # the joint positions the cycle cut compares
     repeats = np.zeros(cycle_ticks + 1, dtype=np.int64)  # [p]: ticks in a row equal to p ticks before
     pairs: list[tuple[int, int]] = []
     blocked = np.zeros(n, dtype=bool)

@@ -504,13 +504,11 @@ def _forward_tick(
         h = net.encode(x, h)
         if memory is not None:
             logits = memory[0](h).float()
-        if config.comm_dropout > 0:
-            eye = torch.eye(len(comm), dtype=torch.bool, device=comm.device)
-            for _ in range(net.config.comm_rounds):
-                kept = comm & (torch.rand(comm.shape, device=comm.device) >= config.comm_dropout)
-                h = net.comm.round(h, kept | eye)
-        else:
-            h = net.communicate(h, comm)
+
+        def keep() -> torch.Tensor:
+            return torch.rand(comm.shape, device=comm.device) >= config.comm_dropout
+
+        h = net.communicate(h, comm, keep if config.comm_dropout > 0 else None)
         q = net.q_values(h)
     else:
         q, h = net(x, h, comm)

@@ -39,7 +39,6 @@ def lossy_rollout(
     grid, goals = instance.grid, instance.goals
     heur = heuristic_channels(bfs_distances(grid, goals))
     n = instance.num_agents
-    eye = torch.eye(n, dtype=torch.bool)
     positions = instance.starts.copy()
     hidden = net.initial_hidden(n)
     obs_l, comm_l, taken_l, chosen_l = [], [], [], []
@@ -51,11 +50,8 @@ def lossy_rollout(
         obs = observe(grid, positions, heur)
         full = torch.from_numpy(comm_mask(positions))
         e = net.encode(torch.from_numpy(obs), hidden)
-        every, lossy = e, e
-        for _ in range(net.config.comm_rounds):
-            every = net.comm.round(every, full)
-            kept = full & torch.from_numpy(rng.random((n, n)) >= drop)
-            lossy = net.comm.round(lossy, kept | eye)
+        every = net.communicate(e, full)
+        lossy = net.communicate(e, full, lambda: torch.from_numpy(rng.random((n, n)) >= drop))
         chosen_l.append(greedy(net.q_values(every).numpy()))
         act = greedy(net.q_values(lossy).numpy())
         hidden = lossy
