@@ -22,11 +22,10 @@ from collections import deque
 import numpy as np
 import torch
 
-from dhc_ros.neighbours import select_neighbours, sensed_agents
-from dhc_ros.policy import DHCPolicy
+from dhc_ros.policy.inference import DHCPolicy
 from sim_world.collisions import COLLISION_REWARD, FINISH_REWARD, MOVE_REWARD, STAY_OFF_GOAL_REWARD, tick
-from sim_world.heuristic import UNREACHABLE, bfs_distances, heuristic_channels
 from sim_world.instances import random_instance
+from sim_world.sensing import UNREACHABLE, bfs_distances, heuristic_channels, select_neighbours, sensed_agents
 from sim_world.world import World
 
 DELTAS = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))

@@ -13,7 +13,7 @@ on one executor), it runs the world and the agent nodes as real processes over D
   per agent process (RSS, PSS; single-process: the process total / n); CPU per tick (user
   + sys of every process of the run) beside the centralized step's CPU.
 
-The nodes are the stock `sim_world.world_node` and `dhc_ros.agent_node` with time stamps
+The nodes are the stock `sim_world.node.world_node` and `dhc_ros.agent.node` with time stamps
 added by `ros_bench_helpers.py` (a clock read per event, nothing else changes). Phases of
 tick t, each the time from one milestone to the next, every milestone the moment the LAST
 agent (or the world) gets there, so the six phases of a tick add up to its tick time:
@@ -55,12 +55,12 @@ import psutil
 import torch
 
 from dhc_msgs_py import params
-from dhc_ros.agent_core import AgentConfig
-from dhc_ros.launch import Launch
-from dhc_ros.ros_env import describe_env
+from dhc_msgs_py.ros_env import describe_env
+from dhc_ros.agent.core import AgentConfig
+from dhc_ros.tools.launch import Launch
 from sim_world.instances import Instance, load_npz, random_instance
+from sim_world.node.world_core import WorldConfig
 from sim_world.world import World
-from sim_world.world_core import WorldConfig
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 HELPERS = os.path.join(HERE, "ros_bench_helpers.py")
@@ -615,10 +615,10 @@ def main(argv: list[str] | None = None) -> int:
     if checkpoint:
         checkpoint = os.path.abspath(checkpoint)
     if args.executor:
-        os.environ["DHC_EXECUTOR"] = args.executor  # read by dhc_ros.ros_env.make_executor in every child
+        os.environ["DHC_EXECUTOR"] = args.executor  # read by dhc_msgs_py.ros_env.make_executor in every child
     torch.set_num_threads(1)
-    from dhc_ros.agent_node import load_policy  # the agents' own loader: same weights, same refusals
-    from dhc_ros.checkpoint import CheckpointError
+    from dhc_ros.agent.node import load_policy  # the agents' own loader: same weights, same refusals
+    from dhc_ros.policy.checkpoint import CheckpointError
 
     try:
         policy = load_policy(checkpoint, cache=False)

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from rollout_args import checkpoint_parser, local_rollout, near_another  # beside this script
 
-from dhc_ros.policy import DHCPolicy
+from dhc_ros.policy.inference import DHCPolicy
 from dhc_ros.training.demos import NO_LABEL
 from dhc_ros.training.planner import PlannerConfig
 from sim_world.instances import load_npz

@@ -22,14 +22,14 @@ import time
 import numpy as np
 import torch
 
-from dhc_ros.network import DHCNet
+from dhc_ros.policy.network import DHCNet
 from dhc_ros.training import planner
 from dhc_ros.training.demos import local_expert_demo
 from dhc_ros.training.imitation import ImitationConfig, train_batch
 from dhc_ros.training.local_expert import LocalExpert
 from dhc_ros.training.planner import PlannerConfig
-from sim_world.heuristic import bfs_distances
 from sim_world.instances import random_instance
+from sim_world.sensing import bfs_distances
 
 
 def median_seconds(fn, rounds: int) -> float:

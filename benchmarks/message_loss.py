@@ -6,9 +6,9 @@
 Each agent runs the spec's two communication rounds with the neighbours the spec's rule gives it,
 but in each round each neighbour's message is lost with probability `--drop`, independently per
 (receiver, sender, round, tick). A lost message is left out of that round, which is what a ROS
-agent node does with a message that misses its `msg_timeout` (`dhc_ros.agent_core`); with every
+agent node does with a message that misses its `msg_timeout` (`dhc_ros.agent.core`); with every
 message lost, each agent decides from its own message alone. Drop 0 is the baseline: it is checked
-to give `dhc_ros.runner.run_episode`'s results exactly. Why: the ROS stack is meant to keep going
+to give `dhc_ros.runtime.centralized.run_episode`'s results exactly. Why: the ROS stack is meant to keep going
 when messages drop, and how much a lost message costs is a property of the trained network that
 no test can state.
 """
@@ -21,10 +21,10 @@ import numpy as np
 import torch
 from rollout_args import checkpoint_parser  # beside this script
 
-from dhc_ros.neighbours import neighbour_mask
-from dhc_ros.policy import DHCPolicy, greedy
-from dhc_ros.runner import EpisodeResult, run_episode, run_world
+from dhc_ros.policy.inference import DHCPolicy, greedy
+from dhc_ros.runtime.centralized import EpisodeResult, run_episode, run_world
 from sim_world.instances import Instance, load_npz
+from sim_world.sensing import neighbour_mask
 from sim_world.world import World
 
 

@@ -2,8 +2,8 @@
 
 Run as a script in place of the stock modules:
 
-    python benchmarks/ros_bench_helpers.py world --ros-args ...   # = python -m sim_world.world_node
-    python benchmarks/ros_bench_helpers.py agent [--ids 0-7] --ros-args ...   # = python -m dhc_ros.agent_node
+    python benchmarks/ros_bench_helpers.py world --ros-args ...   # = python -m sim_world.node.world_node
+    python benchmarks/ros_bench_helpers.py agent [--ids 0-7] --ros-args ...   # = python -m dhc_ros.agent.node
 
 The stock `main()` runs unchanged with its node class swapped for a subclass that only
 records `time.monotonic()` (CLOCK_MONOTONIC, comparable across processes on one host) at
@@ -52,7 +52,7 @@ def _require(obj, *names: str) -> None:
 
 
 def stamped_world_node_class():
-    from sim_world.world_node import WorldNode
+    from sim_world.node.world_node import WorldNode
 
     class StampedWorldNode(WorldNode):
         """WorldNode that time-stamps every tick's phases as seen by the world (and its relay)."""
@@ -116,8 +116,8 @@ def stamped_world_node_class():
 
 
 def stamped_agent_node_class():
-    from dhc_msgs_py.codecs import ActionMessage, CommMessage
-    from dhc_ros.agent_node import AgentNode
+    from dhc_msgs_py.values import ActionMessage, CommMessage
+    from dhc_ros.agent.node import AgentNode
 
     class StampedAgentNode(AgentNode):
         """AgentNode that time-stamps its sensing, both rounds and its action, per tick."""
@@ -173,11 +173,11 @@ def main() -> int:
         return 2
     role = sys.argv.pop(1)
     if role == "world":
-        from sim_world import world_node
+        from sim_world.node import world_node
 
         world_node.WorldNode = stamped_world_node_class()  # main() looks the class up at call time
         return world_node.main()
-    from dhc_ros import agent_node
+    from dhc_ros.agent import node as agent_node
 
     agent_node.AgentNode = stamped_agent_node_class()
     return agent_node.main()

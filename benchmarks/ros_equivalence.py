@@ -2,8 +2,8 @@
 
 Three groups, as issue 3 asks: seeded random 20x20 maps with 8 agents, and the shared test
 sets' 40x40 instances with 16 and 32 agents (the first N of each). Each group runs through
-`dhc_ros.ros_runtime.evaluate` (a real world process and agent processes over DDS, or all agents
-in one process with --single-process) and through `dhc_ros.runner.run_episode`, and the script
+`dhc_ros.runtime.ros.evaluate` (a real world process and agent processes over DDS, or all agents
+in one process with --single-process) and through `dhc_ros.runtime.centralized.run_episode`, and the script
 prints, per group, how many instances agree in every action and position, the solved counts,
 the timeouts and malformed counters the world reported, and the ticks per second.
 
@@ -72,10 +72,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from dhc_ros import ros_runtime
-    from dhc_ros.agent_node import load_policy
-    from dhc_ros.checkpoint import CheckpointError
-    from dhc_ros.runner import run_episode
+    from dhc_ros.runtime import ros as ros_runtime
+    from dhc_ros.agent.node import load_policy
+    from dhc_ros.policy.checkpoint import CheckpointError
+    from dhc_ros.runtime.centralized import run_episode
 
     checkpoint = os.path.abspath(args.checkpoint) if args.checkpoint else ""
     try:

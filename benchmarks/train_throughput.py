@@ -22,7 +22,7 @@ import time
 import numpy as np
 import torch
 
-from dhc_ros.network import DHCNet, NetConfig, count_parameters
+from dhc_ros.policy.network import DHCNet, NetConfig, count_parameters
 from dhc_ros.training.actor import RolloutActor
 from dhc_ros.training.config import TrainConfig
 from dhc_ros.training.learner import Learner

@@ -1,4 +1,4 @@
-# Defaults of dhc-world (sim_world/world_core.py WorldConfig has every field's help text).
+# Defaults of dhc-world (sim_world/node/world_core.py WorldConfig has every field's help text).
 #   dhc-world --ros-args --params-file config/world.yaml -p instances:=SET.npz
 dhc_world:
   ros__parameters:

@@ -1,6 +1,7 @@
-"""Messages of the dhc_ros stack: topic names, QoS profiles and codecs over standard ROS types.
+"""Messages of the dhc_ros stack: plain values, their ROS codecs, the CDR fast path, topics, QoS.
 
-Every project value travels in a std_msgs / nav_msgs type; `codecs` holds the one
-description of each layout and validates everything it decodes. Nothing here needs
-a running ROS graph, so the codecs are tested from hand-made messages.
+`values` holds the plain types (no ROS import), so the pure cores use them without rclpy;
+`codecs` holds the one description of each layout over standard ROS types and validates
+everything it decodes; `cdr` reads and writes the serialized multi-arrays directly. Nothing
+here needs a running ROS graph, so the codecs are tested from hand-made messages.
 """

@@ -29,7 +29,7 @@ used for the wrong step. Decoders raise `MessageError` naming the field; the nod
 count those and drop the message.
 
 Fast path: the tick traffic (comm, inbox, sensing, action) can also travel serialized.
-`encode_*_raw` write the CDR bytes of the same message directly, `parse_multiarray` reads
+`encode_*_raw` write the CDR bytes of the same message directly, `cdr.parse_multiarray` reads
 them into a stand-in with the message's `layout.dim` and `data`, which every decoder takes
 as it takes the message. Publishers and subscriptions created with `raw=True` then skip
 rclpy's conversion between Python objects and C structs, which costs more than the rest of
@@ -39,64 +39,40 @@ serializer writes (little-endian CDR), so a node can fall back to message object
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
-import struct
-import zlib
 from collections.abc import Sequence
 
 import numpy as np
 from nav_msgs.msg import OccupancyGrid
 from std_msgs.msg import Float32MultiArray, Int32MultiArray, MultiArrayDimension, String
 
+from dhc_msgs_py.cdr import (
+    Triple,
+    body_triples,
+    header_triples,
+    parse_multiarray,
+    serialize_multiarray,
+)
+from dhc_msgs_py.values import (
+    STATE_NAMES,
+    ActionMessage,
+    CommMessage,
+    EpisodeInfo,
+    InboxBundle,
+    MessageError,
+    Ready,
+    Sensing,
+    Status,
+)
+
 MAP_FRAME = "map"
 OCCUPIED = 100
-UINT32_MAX = 2**32 - 1
 
 # Status states.
-STATE_JOINING = 0  # waiting for every agent to be ready for this episode
-STATE_RUNNING = 1
-STATE_EPISODE_DONE = 2
-STATE_ALL_DONE = 3
-STATE_NAMES = ("joining", "running", "episode done", "all done")
-
-
-class MessageError(ValueError):
-    """A message that cannot be used; `field` names what is wrong, `sender` is known or None."""
-
-    def __init__(self, kind: str, field: str, problem: str, sender: int | None = None):
-        self.kind = kind
-        self.field = field
-        self.sender = sender
-        who = f" from agent {sender}" if sender is not None else ""
-        super().__init__(f"{kind} message{who}: field '{field}': {problem}")
 
 
 # --------------------------------------------------------------------------- layout helpers
-
-
-Triple = tuple[str, int, int]  # (label, size, stride) of one MultiArrayDimension
-
-
-def _header_triples(fields: Sequence[tuple[str, int]]) -> list[Triple]:
-    out = []
-    for label, value in fields:
-        if not 0 <= int(value) <= UINT32_MAX:
-            raise ValueError(f"header field '{label}' must fit in uint32, got {value}")
-        out.append((label, int(value), 0))
-    return out
-
-
-def _body_triples(fields: Sequence[tuple[str, int]]) -> list[Triple]:
-    sizes = [int(s) for _, s in fields]
-    strides = []
-    stride = 1
-    for size in reversed(sizes):
-        stride *= size
-        strides.append(stride)
-    strides.reverse()
-    return [(lab, s, st) for (lab, _), s, st in zip(fields, sizes, strides, strict=True)]
 
 
 def _dims(triples: Sequence[Triple]) -> list[MultiArrayDimension]:
@@ -104,11 +80,11 @@ def _dims(triples: Sequence[Triple]) -> list[MultiArrayDimension]:
 
 
 def _header_dims(fields: Sequence[tuple[str, int]]) -> list[MultiArrayDimension]:
-    return _dims(_header_triples(fields))
+    return _dims(header_triples(fields))
 
 
 def _body_dims(fields: Sequence[tuple[str, int]]) -> list[MultiArrayDimension]:
-    return _dims(_body_triples(fields))
+    return _dims(body_triples(fields))
 
 
 def _read_layout(kind: str, msg, header: Sequence[str], body: Sequence[str]) -> tuple[list[int], list[int]]:
@@ -136,21 +112,10 @@ def _check_expected(kind: str, field: str, value: int, expected: int | None, sen
 # --------------------------------------------------------------------------- comm (agent messages)
 
 
-@dataclasses.dataclass
-class CommMessage:
-    """One agent's message of one communication round (round 1 carries e, round 2 carries e')."""
-
-    episode: int
-    tick: int
-    round: int
-    sender: int
-    vector: np.ndarray  # (D,) float32
-
-
 def _comm_layout(m: CommMessage) -> tuple[list[Triple], np.ndarray]:
     vec = np.asarray(m.vector, dtype=np.float32).reshape(-1)
-    header = _header_triples([("episode", m.episode), ("tick", m.tick), ("round", m.round), ("sender", m.sender)])
-    return header + _body_triples([("message", vec.size)]), vec
+    header = header_triples([("episode", m.episode), ("tick", m.tick), ("round", m.round), ("sender", m.sender)])
+    return header + body_triples([("message", vec.size)]), vec
 
 
 def encode_comm(m: CommMessage) -> Float32MultiArray:
@@ -208,41 +173,15 @@ def peek_sender(msg) -> int | None:
 # --------------------------------------------------------------------------- inbox (the relay's bundles)
 
 
-@dataclasses.dataclass
-class InboxBundle:
-    """Round-`round` messages of tick `tick` for one receiver: row k of `vectors` is from `senders[k]`."""
-
-    episode: int
-    tick: int
-    round: int
-    senders: list[int]
-    vectors: np.ndarray  # (m, D) float32
-
-    def messages(self) -> list[CommMessage]:
-        return [
-            CommMessage(self.episode, self.tick, self.round, int(s), self.vectors[k])
-            for k, s in enumerate(self.senders)
-        ]
-
-
-def bundle(messages: Sequence[CommMessage]) -> InboxBundle:
-    """One bundle from messages of one episode, tick and round (at least one)."""
-    first = messages[0]
-    if any((m.episode, m.tick, m.round) != (first.episode, first.tick, first.round) for m in messages):
-        raise ValueError("a bundle holds messages of one episode, tick and round")
-    vectors = np.stack([np.asarray(m.vector, dtype=np.float32).reshape(-1) for m in messages])
-    return InboxBundle(first.episode, first.tick, first.round, [int(m.sender) for m in messages], vectors)
-
-
 def _inbox_layout(b: InboxBundle) -> tuple[list[Triple], np.ndarray]:
     vectors = np.asarray(b.vectors, dtype=np.float32)
     m = len(b.senders)
     if m < 1 or vectors.ndim != 2 or vectors.shape[0] != m:
         raise ValueError(f"inbox bundle: {m} senders for vectors of shape {vectors.shape}")
-    header = _header_triples(
+    header = header_triples(
         [("episode", b.episode), ("tick", b.tick), ("round", b.round), *(("sender", s) for s in b.senders)]
     )
-    return header + _body_triples([("messages", m), ("message", vectors.shape[1])]), vectors.reshape(-1)
+    return header + body_triples([("messages", m), ("message", vectors.shape[1])]), vectors.reshape(-1)
 
 
 def encode_inbox(b: InboxBundle) -> Float32MultiArray:
@@ -305,18 +244,6 @@ def decode_inbox(
 # --------------------------------------------------------------------------- sensing
 
 
-@dataclasses.dataclass
-class Sensing:
-    """What the world tells one agent at a tick: its own window and the agents near it."""
-
-    episode: int
-    tick: int
-    agent: int
-    position: np.ndarray  # (2,) int64 (row, col)
-    window: np.ndarray  # (2, k, k) uint8: channel 0 other agents, 1 obstacles
-    others: list[tuple[int, int, int]]  # (id, d_row, d_col) within Chebyshev sensing radius
-
-
 def _sensing_layout(s: Sensing) -> tuple[list[Triple], np.ndarray]:
     window = np.asarray(s.window).astype(np.int32)
     c, k, k2 = window.shape
@@ -329,9 +256,9 @@ def _sensing_layout(s: Sensing) -> tuple[list[Triple], np.ndarray]:
         ("col", s.position[1]),
     ]
     triples = [
-        *_header_triples(header),
-        *_body_triples([("window", c), ("row", k), ("col", k2)]),
-        *_body_triples([("others", len(others)), ("field", 3)]),
+        *header_triples(header),
+        *body_triples([("window", c), ("row", k), ("col", k2)]),
+        *body_triples([("others", len(others)), ("field", 3)]),
     ]
     return triples, np.concatenate([window.reshape(-1), others.reshape(-1)]).astype(np.int32)
 
@@ -401,21 +328,8 @@ def decode_sensing(
 # --------------------------------------------------------------------------- action (+ the agent's per-tick report)
 
 
-@dataclasses.dataclass
-class ActionMessage:
-    """An agent's action for a tick and its counters for that tick."""
-
-    episode: int
-    tick: int
-    agent: int
-    action: int
-    skipped: int = 0  # neighbour messages that did not come within the timeout
-    received: int = 0  # messages the agent received for this tick (sensing + inbox)
-    malformed: int = 0  # malformed messages it dropped since its last report
-
-
 def _action_layout(a: ActionMessage) -> tuple[list[Triple], list[int]]:
-    triples = _header_triples([("episode", a.episode), ("tick", a.tick), ("agent", a.agent)]) + _body_triples(
+    triples = header_triples([("episode", a.episode), ("tick", a.tick), ("agent", a.agent)]) + body_triples(
         [("report", 4)]
     )
     return triples, [int(a.action), int(a.skipped), int(a.received), int(a.malformed)]
@@ -453,35 +367,6 @@ def decode_action(msg: Int32MultiArray, agent: int | None = None, num_actions: i
 # --------------------------------------------------------------------------- episode announcement
 
 
-@dataclasses.dataclass
-class EpisodeInfo:
-    """What every agent needs before tick 0: the episode id, its map (by checksum) and the goals."""
-
-    episode: int
-    max_steps: int
-    map_crc32: int
-    map_shape: tuple[int, int]
-    goals: np.ndarray  # (n, 2) int64
-
-    @property
-    def num_agents(self) -> int:
-        return int(self.goals.shape[0])
-
-
-def map_crc32(grid: np.ndarray) -> int:
-    """Checksum that ties an episode announcement to its OccupancyGrid."""
-    return zlib.crc32(np.ascontiguousarray(np.asarray(grid, dtype=np.uint8)).tobytes())
-
-
-def episode_key(info: EpisodeInfo) -> int:
-    """31-bit checksum of a whole announcement, echoed in `Ready`: a world counts readiness only
-    for what it announced itself, not a stale one for another instance under the same id (a
-    restarted world numbers its episodes from 0 again)."""
-    head = np.array([info.episode, info.max_steps, info.map_crc32, *info.map_shape], dtype=np.int64)
-    body = np.ascontiguousarray(np.asarray(info.goals, dtype=np.int64))
-    return zlib.crc32(body.tobytes(), zlib.crc32(head.tobytes())) & 0x7FFFFFFF
-
-
 def encode_episode(info: EpisodeInfo) -> Int32MultiArray:
     goals = np.asarray(info.goals, dtype=np.int32).reshape(-1, 2)
     msg = Int32MultiArray()
@@ -517,15 +402,6 @@ def decode_episode(msg: Int32MultiArray) -> EpisodeInfo:
 # --------------------------------------------------------------------------- readiness
 
 
-@dataclasses.dataclass
-class Ready:
-    agent: int
-    episode: int  # the episode the agent has map + goal + heuristic for, -1 for none
-    linked: bool  # it sees a peer on each of its topics (discovery done on its side)
-    pid: int = 0
-    key: int = 0  # episode_key of the announcement it is ready for (0 for none)
-
-
 def encode_ready(r: Ready) -> Int32MultiArray:
     msg = Int32MultiArray()
     msg.layout.dim = _header_dims([("agent", r.agent)]) + _body_dims([("fields", 4)])
@@ -546,20 +422,6 @@ def decode_ready(msg: Int32MultiArray, num_agents: int | None = None) -> Ready:
 
 
 # --------------------------------------------------------------------------- status
-
-
-@dataclasses.dataclass
-class Status:
-    episode: int
-    tick: int
-    max_steps: int
-    on_goal: int
-    state: int
-    positions: np.ndarray  # (n, 2)
-
-    @property
-    def state_name(self) -> str:
-        return STATE_NAMES[self.state] if 0 <= self.state < len(STATE_NAMES) else f"?{self.state}"
 
 
 def encode_status(s: Status) -> Int32MultiArray:
@@ -638,92 +500,6 @@ def decode_result(msg: String) -> dict:
 
 
 # --------------------------------------------------------------------------- serialized (CDR) fast path
-
-CDR_LE = b"\x00\x01\x00\x00"  # encapsulation header: plain CDR, little endian
-_U32 = struct.Struct("<I")
-_DIM_TAIL = struct.Struct("<II")
-
-
-class _Dim:
-    """Stand-in for MultiArrayDimension."""
-
-    __slots__ = ("label", "size", "stride")
-
-    def __init__(self, label: str, size: int, stride: int):
-        self.label, self.size, self.stride = label, size, stride
-
-
-class _Layout:
-    __slots__ = ("data_offset", "dim")
-
-    def __init__(self, dim: list, data_offset: int):
-        self.dim, self.data_offset = dim, data_offset
-
-
-class RawMultiArray:
-    """A serialized Float32/Int32MultiArray read back: `layout.dim` and `data` (a read-only numpy view)."""
-
-    __slots__ = ("data", "layout")
-
-    def __init__(self, layout: _Layout, data: np.ndarray):
-        self.layout, self.data = layout, data
-
-
-@functools.cache
-def _little(dtype) -> np.dtype:
-    return np.dtype(dtype).newbyteorder("<")
-
-
-@functools.lru_cache(maxsize=256)
-def _label_bytes(label: str) -> bytes:
-    text = label.encode() + b"\0"
-    return _U32.pack(len(text)) + text + b"\0" * (-len(text) % 4)
-
-
-def serialize_multiarray(triples: Sequence[Triple], data, dtype) -> bytes:
-    """CDR bytes of a Float32MultiArray (`dtype` float32) or Int32MultiArray (int32) with these dims."""
-    parts = [CDR_LE, _U32.pack(len(triples))]
-    for label, size, stride in triples:
-        parts.append(_label_bytes(label))
-        parts.append(_DIM_TAIL.pack(size, stride))
-    values = np.ascontiguousarray(data, dtype=_little(dtype))
-    parts.append(_DIM_TAIL.pack(0, values.size))  # data_offset, then the sequence length
-    parts.append(values.tobytes())
-    return b"".join(parts)
-
-
-def parse_multiarray(raw: bytes, dtype, kind: str = "message") -> RawMultiArray:
-    """Read serialized Float32MultiArray / Int32MultiArray bytes; `MessageError` if they are not one."""
-    try:
-        if raw[:4] != CDR_LE:
-            raise MessageError(kind, "encoding", f"not little-endian CDR (header {bytes(raw[:4]).hex()})")
-        pos = 4
-        (n,) = _U32.unpack_from(raw, pos)
-        pos += 4
-        if n > 4096:
-            raise MessageError(kind, "layout.dim", f"{n} entries")
-        dims = []
-        for _ in range(n):
-            (length,) = _U32.unpack_from(raw, pos)
-            pos += 4
-            if length < 1 or pos + length > len(raw):
-                raise MessageError(kind, "layout.dim", "truncated label")
-            label = bytes(raw[pos : pos + length - 1]).decode()
-            pos += length + (-length % 4)
-            size, stride = _DIM_TAIL.unpack_from(raw, pos)
-            pos += 8
-            dims.append(_Dim(label, size, stride))
-        offset, count = _DIM_TAIL.unpack_from(raw, pos)
-        pos += 8
-        item = _little(dtype)
-        if pos + count * item.itemsize > len(raw):
-            raise MessageError(kind, "data", f"{count} values declared, {len(raw) - pos} bytes left")
-        data = np.frombuffer(raw, dtype=item, count=count, offset=pos)
-    except (struct.error, UnicodeDecodeError, ValueError) as err:
-        if isinstance(err, MessageError):
-            raise
-        raise MessageError(kind, "encoding", f"unreadable serialized message ({err})") from None
-    return RawMultiArray(_Layout(dims, offset), data)
 
 
 def _same_multiarray(a, b) -> bool:

@@ -18,7 +18,7 @@ READY = f"{PREFIX}/ready"  # std_msgs/Int32MultiArray, latched per writer: an ag
 STATUS = f"{PREFIX}/status"  # std_msgs/Int32MultiArray: episode, tick, agents on goal, positions
 RESULT = f"{PREFIX}/result"  # std_msgs/String, latched: JSON summary of the last finished episode
 
-# Standard visualisation types in frame `map`, aligned with MAP (see sim_world.visualization).
+# Standard visualisation types in frame `map`, aligned with MAP (see sim_world.node.visualization).
 VIZ_AGENTS = f"{PREFIX}/viz/agents"  # geometry_msgs/PoseArray: poses[i] = agent i, each world status
 VIZ_GOALS = f"{PREFIX}/viz/goals"  # geometry_msgs/PoseArray, latched: poses[i] = agent i's goal
 VIZ_MARKERS = f"{PREFIX}/viz/markers"  # visualization_msgs/MarkerArray: agents, goals, ids, message links

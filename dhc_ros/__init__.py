@@ -1,1 +1,1 @@
-"""DHC policy, checkpoints, runners, ROS agent node, scripts, tools and trainer."""
+"""The agent's side of the stack: the policy, the agent core and node, the tools and the trainers."""

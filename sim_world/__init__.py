@@ -1,5 +1,5 @@
-"""Grid world of DHC: instances, heuristic channels, observations and collision rules.
+"""Grid world of DHC: instances, collision rules, the world, and sensing (window, heuristic, neighbours).
 
-Pure numpy, no ROS: everything here is testable without a graph, and both the
-centralized runner and the ROS world node are thin layers over it.
+Pure numpy, no ROS and no torch: everything here is testable without a graph, and both the
+centralized runner and the ROS world node (`sim_world.node`) are thin layers over it.
 """

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from sim_world.heuristic import UNREACHABLE, bfs_distances
+from sim_world.sensing import UNREACHABLE, bfs_distances
 
 
 class InstanceError(ValueError):

@@ -5,15 +5,18 @@ from __future__ import annotations
 import numpy as np
 
 from sim_world.collisions import TickResult, tick
-from sim_world.heuristic import heuristic_channels
 from sim_world.instances import Instance
-from sim_world.observation import FOV_RADIUS, local_sensing, observe
+from sim_world.sensing import FOV_RADIUS, heuristic_channels, local_sensing, observe
+
+# The spec's step limit on 40x40 maps, the authors' test sets' size; every default in the stack
+# takes it from here (80x80 maps use 386 in the paper, passed explicitly).
+STEP_LIMIT = 256
 
 
 class World:
     """State of one episode. Heuristic channels are computed once, on first use."""
 
-    def __init__(self, instance: Instance, max_steps: int = 256):
+    def __init__(self, instance: Instance, max_steps: int = STEP_LIMIT):
         self.instance = instance
         self.grid = instance.grid
         self.goals = instance.goals.copy()

@@ -2,7 +2,7 @@
 
 The variables are set when pytest imports this file, before any test module can import
 rclpy, so nothing in this run can reach another run's (or a user's) graph. The domain is
-claimed with a lock (dhc_ros.ros_env), so parallel pytest runs get different ids.
+claimed with a lock (dhc_msgs_py.ros_env), so parallel pytest runs get different ids.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import os
 
 import pytest
 
-from dhc_ros.ros_env import DOMAIN_ENV, RANGE_ENV, claim_free_domain
+from dhc_msgs_py.ros_env import DOMAIN_ENV, RANGE_ENV, claim_free_domain
 
 os.environ[RANGE_ENV] = "LOCALHOST"
 os.environ[DOMAIN_ENV] = str(claim_free_domain())

@@ -7,7 +7,7 @@ from collections import deque
 import numpy as np
 from hypothesis import strategies as st
 
-from dhc_ros.network import NetConfig
+from dhc_ros.policy.network import NetConfig
 
 # A network small enough for fast tests but with every part of the paper's one (2 heads, 2 rounds).
 SMALL_CONFIG = NetConfig(cnn_channels=8, res_blocks=1, latent_channels=2, hidden_dim=16, head_dim=8)

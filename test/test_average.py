@@ -8,8 +8,8 @@ import pytest
 import torch
 from core_helpers import SMALL_CONFIG
 
-from dhc_ros.checkpoint import load_checkpoint, save_checkpoint
-from dhc_ros.network import DHCNet
+from dhc_ros.policy.checkpoint import load_checkpoint, save_checkpoint
+from dhc_ros.policy.network import DHCNet
 from dhc_ros.training.average import main
 
 

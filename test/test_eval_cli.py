@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from dhc_ros.checkpoint import save_checkpoint
-from dhc_ros.network import DHCNet, NetConfig
+from dhc_ros.policy.checkpoint import save_checkpoint
+from dhc_ros.policy.network import DHCNet, NetConfig
 from sim_world.instances import load_npz
 
 REPO = Path(__file__).resolve().parents[1]
@@ -22,7 +22,7 @@ needs_sets = pytest.mark.skipif(not SETS[0].exists(), reason=f"shared test sets 
 
 def dhc_eval(*args, check=True):
     proc = subprocess.run(
-        [sys.executable, "-m", "dhc_ros.eval_cli", *map(str, args)],
+        [sys.executable, "-m", "dhc_ros.tools.eval", *map(str, args)],
         capture_output=True,
         text=True,
         timeout=600,

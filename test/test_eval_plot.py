@@ -6,7 +6,7 @@ import sys
 import pytest
 from PIL import Image
 
-from dhc_ros.eval_plot import DPI, FIGSIZE, plot_summaries
+from dhc_ros.tools.eval_plot import DPI, FIGSIZE, plot_summaries
 from sim_world.instances import random_instance, save_npz
 
 SIZE = (round(FIGSIZE[0] * DPI), round(FIGSIZE[1] * DPI))
@@ -48,7 +48,7 @@ def test_dhc_eval_plot_flag(tmp_path):
         save_npz(path, [random_instance(seed, 10, n, 0.2) for seed in range(2)])
         sets.append(path)
     out = tmp_path / "eval.png"
-    cmd = [sys.executable, "-m", "dhc_ros.eval_cli", "--untrained", "0", "--max-steps", "3", "--workers", "1"]
+    cmd = [sys.executable, "-m", "dhc_ros.tools.eval", "--untrained", "0", "--max-steps", "3", "--workers", "1"]
     proc = subprocess.run(
         [*cmd, "--instances", *map(str, sets), "--plot", str(out)],
         capture_output=True,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from core_helpers import parse_actions, parse_world
 
-from dhc_ros.failure_report import CLASSES, classify_agents, joint_cycle, main
+from dhc_ros.tools.failures import CLASSES, classify_agents, joint_cycle, main
 from sim_world.collisions import resolve
 from sim_world.instances import make_instance, save_npz
 
@@ -113,7 +113,7 @@ def test_cli_on_a_real_eval_trace(tmp_path):
     save_npz(sets, insts)
     trace = tmp_path / "trace.npz"
     # An untrained network with a 12-step limit fails these, so every failure path is real.
-    cmd = [sys.executable, "-m", "dhc_ros.eval_cli", "--untrained", "0", "--instances", str(sets)]
+    cmd = [sys.executable, "-m", "dhc_ros.tools.eval", "--untrained", "0", "--instances", str(sets)]
     subprocess.run(
         [*cmd, "--max-steps", "12", "--workers", "1", "--trace", str(trace)],
         check=True,

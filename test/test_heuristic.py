@@ -6,7 +6,7 @@ import numpy as np
 from core_helpers import parse_world, plain_bfs, plain_heuristic, worlds
 from hypothesis import given, settings
 
-from sim_world.heuristic import UNREACHABLE, bfs_distances, heuristic_channels, heuristic_maps
+from sim_world.sensing import UNREACHABLE, bfs_distances, heuristic_channels, heuristic_maps
 
 
 def expected_distances(grid, goal):

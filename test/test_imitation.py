@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from dhc_ros.checkpoint import load_checkpoint, save_checkpoint
+from dhc_ros.policy.checkpoint import load_checkpoint, save_checkpoint
 from dhc_ros.training.average import main as average_main
 from dhc_ros.training.config import ConfigError
 from dhc_ros.training.demos import (
@@ -33,9 +33,8 @@ from dhc_ros.training.planner import plan
 from dhc_ros.training.rescue import Rescue, rescue_search, with_rescues
 from sim_world.collisions import tick
 from sim_world.grid import ACTION_DELTAS
-from sim_world.heuristic import bfs_distances, heuristic_channels
 from sim_world.instances import make_instance
-from sim_world.observation import observe
+from sim_world.sensing import bfs_distances, heuristic_channels, observe
 from sim_world.world import World
 
 torch.set_num_threads(1)  # 2 cores shared with other work

@@ -8,7 +8,6 @@ import pathlib
 import numpy as np
 import pytest
 
-from sim_world.heuristic import UNREACHABLE, bfs_distances
 from sim_world.instances import (
     InstanceError,
     load_movingai,
@@ -17,6 +16,7 @@ from sim_world.instances import (
     random_instance,
     save_npz,
 )
+from sim_world.sensing import UNREACHABLE, bfs_distances
 
 TESTSETS = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "dhc_testsets"
 if not TESTSETS.is_dir():

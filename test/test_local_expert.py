@@ -12,8 +12,8 @@ from dhc_ros.training.local_expert import LocalExpert
 from dhc_ros.training.planner import PlannerConfig
 from sim_world.collisions import tick
 from sim_world.grid import ACTION_DELTAS
-from sim_world.heuristic import bfs_distances
 from sim_world.instances import make_instance
+from sim_world.sensing import bfs_distances
 
 torch.set_num_threads(1)
 

@@ -8,17 +8,16 @@ import numpy as np
 import pytest
 import torch
 
-from dhc_ros.checkpoint import load_checkpoint
-from dhc_ros.network import DHCNet, NetConfig
-from dhc_ros.policy import greedy
+from dhc_ros.policy.checkpoint import load_checkpoint
+from dhc_ros.policy.inference import greedy
+from dhc_ros.policy.network import DHCNet, NetConfig
 from dhc_ros.training.config import ConfigError
 from dhc_ros.training.demos import InstanceSampler, comm_mask, dagger_demo
 from dhc_ros.training.imitation import ImitationConfig, Trainer, tick_weights
 from dhc_ros.training.lossy_rescue import lossy_rescue, lossy_rollout
 from sim_world.collisions import tick
-from sim_world.heuristic import bfs_distances, heuristic_channels
 from sim_world.instances import load_npz
-from sim_world.observation import observe
+from sim_world.sensing import bfs_distances, heuristic_channels, observe
 
 torch.set_num_threads(1)
 

@@ -2,8 +2,8 @@
 
 import numpy as np
 
+from dhc_ros.tools.make_instances import main
 from sim_world.instances import load_npz, random_instance
-from sim_world.make_instances import main
 
 
 def test_sets_follow_the_recipe_and_load_as_test_sets(tmp_path, capsys):

@@ -8,17 +8,17 @@ import numpy as np
 import pytest
 from std_msgs.msg import Float32MultiArray, Int32MultiArray, MultiArrayDimension
 
-from dhc_msgs_py import codecs, topics
-from dhc_msgs_py.codecs import MessageError
+from dhc_msgs_py import cdr, codecs, topics, values
+from dhc_msgs_py.values import MessageError
 
 
-def _comm(**kw) -> codecs.CommMessage:
+def _comm(**kw) -> values.CommMessage:
     values = {"episode": 3, "tick": 17, "round": 2, "sender": 5, "vector": np.arange(8, dtype=np.float32) / 7}
     values.update(kw)
-    return codecs.CommMessage(**values)
+    return values.CommMessage(**values)
 
 
-def _sensing(**kw) -> codecs.Sensing:
+def _sensing(**kw) -> values.Sensing:
     window = np.zeros((2, 9, 9), dtype=np.uint8)
     window[1, 0, :] = 1
     window[0, 4, 6] = 1
@@ -31,7 +31,7 @@ def _sensing(**kw) -> codecs.Sensing:
         "others": [(0, 0, 2), (6, -5, 5)],
     }
     values.update(kw)
-    return codecs.Sensing(**values)
+    return values.Sensing(**values)
 
 
 # ------------------------------------------------------------------ round trips
@@ -60,13 +60,13 @@ def test_sensing_without_others():
 
 
 def test_action_round_trip():
-    a = codecs.ActionMessage(episode=2, tick=9, agent=4, action=3, skipped=1, received=7, malformed=2)
+    a = values.ActionMessage(episode=2, tick=9, agent=4, action=3, skipped=1, received=7, malformed=2)
     assert codecs.decode_action(codecs.encode_action(a), agent=4) == a
 
 
 def test_episode_round_trip():
     goals = np.array([[0, 1], [5, 6], [39, 0]])
-    info = codecs.EpisodeInfo(7, 256, codecs.map_crc32(np.zeros((40, 40))), (40, 40), goals)
+    info = values.EpisodeInfo(7, 256, values.map_crc32(np.zeros((40, 40))), (40, 40), goals)
     out = codecs.decode_episode(codecs.encode_episode(info))
     assert (out.episode, out.max_steps, out.map_crc32, out.map_shape, out.num_agents) == (
         7,
@@ -79,12 +79,12 @@ def test_episode_round_trip():
 
 
 def test_ready_round_trip():
-    for r in (codecs.Ready(3, -1, False, 1234), codecs.Ready(0, 12, True, 1, key=0x7FFFFFFF)):
+    for r in (values.Ready(3, -1, False, 1234), values.Ready(0, 12, True, 1, key=0x7FFFFFFF)):
         assert codecs.decode_ready(codecs.encode_ready(r), num_agents=4) == r
 
 
 def test_status_round_trip():
-    s = codecs.Status(1, 5, 64, 2, codecs.STATE_RUNNING, np.array([[1, 2], [3, 4]]))
+    s = values.Status(1, 5, 64, 2, values.STATE_RUNNING, np.array([[1, 2], [3, 4]]))
     out = codecs.decode_status(codecs.encode_status(s))
     assert (out.episode, out.tick, out.max_steps, out.on_goal, out.state_name) == (1, 5, 64, 2, "running")
     np.testing.assert_array_equal(out.positions, s.positions)
@@ -98,7 +98,7 @@ def test_map_round_trip_and_frame():
     # Row-major from the origin: cell (row, col) is data[row * width + col].
     assert msg.data[1 * 7 + 2] == (100 if grid[1, 2] else 0)
     np.testing.assert_array_equal(codecs.decode_map(msg), grid)
-    assert codecs.map_crc32(grid) == codecs.map_crc32(grid.astype(np.int64))
+    assert values.map_crc32(grid) == values.map_crc32(grid.astype(np.int64))
 
 
 def test_result_round_trip():
@@ -172,9 +172,9 @@ def test_sensing_errors():
 
 
 def test_action_errors():
-    good = codecs.ActionMessage(1, 2, 3, 4)
+    good = values.ActionMessage(1, 2, 3, 4)
     assert _err(codecs.decode_action, codecs.encode_action(good), agent=2).field == "agent"
-    bad = codecs.encode_action(codecs.ActionMessage(1, 2, 3, 0))
+    bad = codecs.encode_action(values.ActionMessage(1, 2, 3, 0))
     bad.data = [5, 0, 0, 0]
     assert _err(codecs.decode_action, bad).field == "action"
     bad.data = [1, -1, 0, 0]
@@ -185,19 +185,19 @@ def test_action_errors():
 
 
 def test_episode_ready_status_map_result_errors():
-    info = codecs.EpisodeInfo(0, 10, 1, (4, 4), np.array([[3, 3]]))
+    info = values.EpisodeInfo(0, 10, 1, (4, 4), np.array([[3, 3]]))
     off = codecs.encode_episode(info)
     off.data = [4, 0]
     assert _err(codecs.decode_episode, off).field == "goals"
-    ready = codecs.encode_ready(codecs.Ready(1, 0, True))
+    ready = codecs.encode_ready(values.Ready(1, 0, True))
     ready.data = [0, 2, 0, 0]
     assert _err(codecs.decode_ready, ready).field == "fields"
     ready.data = [0, 1, 0, -5]  # a key is a 31-bit checksum
     assert _err(codecs.decode_ready, ready).field == "fields"
     ready.data = [0, 1, 0]  # the 3-field readiness of before episode keys
     assert "expected 4 values" in str(_err(codecs.decode_ready, ready))
-    assert _err(codecs.decode_ready, codecs.encode_ready(codecs.Ready(9, 0, True)), num_agents=4).field == "agent"
-    status = codecs.encode_status(codecs.Status(0, 0, 1, 0, 9, np.zeros((1, 2))))
+    assert _err(codecs.decode_ready, codecs.encode_ready(values.Ready(9, 0, True)), num_agents=4).field == "agent"
+    status = codecs.encode_status(values.Status(0, 0, 1, 0, 9, np.zeros((1, 2))))
     assert _err(codecs.decode_status, status).field == "state"
     grid = codecs.encode_map(np.zeros((2, 2)))
     grid.data = [0, 50, 0, 0]
@@ -215,7 +215,7 @@ def test_header_values_must_fit():
 
 
 def test_echo_formats_messages_readably():
-    from dhc_ros import echo
+    from dhc_ros.tools import echo
 
     text = echo.format_sensing(_sensing())
     lines = text.splitlines()
@@ -223,7 +223,7 @@ def test_echo_formats_messages_readably():
     assert lines[1] == "  #########" and lines[5][6] == "@" and lines[5][8] == "A"
     assert "0@(+0,+2)" in lines[-1] and "6@(-5,+5)" in lines[-1]
     assert "round 2 sender 5" in echo.format_comm(_comm())
-    action = codecs.ActionMessage(episode=0, tick=3, agent=1, action=4)
+    action = values.ActionMessage(episode=0, tick=3, agent=1, action=4)
     assert "agent 1: right" in echo.format_action(action)
     with pytest.raises(ValueError, match="not a dhc topic"):
         echo.handler_for("/chatter")
@@ -232,9 +232,9 @@ def test_echo_formats_messages_readably():
 # ------------------------------------------------------------------ inbox bundles
 
 
-def _bundle(senders=(1, 4), dim=8) -> codecs.InboxBundle:
+def _bundle(senders=(1, 4), dim=8) -> values.InboxBundle:
     vectors = np.arange(len(senders) * dim, dtype=np.float32).reshape(len(senders), dim) / 3
-    return codecs.InboxBundle(3, 17, 2, list(senders), vectors)
+    return values.InboxBundle(3, 17, 2, list(senders), vectors)
 
 
 def test_inbox_bundle_round_trip():
@@ -242,7 +242,7 @@ def test_inbox_bundle_round_trip():
     out = codecs.decode_inbox(codecs.encode_inbox(b), dim=8, num_agents=6, rounds=2, receiver=0)
     assert [(m.episode, m.tick, m.round, m.sender) for m in out] == [(3, 17, 2, 1), (3, 17, 2, 4)]
     np.testing.assert_array_equal(np.stack([m.vector for m in out]), b.vectors)
-    joined = codecs.bundle(out)
+    joined = values.bundle(out)
     assert joined.senders == [1, 4] and np.array_equal(joined.vectors, b.vectors)
     # One message in the comm layout is an inbox of one.
     (single,) = codecs.decode_inbox(codecs.encode_comm(_comm()), dim=8)
@@ -268,7 +268,7 @@ def test_inbox_errors():
     assert _err(codecs.decode_inbox, short).field == "data"
     assert _err(codecs.decode_inbox, Float32MultiArray(data=[1.0])).field == "layout.dim"
     with pytest.raises(ValueError, match="one episode, tick and round"):
-        codecs.bundle([_comm(), _comm(round=1)])
+        values.bundle([_comm(), _comm(round=1)])
 
 
 # ------------------------------------------------------------------ serialized fast path
@@ -294,21 +294,21 @@ def test_raw_bytes_are_rclpys_cdr_both_ways():
             np.int32,
         ),
     ]
-    action = codecs.ActionMessage(2, 9, 4, 3, 1, 7, 2)
+    action = values.ActionMessage(2, 9, 4, 3, 1, 7, 2)
     cases.append((codecs.encode_action(action), codecs.encode_action_raw(action), Int32MultiArray, np.int32))
     for msg, raw, cls, dtype in cases:
         _same(deserialize_message(raw, cls), msg)  # our bytes read by rclpy
-        _same(codecs.parse_multiarray(serialize_message(msg), dtype), msg)  # rclpy's bytes read by us
+        _same(cdr.parse_multiarray(serialize_message(msg), dtype), msg)  # rclpy's bytes read by us
 
 
 def test_decoders_take_parsed_bytes():
-    comm = codecs.decode_comm(codecs.parse_multiarray(codecs.encode_comm_raw(_comm()), np.float32), dim=8, sender=5)
+    comm = codecs.decode_comm(cdr.parse_multiarray(codecs.encode_comm_raw(_comm()), np.float32), dim=8, sender=5)
     np.testing.assert_array_equal(comm.vector, _comm().vector)
-    s = codecs.decode_sensing(codecs.parse_multiarray(codecs.encode_sensing_raw(_sensing()), np.int32), agent=2)
+    s = codecs.decode_sensing(cdr.parse_multiarray(codecs.encode_sensing_raw(_sensing()), np.int32), agent=2)
     assert s.others == [(0, 0, 2), (6, -5, 5)] and s.window.dtype == np.uint8
-    action = codecs.ActionMessage(2, 9, 4, 3, 1, 7, 2)
-    assert codecs.decode_action(codecs.parse_multiarray(codecs.encode_action_raw(action), np.int32)) == action
-    inbox = codecs.decode_inbox(codecs.parse_multiarray(codecs.encode_inbox_raw(_bundle()), np.float32))
+    action = values.ActionMessage(2, 9, 4, 3, 1, 7, 2)
+    assert codecs.decode_action(cdr.parse_multiarray(codecs.encode_action_raw(action), np.int32)) == action
+    inbox = codecs.decode_inbox(cdr.parse_multiarray(codecs.encode_inbox_raw(_bundle()), np.float32))
     assert [m.sender for m in inbox] == [1, 4]
     assert codecs.peek_sender(codecs.encode_comm_raw(_comm())) == 5
     assert codecs.peek_sender(b"junk") is None
@@ -316,9 +316,9 @@ def test_decoders_take_parsed_bytes():
 
 def test_unreadable_bytes_are_message_errors():
     raw = codecs.encode_comm_raw(_comm())
-    assert _err(codecs.parse_multiarray, b"\x00\x00\x00\x00" + raw[4:], np.float32).field == "encoding"
+    assert _err(cdr.parse_multiarray, b"\x00\x00\x00\x00" + raw[4:], np.float32).field == "encoding"
     for cut in (6, 20, len(raw) - 3):
-        assert isinstance(_err(codecs.parse_multiarray, raw[:cut], np.float32), MessageError)
+        assert isinstance(_err(cdr.parse_multiarray, raw[:cut], np.float32), MessageError)
     bad_label = bytearray(raw)
     bad_label[12] = 0xFF  # inside the first label: not UTF-8
-    assert _err(codecs.parse_multiarray, bytes(bad_label), np.float32).field == "encoding"
+    assert _err(cdr.parse_multiarray, bytes(bad_label), np.float32).field == "encoding"

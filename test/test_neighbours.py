@@ -8,7 +8,7 @@ import numpy as np
 from core_helpers import worlds
 from hypothesis import given, settings
 
-from dhc_ros.neighbours import SENSING_RADIUS, neighbour_mask, select_neighbours, sensed_agents
+from sim_world.sensing import SENSING_RADIUS, neighbour_mask, select_neighbours, sensed_agents
 
 
 def plain_neighbours(positions, i, k=2, radius=4):

@@ -6,9 +6,8 @@ import numpy as np
 from core_helpers import plain_heuristic, worlds
 from hypothesis import given, settings
 
-from sim_world.heuristic import heuristic_maps
 from sim_world.instances import make_instance
-from sim_world.observation import FOV_RADIUS, local_sensing, observe, windows
+from sim_world.sensing import FOV_RADIUS, heuristic_maps, local_sensing, observe, windows
 from sim_world.world import World
 
 

@@ -18,8 +18,8 @@ from dhc_ros.training.planner import (
     priority_order,
 )
 from sim_world.collisions import tick
-from sim_world.heuristic import bfs_distances
 from sim_world.instances import make_instance, random_instance
+from sim_world.sensing import bfs_distances
 
 
 def execute(inst, actions):

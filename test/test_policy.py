@@ -8,9 +8,9 @@ import pytest
 import torch
 from core_helpers import SMALL_CONFIG
 
-from dhc_ros.neighbours import select_neighbours, sensed_agents
-from dhc_ros.policy import DHCPolicy, greedy
+from dhc_ros.policy.inference import DHCPolicy, greedy
 from sim_world.instances import random_instance
+from sim_world.sensing import select_neighbours, sensed_agents
 from sim_world.world import World
 
 ATOL = 1e-5

@@ -20,15 +20,15 @@ from mcap_ros2.decoder import DecoderFactory
 from PIL import Image
 from rclpy.serialization import serialize_message
 
-from dhc_msgs_py import codecs, qos, topics
-from dhc_ros.record import McapSink, main, message_definition, qos_yaml
-from dhc_ros.render import RenderError, load_recording
-from dhc_ros.render import main as render_main
-from dhc_ros.terminal_view import render_frame
+from dhc_msgs_py import codecs, qos, topics, values
+from dhc_ros.tools.record import McapSink, main, message_definition, qos_yaml
+from dhc_ros.tools.render import RenderError, load_recording
+from dhc_ros.tools.render import main as render_main
+from dhc_ros.tools.terminal_view import render_frame
 from sim_world.instances import make_instance
-from sim_world.visualization import links, marker_array, pose_array
-from sim_world.world_core import WorldConfig, load_instances
-from sim_world.world_node import RESULT_PREFIX
+from sim_world.node.visualization import links, marker_array, pose_array
+from sim_world.node.world_core import WorldConfig, load_instances
+from sim_world.node.world_node import RESULT_PREFIX
 
 AGENTS, SIZE, SEED, STEPS = 3, 10, 1, 8
 
@@ -52,8 +52,8 @@ def test_definitions_decode_real_cdr(tmp_path):
     grid = np.zeros((4, 5), dtype=np.uint8)
     grid[1, 2] = 1
     inst = make_instance(grid, [(0, 0), (3, 4)], [(2, 2), (0, 4)])
-    status = codecs.Status(0, 3, 10, 1, codecs.STATE_RUNNING, inst.starts)
-    comm = codecs.CommMessage(0, 3, 2, 1, np.linspace(-1, 1, 6, dtype=np.float32))
+    status = values.Status(0, 3, 10, 1, values.STATE_RUNNING, inst.starts)
+    comm = values.CommMessage(0, 3, 2, 1, np.linspace(-1, 1, 6, dtype=np.float32))
     samples = {
         "/dhc/map": ("nav_msgs/msg/OccupancyGrid", codecs.encode_map(grid)),
         "/dhc/status": ("std_msgs/msg/Int32MultiArray", codecs.encode_status(status)),
@@ -75,7 +75,7 @@ def test_definitions_decode_real_cdr(tmp_path):
     assert {t: name for t, (name, _) in got.items()} == {t: name for t, (name, _) in samples.items()}
     np.testing.assert_array_equal(codecs.decode_map(got["/dhc/map"][1]), grid)
     s = codecs.decode_status(got["/dhc/status"][1])
-    assert (s.episode, s.tick, s.state) == (0, 3, codecs.STATE_RUNNING)
+    assert (s.episode, s.tick, s.state) == (0, 3, values.STATE_RUNNING)
     np.testing.assert_array_equal(s.positions, inst.starts)
     np.testing.assert_allclose(codecs.decode_comm(got["/dhc/agent_1/comm"][1]).vector, comm.vector)
     assert json.loads(got["/dhc/result"][1].data) == {"episode": 0, "success": True}
@@ -91,13 +91,13 @@ def test_definitions_decode_real_cdr(tmp_path):
 def _write_episode(path: str, inst, trace, skip_tick: int | None = None, episode: int = 0) -> None:
     """A recording as dhc-record writes it, of world messages built here (map, episode, status)."""
     sink = McapSink(path)
-    info = codecs.EpisodeInfo(episode, len(trace) - 1, codecs.map_crc32(inst.grid), inst.shape, inst.goals)
+    info = values.EpisodeInfo(episode, len(trace) - 1, values.map_crc32(inst.grid), inst.shape, inst.goals)
     msgs = [(topics.MAP, "nav_msgs/msg/OccupancyGrid", codecs.encode_map(inst.grid))]
     msgs.append((topics.EPISODE, "std_msgs/msg/Int32MultiArray", codecs.encode_episode(info)))
     for t, pos in enumerate(trace):
         if t != skip_tick:
-            state = codecs.STATE_RUNNING if t < len(trace) - 1 else codecs.STATE_EPISODE_DONE
-            status = codecs.Status(episode, t, len(trace) - 1, 0, state, pos)
+            state = values.STATE_RUNNING if t < len(trace) - 1 else values.STATE_EPISODE_DONE
+            status = values.Status(episode, t, len(trace) - 1, 0, state, pos)
             msgs.append((topics.STATUS, "std_msgs/msg/Int32MultiArray", codecs.encode_status(status)))
     for k, (topic, type_name, msg) in enumerate(msgs):
         sink.write(sink.channel(topic, type_name, [qos.STATUS]), topic, serialize_message(msg), k, k)
@@ -156,7 +156,7 @@ def recorded_run(tmp_path_factory):
     """`dhc-launch --record --view` on a seeded 10x10 run with 3 agents in one process."""
     tmp = tmp_path_factory.mktemp("recorded")
     mcap, result = str(tmp / "run.mcap"), str(tmp / "result.json")
-    cmd = [sys.executable, "-m", "dhc_ros.launch", "--random-seed", str(SEED), "--agents", str(AGENTS)]
+    cmd = [sys.executable, "-m", "dhc_ros.tools.launch", "--random-seed", str(SEED), "--agents", str(AGENTS)]
     cmd += ["--size", str(SIZE), "--max-steps", str(STEPS), "--single-process", "--view", "--record", mcap]
     cmd += ["--result-path", result, "--log-dir", str(tmp / "logs")]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=180, check=False)
@@ -192,7 +192,7 @@ def test_recording_has_every_topic_and_tick(recorded_run):
     for s in statuses:
         np.testing.assert_array_equal(s.positions, trace[s.tick])
     # (The world's first "joining" status may precede the recorder; tick 0 waits for it.)
-    assert statuses[0].tick == 0 and statuses[-1].state == codecs.STATE_ALL_DONE
+    assert statuses[0].tick == 0 and statuses[-1].state == values.STATE_ALL_DONE
 
     # Every message of the run: per agent and tick one sensing, two comm rounds, one action; an
     # inbox sample for the ticks where another agent was within the relay's range (Chebyshev 4).
@@ -273,12 +273,12 @@ def test_launch_view_drew_every_tick(recorded_run):
 def test_world_waiting_for_a_recorder_that_never_comes_starts_anyway(tmp_path):
     """recorder:=true holds tick 0 for a while only: a recorder that died must not stop the run."""
     agents = subprocess.Popen(
-        [sys.executable, "-m", "dhc_ros.agent_node", "--ids", "0-1"],
+        [sys.executable, "-m", "dhc_ros.agent.node", "--ids", "0-1"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,
     )
-    world = [sys.executable, "-m", "sim_world.world_node", "--ros-args", "-p", "random_seed:=2", "-p", "agents:=2"]
+    world = [sys.executable, "-m", "sim_world.node.world_node", "--ros-args", "-p", "random_seed:=2", "-p", "agents:=2"]
     world += ["-p", "size:=8", "-p", "max_steps:=4", "-p", "join_timeout:=8.0", "-p", "progress:=false"]
     world += ["-p", "recorder:=true"]
     try:

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from dhc_ros import render
-from dhc_ros.eval_cli import write_trace
-from dhc_ros.render import Renderer, agent_colours, load_trace, main, mp4_available, neighbour_links
-from dhc_ros.runner import replay_episode
+from dhc_ros.tools import render
+from dhc_ros.runtime.centralized import replay_episode
+from dhc_ros.tools.eval import write_trace
+from dhc_ros.tools.render import Renderer, agent_colours, load_trace, main, mp4_available, neighbour_links
 from sim_world.grid import ACTION_DELTAS
-from sim_world.heuristic import bfs_distances
 from sim_world.instances import random_instance, save_npz
+from sim_world.sensing import bfs_distances
 
 
 def scripted_actions(inst, ticks):

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from dhc_ros.network import DHCNet, NetConfig
-from dhc_ros.policy import DHCPolicy
+from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.policy.network import DHCNet, NetConfig
 from dhc_ros.training import learner
 from dhc_ros.training.actor import RolloutActor, neighbour_ids
 from dhc_ros.training.config import TrainConfig

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from core_helpers import SMALL_CONFIG
 
-from dhc_msgs_py import codecs
-from dhc_ros.agent_core import AgentConfig, AgentCore
-from dhc_ros.policy import DHCPolicy
-from dhc_ros.runner import run_episode
+from dhc_msgs_py import values
+from dhc_ros.agent.core import AgentConfig, AgentCore
+from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.runtime.centralized import run_episode
 from sim_world.instances import random_instance
-from sim_world.world_core import WorldConfig, WorldCore
+from sim_world.node.world_core import WorldConfig, WorldCore
 
 
 class MemoryBus:
@@ -44,7 +44,7 @@ class MemoryBus:
 
     def emit_agent(self, outputs):
         for m in outputs:
-            if isinstance(m, codecs.CommMessage):
+            if isinstance(m, values.CommMessage):
                 if not self.drop("comm", m):
                     self.emit_world(self.world.on_comm(m, self.now))
             else:
@@ -55,7 +55,7 @@ class MemoryBus:
         self.emit_world(self.world.start(self.now))
         self.now += join_delay
         for a in self.agents:
-            self.world.on_ready(codecs.Ready(a.agent_id, -1, True), self.now)
+            self.world.on_ready(values.Ready(a.agent_id, -1, True), self.now)
         for _ in range(max_events):
             if self.world.done:
                 return
@@ -136,7 +136,7 @@ def test_dead_agent_stays_and_is_waited_for_once(policy):
 
 
 def _msg(sender, rnd=1, tick=0, episode=0, dim=4):
-    return codecs.CommMessage(episode, tick, rnd, sender, np.full(dim, sender, dtype=np.float32))
+    return values.CommMessage(episode, tick, rnd, sender, np.full(dim, sender, dtype=np.float32))
 
 
 # Agents 0, 1, 2 within range of each other, agent 3 far away.
@@ -144,7 +144,7 @@ POSITIONS = np.array([[0, 0], [0, 2], [3, 3], [20, 20]])
 
 
 def test_relay_sends_one_bundle_per_receiver_and_round_when_complete():
-    from sim_world.comm_relay import CommRelay
+    from sim_world.node.comm_relay import CommRelay
 
     relay = CommRelay(comm_range=4, bundle_wait=1.0)
     relay.set_tick(0, 0, POSITIONS)
@@ -163,7 +163,7 @@ def test_relay_sends_one_bundle_per_receiver_and_round_when_complete():
 
 
 def test_relay_waits_no_longer_than_bundle_wait_and_not_at_all_for_lost_senders():
-    from sim_world.comm_relay import CommRelay
+    from sim_world.node.comm_relay import CommRelay
 
     relay = CommRelay(comm_range=4, bundle_wait=0.5)
     relay.set_tick(0, 0, POSITIONS)
@@ -182,7 +182,7 @@ def test_relay_waits_no_longer_than_bundle_wait_and_not_at_all_for_lost_senders(
 
 
 def test_relay_counts_late_apart_from_stale_and_drops_by_delivery():
-    from sim_world.comm_relay import CommRelay
+    from sim_world.node.comm_relay import CommRelay
 
     relay = CommRelay(comm_range=4, bundle_wait=0.0)
     relay.set_tick(0, 5, POSITIONS)
@@ -220,7 +220,7 @@ def test_world_reports_tick_rate_from_tick_zero_and_join_time_apart(policy):
 
 def test_a_gone_world_ends_the_episode_and_a_new_announcement_wins(policy):
     inst = _instances(2, count=1, size=8)[0]
-    info = codecs.EpisodeInfo(0, 8, codecs.map_crc32(inst.grid), inst.grid.shape, inst.goals)
+    info = values.EpisodeInfo(0, 8, values.map_crc32(inst.grid), inst.grid.shape, inst.goals)
     agent = AgentCore(0, policy)
     agent.set_episode(info, inst.grid, 0.0)
     agent.tick = 6  # as if it had run ticks of this world
@@ -230,14 +230,14 @@ def test_a_gone_world_ends_the_episode_and_a_new_announcement_wins(policy):
     agent.set_episode(info, inst.grid, 1.0)  # a restarted world announced episode 0 anew
     assert agent.ready_episode == 0 and agent.tick is None and agent.counters["episodes"] == 2
     agent.tick = 6
-    moved = codecs.EpisodeInfo(0, 8, info.map_crc32, info.map_shape, inst.goals[::-1].copy())
+    moved = values.EpisodeInfo(0, 8, info.map_crc32, info.map_shape, inst.goals[::-1].copy())
     agent.set_episode(moved, inst.grid, 2.0)  # same id, other goals: a new episode
     assert agent.tick is None and agent.counters["episodes"] == 3
 
 
-def ready_of(agent: AgentCore) -> codecs.Ready:
+def ready_of(agent: AgentCore) -> values.Ready:
     """What the agent node publishes for this core."""
-    return codecs.Ready(agent.agent_id, agent.ready_episode, True, key=agent.ready_key)
+    return values.Ready(agent.agent_id, agent.ready_episode, True, key=agent.ready_key)
 
 
 def test_readiness_for_another_announcement_under_the_same_id_does_not_start_it(policy):
@@ -246,8 +246,8 @@ def test_readiness_for_another_announcement_under_the_same_id_does_not_start_it(
     new, old = _instances(3, count=2, size=8, seed=4)
     world = WorldCore([new], WorldConfig(random_seed=0, max_steps=5))
     (announced,) = [o[1] for o in world.start(0.0) if o[0] == "episode"]
-    stale = codecs.EpisodeInfo(0, 5, codecs.map_crc32(old.grid), old.shape, old.goals)
-    assert codecs.episode_key(stale) != codecs.episode_key(announced)
+    stale = values.EpisodeInfo(0, 5, values.map_crc32(old.grid), old.shape, old.goals)
+    assert values.episode_key(stale) != values.episode_key(announced)
     agents = [AgentCore(i, policy) for i in range(3)]
     for a in agents:
         a.set_episode(stale, old.grid, 0.0)
@@ -261,7 +261,7 @@ def test_readiness_for_another_announcement_under_the_same_id_does_not_start_it(
 
 def test_world_loads_only_the_instances_it_runs(saved_instances):
     from sim_world.instances import InstanceError
-    from sim_world.world_core import load_instances
+    from sim_world.node.world_core import load_instances
 
     path, every = saved_instances(3, count=5, size=10)
     chosen = load_instances(WorldConfig(instances=path, index=2, count=2))
@@ -272,11 +272,11 @@ def test_world_loads_only_the_instances_it_runs(saved_instances):
 
 
 def test_agent_heuristic_window_equals_the_cores_windows(policy):
-    from sim_world.observation import windows
+    from sim_world.sensing import windows
 
     inst = _instances(2, count=1, size=9)[0]
     agent = AgentCore(1, policy)
-    agent.set_episode(codecs.EpisodeInfo(0, 5, codecs.map_crc32(inst.grid), inst.shape, inst.goals), inst.grid, 0.0)
+    agent.set_episode(values.EpisodeInfo(0, 5, values.map_crc32(inst.grid), inst.shape, inst.goals), inst.grid, 0.0)
     r = policy.config.fov_radius
     for row in range(9):
         for col in range(9):

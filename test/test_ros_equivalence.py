@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dhc_ros import ros_runtime
-from dhc_ros.policy import DHCPolicy
-from dhc_ros.runner import run_episode
+from dhc_ros.runtime import ros as ros_runtime
+from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.runtime.centralized import run_episode
 
 pytestmark = pytest.mark.timeout(240)
 

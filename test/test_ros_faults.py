@@ -15,11 +15,11 @@ import numpy as np
 import psutil
 import pytest
 
-from dhc_ros.agent_core import AgentConfig
-from dhc_ros.launch import Launch
-from dhc_ros.policy import DHCPolicy
-from dhc_ros.runner import run_episode
-from sim_world.world_core import WorldConfig, load_instances
+from dhc_ros.agent.core import AgentConfig
+from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.runtime.centralized import run_episode
+from dhc_ros.tools.launch import Launch
+from sim_world.node.world_core import WorldConfig, load_instances
 
 pytestmark = pytest.mark.timeout(240)
 PY = sys.executable
@@ -43,7 +43,7 @@ def _wait_for_tick(log_path: str, tick: int, timeout: float = 120.0) -> None:
 def test_bad_checkpoint_path_and_file_exit_before_joining(tmp_path):
     missing = tmp_path / "nope.pt"
     out = subprocess.run(
-        [PY, "-m", "dhc_ros.agent_node", "--ros-args", "-p", "agent_id:=0", "-p", f"checkpoint:={missing}"],
+        [PY, "-m", "dhc_ros.agent.node", "--ros-args", "-p", "agent_id:=0", "-p", f"checkpoint:={missing}"],
         check=False,
         capture_output=True,
         text=True,
@@ -54,7 +54,7 @@ def test_bad_checkpoint_path_and_file_exit_before_joining(tmp_path):
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"this is not a torch file")
     out = subprocess.run(
-        [PY, "-m", "dhc_ros.agent_node", "--ros-args", "-p", "agent_id:=1", "-p", f"checkpoint:={garbage}"],
+        [PY, "-m", "dhc_ros.agent.node", "--ros-args", "-p", "agent_id:=1", "-p", f"checkpoint:={garbage}"],
         check=False,
         capture_output=True,
         text=True,
@@ -94,7 +94,7 @@ def test_kill_one_agent_mid_episode_then_restart(tmp_path):
         victim.wait(timeout=10)
         # Restarted with the same command: it must learn episode and tick from its next sensing.
         launch.agents["agent_1_restarted"] = launch._spawn(
-            [PY, "-m", "dhc_ros.agent_node", "--ros-args", "-p", "agent_id:=1", "-p", "msg_timeout:=1.0"], "agent_1b"
+            [PY, "-m", "dhc_ros.agent.node", "--ros-args", "-p", "agent_id:=1", "-p", "msg_timeout:=1.0"], "agent_1b"
         )
         assert launch.wait(timeout=200) == 0
     finally:
@@ -174,7 +174,7 @@ def test_garbage_on_topics_is_dropped_counted_and_harmless(tmp_path, ros_context
 
 
 def test_sigint_of_launch_leaves_no_process(tmp_path):
-    cmd = [PY, "-m", "dhc_ros.launch", "--random-seed", "1", "--agents", "3", "--size", "12"]
+    cmd = [PY, "-m", "dhc_ros.tools.launch", "--random-seed", "1", "--agents", "3", "--size", "12"]
     cmd += ["--max-steps", "500", "--tick-rate", "5", "--log-dir", str(tmp_path)]
     # As from a script's background job (bash `cmd &`), which starts with SIGINT ignored: dhc-launch
     # still stops on it, as `ros2 launch` does.
@@ -213,7 +213,7 @@ def test_agents_outlive_their_world_take_a_restarted_one_with_another_instance_a
         launch.start()
         # Also a process hosting several agent nodes, as --single-process starts it (ids beyond this
         # episode's agents: they idle).
-        host = launch._spawn([PY, "-m", "dhc_ros.agent_node", "--ids", "3-4", "--ros-args"], "host")
+        host = launch._spawn([PY, "-m", "dhc_ros.agent.node", "--ids", "3-4", "--ros-args"], "host")
         _wait_for_tick(str(tmp_path / "world.log"), 2)
         os.killpg(launch.world.pid, signal.SIGKILL)
         launch.world.wait(timeout=10)
@@ -221,7 +221,9 @@ def test_agents_outlive_their_world_take_a_restarted_one_with_another_instance_a
         agents = [*launch.agents.values(), host]
         assert all(p.poll() is None for p in agents), "agents must outlive their world (it may come back)"
         again = dataclasses.replace(world, random_seed=2, result_path=str(tmp_path / "again.json"))
-        world2 = launch._spawn([PY, "-m", "sim_world.world_node", "--ros-args", *params.to_ros_args(again)], "world2")
+        world2 = launch._spawn(
+            [PY, "-m", "sim_world.node.world_node", "--ros-args", *params.to_ros_args(again)], "world2"
+        )
         assert world2.wait(timeout=150) == 0
         for p in agents:
             os.kill(p.pid, signal.SIGTERM)  # the process only, not its group

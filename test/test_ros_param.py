@@ -8,12 +8,12 @@ import time
 import numpy as np
 import pytest
 
-from dhc_ros.checkpoint import save_checkpoint
-from dhc_ros.launch import Launch
-from dhc_ros.network import DHCNet
-from dhc_ros.policy import DHCPolicy
-from dhc_ros.runner import run_episode
-from sim_world.world_core import WorldConfig, load_instances
+from dhc_ros.policy.checkpoint import save_checkpoint
+from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.policy.network import DHCNet
+from dhc_ros.runtime.centralized import run_episode
+from dhc_ros.tools.launch import Launch
+from sim_world.node.world_core import WorldConfig, load_instances
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -26,7 +26,7 @@ def test_checkpoint_parameter_swap(tmp_path, ros_context):
     from rclpy.parameter_client import AsyncParameterClient
     from std_msgs.msg import Int32MultiArray
 
-    from dhc_msgs_py import codecs, qos, topics
+    from dhc_msgs_py import codecs, qos, topics, values
 
     torch.manual_seed(1)
     good = tmp_path / "seed1.pt"
@@ -40,7 +40,7 @@ def test_checkpoint_parameter_swap(tmp_path, ros_context):
     node = rclpy.create_node("swapper", context=ros_context)
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(node)
-    status: list[codecs.Status] = []
+    status: list[values.Status] = []
     node.create_subscription(
         Int32MultiArray, topics.STATUS, lambda m: status.append(codecs.decode_status(m)), qos.STATUS
     )

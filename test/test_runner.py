@@ -7,8 +7,8 @@ import pytest
 import torch
 from core_helpers import SMALL_CONFIG, parse_actions
 
-from dhc_ros.policy import DHCPolicy
-from dhc_ros.runner import replay_episode, run_episode
+from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.runtime.centralized import replay_episode, run_episode
 from sim_world.instances import make_instance, random_instance
 from sim_world.world import World
 

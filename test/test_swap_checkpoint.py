@@ -8,13 +8,22 @@ import time
 
 import torch
 
-from dhc_ros.checkpoint import save_checkpoint
-from dhc_ros.network import DHCNet
+from dhc_ros.policy.checkpoint import save_checkpoint
+from dhc_ros.policy.network import DHCNet
 
 
 def swap(path, agents="0-1", timeout=30):
     return subprocess.run(
-        [sys.executable, "-m", "dhc_ros.swap_checkpoint", str(path), "--agents", agents, "--timeout", str(timeout)],
+        [
+            sys.executable,
+            "-m",
+            "dhc_ros.tools.swap_checkpoint",
+            str(path),
+            "--agents",
+            agents,
+            "--timeout",
+            str(timeout),
+        ],
         capture_output=True,
         text=True,
         timeout=120,
@@ -30,7 +39,7 @@ def test_swap_accepts_good_and_refuses_bad(tmp_path):
     bad = tmp_path / "bad.pt"
     torch.save(state, bad)
     agents = subprocess.Popen(
-        [sys.executable, "-m", "dhc_ros.agent_node", "--ids", "0-1"],
+        [sys.executable, "-m", "dhc_ros.agent.node", "--ids", "0-1"],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

@@ -8,9 +8,9 @@ import re
 
 import numpy as np
 
-from dhc_msgs_py import codecs
-from dhc_ros.terminal_view import TerminalView, agent_glyph, fits, goal_glyph, legend, render_frame
-from sim_world.visualization import agent_palette
+from dhc_msgs_py import codecs, values
+from dhc_ros.tools.terminal_view import TerminalView, agent_glyph, fits, goal_glyph, legend, render_frame
+from sim_world.palette import agent_palette
 
 ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
 
@@ -71,7 +71,7 @@ class _FakeNode:
 
 def _feed(view: TerminalView, grid, goals, statuses):
     view._on_map(codecs.encode_map(grid))
-    info = codecs.EpisodeInfo(0, 10, codecs.map_crc32(grid), grid.shape, goals)
+    info = values.EpisodeInfo(0, 10, values.map_crc32(grid), grid.shape, goals)
     view._on_episode(codecs.encode_episode(info))
     for s in statuses:
         view._on_status(codecs.encode_status(s))
@@ -86,8 +86,8 @@ def test_view_prints_each_status_into_a_pipe():
         GRID,
         GOALS,
         [
-            codecs.Status(0, 0, 10, 1, codecs.STATE_RUNNING, POSITIONS),
-            codecs.Status(0, 1, 10, 1, codecs.STATE_RUNNING, later),
+            values.Status(0, 0, 10, 1, values.STATE_RUNNING, POSITIONS),
+            values.Status(0, 1, 10, 1, values.STATE_RUNNING, later),
         ],
     )
     text = out.getvalue()
@@ -102,7 +102,7 @@ def test_view_of_a_map_too_big_says_so_and_prints_progress():
     grid = np.zeros((30, 30), dtype=np.uint8)
     goals = np.array([[0, 0], [29, 29]])
     pos = np.array([[5, 5], [6, 6]])
-    _feed(view, grid, goals, [codecs.Status(0, 0, 10, 0, codecs.STATE_EPISODE_DONE, pos)])
+    _feed(view, grid, goals, [values.Status(0, 0, 10, 0, values.STATE_EPISODE_DONE, pos)])
     text = out.getvalue()
     assert "the 30x30 map does not fit this 20x10 terminal" in text
     assert "episode 0 tick 0/10 on goal 0/2 [episode done]" in text

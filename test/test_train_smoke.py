@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from dhc_ros.checkpoint import load_checkpoint, read_checkpoint_file, save_checkpoint
-from dhc_ros.network import DHCNet
+from dhc_ros.policy.checkpoint import load_checkpoint, read_checkpoint_file, save_checkpoint
+from dhc_ros.policy.network import DHCNet
 from dhc_ros.training import cli, plot
 from dhc_ros.training.actor import evaluate
 from dhc_ros.training.cli import Trainer, latest_checkpoint

@@ -13,10 +13,9 @@ from geometry_msgs.msg import PoseArray
 from rclpy.serialization import deserialize_message, serialize_message
 from visualization_msgs.msg import Marker, MarkerArray
 
-from dhc_msgs_py import codecs, qos, topics
-from dhc_ros.neighbours import neighbour_mask
+from dhc_msgs_py import codecs, qos, topics, values
 from sim_world.instances import make_instance, save_npz
-from sim_world.visualization import (
+from sim_world.node.visualization import (
     MarkerSet,
     agent_palette,
     decode_links,
@@ -25,6 +24,7 @@ from sim_world.visualization import (
     marker_array,
     pose_array,
 )
+from sim_world.sensing import neighbour_mask
 from sim_world.world import World
 
 # Agents 0, 1, 2 close together, 3 apart: by the spec's rule (2 nearest, Chebyshev <= 4)
@@ -154,7 +154,7 @@ def test_world_process_publishes_viz_topics(tmp_path, ros_context):
     node.create_subscription(Int32MultiArray, topics.STATUS, got["status"].append, qos.STATUS)
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(node)
-    cmd = [sys.executable, "-m", "sim_world.world_node", "--ros-args", "-p", f"instances:={path}"]
+    cmd = [sys.executable, "-m", "sim_world.node.world_node", "--ros-args", "-p", f"instances:={path}"]
     # observers:=1 holds tick 0 until this test's status subscription is matched: discovery of a
     # new process can take seconds, and a tick published before that would never arrive here.
     cmd += ["-p", "max_steps:=3", "-p", "join_timeout:=6.0", "-p", "action_timeout:=0.3", "-p", "progress:=false"]
@@ -175,7 +175,7 @@ def test_world_process_publishes_viz_topics(tmp_path, ros_context):
         node.destroy_node()
     assert world.returncode == 0, out
     statuses = [codecs.decode_status(m) for m in got["status"]]
-    running = [s for s in statuses if s.state == codecs.STATE_RUNNING]
+    running = [s for s in statuses if s.state == values.STATE_RUNNING]
     assert [s.tick for s in running] == [0, 1, 2], out
     assert got["goals"] and got["agents"] and got["markers"]
     headers = [m.header for m in got["goals"] + got["agents"]]

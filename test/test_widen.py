@@ -7,8 +7,8 @@ import dataclasses
 import torch
 from core_helpers import SMALL_CONFIG
 
-from dhc_ros.checkpoint import load_checkpoint, save_checkpoint
-from dhc_ros.network import DHCNet
+from dhc_ros.policy.checkpoint import load_checkpoint, save_checkpoint
+from dhc_ros.policy.network import DHCNet
 from dhc_ros.training.widen import main, widen_network
 
 CONFIG = dataclasses.replace(SMALL_CONFIG, res_blocks=2)  # two blocks: the split also feeds a block's input

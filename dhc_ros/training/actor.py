@@ -18,11 +18,11 @@ import time
 import numpy as np
 import torch
 
-from dhc_ros.neighbours import neighbour_mask
-from dhc_ros.network import DHCNet
+from dhc_ros.policy.network import DHCNet
 from dhc_ros.training.config import TrainConfig
 from dhc_ros.training.replay import Episode, pack_obs
 from sim_world.instances import Instance, InstanceError, random_instance
+from sim_world.sensing import neighbour_mask
 from sim_world.world import World
 
 

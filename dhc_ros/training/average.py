@@ -18,8 +18,8 @@ import os
 import sys
 from collections.abc import Sequence
 
-from dhc_ros.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from dhc_ros.network import DHCNet
+from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from dhc_ros.policy.network import DHCNet
 
 
 def average_checkpoints(paths: Sequence[str]) -> tuple[DHCNet, list[dict]]:

@@ -29,8 +29,8 @@ import platform
 import sys
 import time
 
-from dhc_ros.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_file, save_checkpoint
-from dhc_ros.network import DHCNet
+from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_file, save_checkpoint
+from dhc_ros.policy.network import DHCNet
 from dhc_ros.training.config import (
     ConfigError,
     TrainConfig,

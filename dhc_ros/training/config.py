@@ -17,7 +17,8 @@ import typing
 from typing import Any
 
 from dhc_msgs_py.params import argparse_help
-from dhc_ros.network import NetConfig
+from dhc_ros.policy.network import NetConfig
+from sim_world.world import STEP_LIMIT
 
 
 def _f(default, help: str, lo=None, hi=None, choices=None, **kw):
@@ -47,7 +48,7 @@ class TrainConfig:
 
     # --- network
     net: NetConfig = dataclasses.field(
-        default_factory=NetConfig, metadata={"help": "network architecture (dhc_ros.network.NetConfig)"}
+        default_factory=NetConfig, metadata={"help": "network architecture (dhc_ros.policy.network.NetConfig)"}
     )
 
     # --- learner
@@ -92,7 +93,7 @@ class TrainConfig:
     learning_agent: str = _f(
         "random", "which agent explores and is learned from: random per episode, or first", choices=("random", "first")
     )
-    max_episode_steps: int = _f(256, "episode step limit during training", lo=1)
+    max_episode_steps: int = _f(STEP_LIMIT, "episode step limit during training", lo=1)
     actor_threads: int = _f(1, "torch threads per actor", lo=1, hi=64)
     actor_cpus: float = _f(1.0, "Ray CPUs reserved per actor", lo=0.0)
 

@@ -18,9 +18,8 @@ import dataclasses
 import numpy as np
 import torch
 
-from dhc_ros.neighbours import neighbour_mask
-from dhc_ros.network import DHCNet
-from dhc_ros.policy import greedy
+from dhc_ros.policy.inference import greedy
+from dhc_ros.policy.network import DHCNet
 from dhc_ros.training.local_expert import NO_PLAN, LocalExpert
 from dhc_ros.training.planner import (
     Plan,
@@ -35,9 +34,9 @@ from dhc_ros.training.planner import (
     plan_resolving,
 )
 from sim_world.collisions import tick
-from sim_world.heuristic import bfs_distances, heuristic_channels
 from sim_world.instances import Instance, InstanceError, random_instance
-from sim_world.observation import FOV_RADIUS, observe
+from sim_world.sensing import FOV_RADIUS, bfs_distances, heuristic_channels, neighbour_mask, observe
+from sim_world.world import STEP_LIMIT
 
 NO_LABEL = NO_PLAN  # no label: the planner found no answer, or the episode already ended
 # Failed test runs end in pairs of agents swinging between two cells with a period of 2 or 3
@@ -232,7 +231,7 @@ def local_expert_demo(
     rng: np.random.Generator,
     planner: PlannerConfig | None = None,
     radius: int = FOV_RADIUS,
-    max_steps: int = 256,
+    max_steps: int = STEP_LIMIT,
     stall_ticks: int = 0,
     resolve_blocks: int = 0,
     rule_memory: int = 0,
@@ -308,7 +307,7 @@ def dagger_demo(
     instance: Instance,
     rng: np.random.Generator,
     planner: PlannerConfig | None = None,
-    max_steps: int = 256,
+    max_steps: int = STEP_LIMIT,
     epsilon: float = 0.0,
     stall_ticks: int = 0,
     resolve_blocks: int = 0,

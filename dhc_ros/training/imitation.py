@@ -44,10 +44,10 @@ import torch
 from torch.nn import functional as F
 
 from dhc_msgs_py.params import argparse_help
-from dhc_ros.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_file, save_checkpoint
-from dhc_ros.network import DHCNet, NetConfig
-from dhc_ros.policy import DHCPolicy
-from dhc_ros.runner import run_episode
+from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_file, save_checkpoint
+from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.policy.network import DHCNet, NetConfig
+from dhc_ros.runtime.centralized import run_episode
 from dhc_ros.training.config import ConfigError, check_scalar, read_config_file
 from dhc_ros.training.demos import (
     NO_LABEL,
@@ -63,6 +63,7 @@ from dhc_ros.training.lossy_rescue import lossy_rescue
 from dhc_ros.training.planner import PRIORITIES, PlannerConfig
 from dhc_ros.training.rescue import rescue_search, with_rescues
 from sim_world.instances import Instance, load_npz, random_instance
+from sim_world.world import STEP_LIMIT
 
 
 def _f(default, help_text):
@@ -382,7 +383,11 @@ class ImitationConfig:
 
     def planner_config(self) -> PlannerConfig:
         return PlannerConfig(
-            256, self.planner_restarts, self.planner_expansions, bool(self.planner_fewest_moves), self.planner_priority
+            STEP_LIMIT,
+            self.planner_restarts,
+            self.planner_expansions,
+            bool(self.planner_fewest_moves),
+            self.planner_priority,
         )
 
     def instance_sampler(self) -> InstanceSampler:
@@ -717,7 +722,9 @@ def eval_key(config: ImitationConfig) -> str:
     return f"{source}; sets {config.eval_sets}; {config.eval_instances} instances"
 
 
-def evaluate(net: DHCNet, sets: dict[int, list[Instance]], max_steps: int = 256) -> dict[int, tuple[float, float]]:
+def evaluate(
+    net: DHCNet, sets: dict[int, list[Instance]], max_steps: int = STEP_LIMIT
+) -> dict[int, tuple[float, float]]:
     """Success rate and average steps (failures count as `max_steps`) per agent count."""
     net.eval()
     policy = DHCPolicy(cpu_copy(net))  # the runner, as at test time, feeds the policy on the CPU

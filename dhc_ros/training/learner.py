@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from dhc_ros.network import DHCNet
+from dhc_ros.policy.network import DHCNet
 from dhc_ros.training.config import TrainConfig
 from dhc_ros.training.replay import unpack_obs
 

@@ -20,7 +20,7 @@ import dataclasses
 import numpy as np
 
 from dhc_ros.training.planner import Plan, PlannerConfig, plan, precedence_order
-from sim_world.observation import FOV_RADIUS
+from sim_world.sensing import FOV_RADIUS
 
 NO_PLAN = -1  # the same value as demos.NO_LABEL: an agent-tick without a label
 # A sub-problem of the agents in view rarely needs long plans; the first move is all that is used.

@@ -20,13 +20,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dhc_ros.network import DHCNet
-from dhc_ros.policy import greedy
+from dhc_ros.policy.inference import greedy
+from dhc_ros.policy.network import DHCNet
 from dhc_ros.training.demos import Demo, comm_mask
 from sim_world.collisions import tick
-from sim_world.heuristic import bfs_distances, heuristic_channels
 from sim_world.instances import Instance
-from sim_world.observation import observe
+from sim_world.sensing import bfs_distances, heuristic_channels, observe
 
 
 @torch.no_grad()

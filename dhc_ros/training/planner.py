@@ -22,7 +22,8 @@ import heapq
 import numpy as np
 
 from sim_world.grid import ACTION_DELTAS
-from sim_world.heuristic import UNREACHABLE, bfs_distances
+from sim_world.sensing import UNREACHABLE, bfs_distances
+from sim_world.world import STEP_LIMIT
 
 NEVER = 1 << 30
 PRIORITIES = ("distance", "cell")  # first priority orders, see PlannerConfig.priority
@@ -58,7 +59,7 @@ class Plan:
 class PlannerConfig:
     """Settings of prioritized planning."""
 
-    max_steps: int = dataclasses.field(default=256, metadata={"help": "horizon: plans must finish by this tick"})
+    max_steps: int = dataclasses.field(default=STEP_LIMIT, metadata={"help": "horizon: plans must finish by this tick"})
     restarts: int = dataclasses.field(default=20, metadata={"help": "priority orders tried before giving up"})
     max_expansions: int = dataclasses.field(
         default=20000, metadata={"help": "A* expansions per agent before it counts as failed"}

@@ -16,12 +16,12 @@ import dataclasses
 import numpy as np
 import torch
 
-from dhc_ros.policy import greedy
+from dhc_ros.policy.inference import greedy
 from dhc_ros.training.demos import Demo, comm_mask
 from sim_world.collisions import tick
-from sim_world.heuristic import bfs_distances, heuristic_channels
 from sim_world.instances import Instance
-from sim_world.observation import observe
+from sim_world.sensing import bfs_distances, heuristic_channels, observe
+from sim_world.world import STEP_LIMIT
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +70,7 @@ class _Rollout:
 
 @torch.no_grad()
 def rescue_search(
-    net, instance: Instance, max_steps: int = 256, candidates: int = 8, before: int | None = None
+    net, instance: Instance, max_steps: int = STEP_LIMIT, candidates: int = 8, before: int | None = None
 ) -> list[Rescue]:
     """Rescues of a failed greedy episode (none when the greedy policy solves it within `max_steps`).
 

@@ -21,8 +21,8 @@ import sys
 
 import torch
 
-from dhc_ros.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from dhc_ros.network import DHCNet
+from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from dhc_ros.policy.network import DHCNet
 
 # Split fractions are drawn from [SPLIT_LOW, SPLIT_HIGH] before normalising: far enough from even
 # to break the symmetry, far enough from 0 that no copy starts without a share of the weight.

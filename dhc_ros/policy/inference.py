@@ -13,9 +13,9 @@ import dataclasses
 import numpy as np
 import torch
 
-from dhc_ros.checkpoint import Checkpoint, load_checkpoint
-from dhc_ros.neighbours import neighbour_mask
-from dhc_ros.network import DHCNet, NetConfig
+from dhc_ros.policy.checkpoint import Checkpoint, load_checkpoint
+from dhc_ros.policy.network import DHCNet, NetConfig
+from sim_world.sensing import neighbour_mask
 
 
 @dataclasses.dataclass

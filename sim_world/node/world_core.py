@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from dhc_msgs_py.codecs import (
+from dhc_msgs_py.values import (
     STATE_ALL_DONE,
     STATE_EPISODE_DONE,
     STATE_JOINING,
@@ -38,11 +38,10 @@ from dhc_msgs_py.codecs import (
     episode_key,
     map_crc32,
 )
-from dhc_ros.neighbours import SENSING_RADIUS, sensed_agents
-from sim_world.comm_relay import CommRelay
 from sim_world.instances import Instance, InstanceError, load_movingai, load_npz, random_instance
-from sim_world.observation import FOV_RADIUS
-from sim_world.world import World
+from sim_world.node.comm_relay import CommRelay
+from sim_world.sensing import FOV_RADIUS, SENSING_RADIUS, sensed_agents
+from sim_world.world import STEP_LIMIT, World
 
 
 @dataclasses.dataclass
@@ -58,7 +57,7 @@ class WorldConfig:
     agents: int = dataclasses.field(default=8, metadata={"help": "agents of random / MovingAI instances"})
     size: int = dataclasses.field(default=20, metadata={"help": "side of random maps"})
     density: float = dataclasses.field(default=0.3, metadata={"help": "obstacle density of random maps"})
-    max_steps: int = dataclasses.field(default=256, metadata={"help": "step limit of an episode"})
+    max_steps: int = dataclasses.field(default=STEP_LIMIT, metadata={"help": "step limit of an episode"})
     action_timeout: float = dataclasses.field(
         default=10.0, metadata={"help": "seconds to wait for an agent's action; then it stays (counted)"}
     )

@@ -22,6 +22,7 @@ import time
 import numpy as np
 
 from sim_world.instances import Instance, InstanceError, load_npz
+from sim_world.world import STEP_LIMIT
 
 DEFAULT_CHECKPOINT = os.path.join(
     os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "models", "dhc_default.pt"
@@ -36,20 +37,20 @@ def _init_worker(checkpoint: str | None, untrained_seed: int) -> None:
     import torch
 
     torch.set_num_threads(1)  # one core per worker; parallelism comes from processes
-    from dhc_ros.policy import DHCPolicy
+    from dhc_ros.policy.inference import DHCPolicy
 
     _worker_policy = DHCPolicy.from_checkpoint(checkpoint) if checkpoint else DHCPolicy.untrained(untrained_seed)
 
 
 def _run_one(args: tuple[Instance, int]):
-    from dhc_ros.runner import run_episode
+    from dhc_ros.runtime.centralized import run_episode
 
     instance, max_steps = args
     return run_episode(_worker_policy, instance, max_steps)
 
 
 def _replay_one(args: tuple[Instance, np.ndarray, int]):
-    from dhc_ros.runner import replay_episode
+    from dhc_ros.runtime.centralized import replay_episode
 
     instance, actions, max_steps = args
     return replay_episode(instance, actions, max_steps)
@@ -123,7 +124,7 @@ def load_recorded_actions(path: str, instances: list[Instance]) -> list[np.ndarr
 
 
 def summarize(path: str, instances: list[Instance], results, max_steps: int, extra: dict) -> dict:
-    from dhc_ros.paper import paper_dhc
+    from dhc_ros.tools.paper import paper_dhc
 
     steps = np.array([r.steps if r.success else max_steps for r in results], dtype=np.float64)
     side = instances[0].grid.shape[0] if instances[0].grid.shape[0] == instances[0].grid.shape[1] else None
@@ -172,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--untrained", type=int, metavar="SEED", help="evaluate a randomly initialised network instead")
     p.add_argument("--instances", nargs="+", required=True, metavar="FILE.npz", help="test set(s) in the .npz layout")
     p.add_argument("--limit", type=int, metavar="K", help="only the first K instances of each set")
-    p.add_argument("--max-steps", type=int, default=256, help="step limit per instance (default 256)")
+    p.add_argument("--max-steps", type=int, default=STEP_LIMIT, help=f"step limit per instance (default {STEP_LIMIT})")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel processes (default: cores)")
     p.add_argument("--json", metavar="OUT", help="write per-instance results and the summary as JSON")
     p.add_argument(
@@ -201,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = None
     if args.actions is None and args.untrained is None:
         checkpoint = args.checkpoint or DEFAULT_CHECKPOINT
-        from dhc_ros.checkpoint import CheckpointError, load_checkpoint
+        from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint
 
         try:  # refuse a bad file here, before any worker starts
             load_checkpoint(checkpoint)
@@ -222,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
         label = os.path.basename(path)
         t0 = time.perf_counter()
         if args.runtime == "ros":
-            from dhc_ros.ros_runtime import evaluate
+            from dhc_ros.runtime.ros import evaluate
 
             results = evaluate(checkpoint, instances, args.max_steps, single_process=args.single_process)
         else:
@@ -236,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
 
     print(format_table(summaries))
     if args.plot:
-        from dhc_ros.eval_plot import plot_summaries
+        from dhc_ros.tools.eval_plot import plot_summaries
 
         plot_summaries(summaries, args.plot)
     if args.json:

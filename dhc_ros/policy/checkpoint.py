@@ -1,7 +1,7 @@
 """Checkpoints: the authors' bare `state_dict` and the project's self-describing format.
 
 Project format (a dict saved with `torch.save`):
-    {"format": "dhc_ros.checkpoint/1", "config": NetConfig fields,
+    {"format": "dhc_ros.policy.checkpoint/1", "config": NetConfig fields,
      "state_dict": {...}, "metadata": {how trained, steps, date, figures, ...}}
 A bare upstream file is a `state_dict` alone and means the paper's architecture.
 
@@ -21,9 +21,9 @@ from typing import Any
 
 import torch
 
-from dhc_ros.network import DHCNet, NetConfig
+from dhc_ros.policy.network import DHCNet, NetConfig
 
-FORMAT = "dhc_ros.checkpoint/1"
+FORMAT = "dhc_ros.policy.checkpoint/1"
 
 
 class CheckpointError(ValueError):

@@ -1,6 +1,6 @@
 """The live terminal view of `dhc-launch --view`: the grid redrawn each tick, one character per cell.
 
-    python -m dhc_ros.terminal_view            # in any shell of the run's ROS domain
+    python -m dhc_ros.tools.terminal_view            # in any shell of the run's ROS domain
 
 Cells: `#` obstacle, `.` free, agent i as a capital letter (`A` for 0, ... `Z` for 25, then
 again from `A`) on a background of its colour (the palette of `dhc-render` and the RViz
@@ -25,8 +25,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from dhc_msgs_py import codecs, qos, topics
-from sim_world.visualization import agent_palette
+from dhc_msgs_py import codecs, qos, topics, values
+from sim_world.palette import agent_palette
 
 OBSTACLE, FREE = "#", "."
 LETTERS = "ABCDEFGHIJKLMNOPQRSTUVWXYZ"
@@ -120,7 +120,7 @@ def fits(shape: tuple[int, int], terminal: tuple[int, int]) -> bool:
     return w <= columns and h + HEADER_LINES + FOOTER_LINES <= rows
 
 
-def status_line(s: codecs.Status) -> str:
+def status_line(s: values.Status) -> str:
     return f"episode {s.episode} tick {s.tick}/{s.max_steps} on goal {s.on_goal}/{len(s.positions)} [{s.state_name}]"
 
 
@@ -139,13 +139,13 @@ class TerminalView:
         self.colour = (self.tty and not os.environ.get("NO_COLOR")) if colour is None else colour
         self.terminal = terminal or tuple(shutil.get_terminal_size())
         self.maps: dict[int, np.ndarray] = {}  # crc32 -> grid
-        self.episodes: dict[int, codecs.EpisodeInfo] = {}
+        self.episodes: dict[int, values.EpisodeInfo] = {}
         self.results: list[str] = []
         self.done_at: float | None = None
         self.frames = 0
         self._last_draw = 0.0
-        self._pending: codecs.Status | None = None
-        self._backlog: list[codecs.Status] = []
+        self._pending: values.Status | None = None
+        self._backlog: list[values.Status] = []
         self._told_too_big = False
         self._cleared = False
         node.create_subscription(OccupancyGrid, topics.MAP, self._on_map, qos.LATCHED)
@@ -156,21 +156,21 @@ class TerminalView:
     def _on_map(self, msg) -> None:
         try:
             grid = codecs.decode_map(msg)
-        except codecs.MessageError:
+        except values.MessageError:
             return
-        self.maps[codecs.map_crc32(grid)] = grid
+        self.maps[values.map_crc32(grid)] = grid
 
     def _on_episode(self, msg) -> None:
         try:
             info = codecs.decode_episode(msg)
-        except codecs.MessageError:
+        except values.MessageError:
             return
         self.episodes[info.episode] = info
 
     def _on_result(self, msg) -> None:
         try:
             r = codecs.decode_result(msg)
-        except codecs.MessageError:
+        except values.MessageError:
             return
         outcome = f"solved in {r.get('steps')} steps" if r.get("success") else f"not solved ({r.get('steps')} steps)"
         line = f"episode {r.get('episode')} ({r.get('instance')}): {outcome}"
@@ -182,16 +182,16 @@ class TerminalView:
     def _on_status(self, msg) -> None:
         try:
             s = codecs.decode_status(msg)
-        except codecs.MessageError:
+        except values.MessageError:
             return
-        if s.state == codecs.STATE_ALL_DONE and self.done_at is None:
+        if s.state == values.STATE_ALL_DONE and self.done_at is None:
             self.done_at = time.monotonic()
         if not self.tty:
             self._backlog.append(s)
             self.flush()
             return
         self._pending = s
-        final = s.state in (codecs.STATE_EPISODE_DONE, codecs.STATE_ALL_DONE)
+        final = s.state in (values.STATE_EPISODE_DONE, values.STATE_ALL_DONE)
         if final or time.monotonic() - self._last_draw >= 1.0 / self.MAX_FPS:
             self.flush()
 
@@ -208,7 +208,7 @@ class TerminalView:
         if s is not None and not self._draw(s):
             self._pending = s
 
-    def _draw(self, s: codecs.Status) -> bool:
+    def _draw(self, s: values.Status) -> bool:
         """Draw one status; False while its map or goals are still on the way."""
         info = self.episodes.get(s.episode)
         grid = self.maps.get(info.map_crc32) if info is not None else None
@@ -224,7 +224,7 @@ class TerminalView:
                     f"dhc-view: the {h}x{w} map does not fit this {cols}x{rows} terminal (it needs {w} columns and "
                     f"{h + HEADER_LINES + FOOTER_LINES} lines); showing progress only\n"
                 )
-            final = s.state != codecs.STATE_RUNNING
+            final = s.state != values.STATE_RUNNING
             if final or now - self._last_draw >= self.PROGRESS_EVERY:
                 self._last_draw = now
                 self._write(status_line(s) + "\n")
@@ -258,7 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-colour", action="store_true", help="plain text even on a terminal")
     p.add_argument("--keep-running", action="store_true", help="stay after the world reports all episodes ran")
     args = p.parse_args(argv)
-    from dhc_ros.ros_env import make_executor, setup_ros_env
+    from dhc_msgs_py.ros_env import make_executor, setup_ros_env
 
     setup_ros_env()
     import rclpy

@@ -34,7 +34,7 @@ import dataclasses
 
 import numpy as np
 
-from dhc_msgs_py.codecs import CommMessage, InboxBundle
+from dhc_msgs_py.values import CommMessage, InboxBundle
 
 
 @dataclasses.dataclass

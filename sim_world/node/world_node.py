@@ -3,12 +3,12 @@
     dhc-world --ros-args -p instances:=set.npz -p index:=0 -p count:=20 -p result_path:=out.json
     dhc-world --ros-args -p random_seed:=1 -p agents:=8 -p size:=20
 
-The episode logic is `sim_world.world_core.WorldCore`; this node adapts it to topics
+The episode logic is `sim_world.node.world_core.WorldCore`; this node adapts it to topics
 (names in `dhc_msgs_py.topics`, QoS in `dhc_msgs_py.qos`) and checks discovery: an agent
 counts as ready only once this node also sees it on its four per-agent topics. The relay
 runs on the same executor because it needs each tick's positions, which only the world
 has. Each status also goes out on the standard visualisation topics (PoseArray, MarkerArray
-in `map`, see `sim_world.visualization`) for RViz2 and Foxglove. Exits 0 when every episode
+in `map`, see `sim_world.node.visualization`) for RViz2 and Foxglove. Exits 0 when every episode
 ran (solved or not), 2 on a bad configuration.
 """
 
@@ -31,12 +31,12 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, Int32MultiArray, String
 
-from dhc_msgs_py import codecs, params, qos, topics
-from dhc_msgs_py.codecs import MessageError
-from dhc_ros.ros_env import make_executor, setup_ros_env
+from dhc_msgs_py import cdr, codecs, params, qos, topics, values
+from dhc_msgs_py.ros_env import make_executor, setup_ros_env
+from dhc_msgs_py.values import MessageError
 from sim_world.instances import InstanceError
-from sim_world.visualization import VizPublisher
-from sim_world.world_core import WorldConfig, WorldCore, load_instances, totals
+from sim_world.node.visualization import VizPublisher
+from sim_world.node.world_core import WorldConfig, WorldCore, load_instances, totals
 
 # The per-agent tick topics carry most of the traffic: they travel serialized (codecs' CDR fast
 # path, when this middleware's CDR is the one it writes) and without the default QoS event
@@ -169,7 +169,7 @@ class WorldNode(Node):
     def _on_action(self, i: int, msg) -> None:
         try:
             if self.raw:
-                msg = codecs.parse_multiarray(msg, np.int32, "action")
+                msg = cdr.parse_multiarray(msg, np.int32, "action")
             a = codecs.decode_action(msg, agent=i)
         except MessageError as err:
             self._malformed(topics.action(i), msg, err)
@@ -179,7 +179,7 @@ class WorldNode(Node):
     def _on_comm(self, i: int, msg) -> None:
         try:
             if self.raw:
-                msg = codecs.parse_multiarray(msg, np.float32, "comm")
+                msg = cdr.parse_multiarray(msg, np.float32, "comm")
             m = codecs.decode_comm(msg, num_agents=self.core.num_agents, sender=i)
         except MessageError as err:
             self._malformed(topics.comm(i), msg, err)
@@ -215,16 +215,16 @@ class WorldNode(Node):
         if self.core.done:
             self.finished = True
 
-    def _publish_viz(self, s: codecs.Status) -> None:
+    def _publish_viz(self, s: values.Status) -> None:
         # Goals by the status's own episode: when one episode ends, the core is already on the next.
         goals = self.core.instances[s.episode].goals
-        self.viz.publish(s.episode, s.tick, s.positions, goals, exchanged=s.state == codecs.STATE_RUNNING)
+        self.viz.publish(s.episode, s.tick, s.positions, goals, exchanged=s.state == values.STATE_RUNNING)
 
-    def _progress(self, s: codecs.Status) -> None:
+    def _progress(self, s: values.Status) -> None:
         if not self.config.progress:
             return
         now = time.monotonic()
-        if s.state == codecs.STATE_RUNNING and now - self._last_progress < 0.5:
+        if s.state == values.STATE_RUNNING and now - self._last_progress < 0.5:
             return
         self._last_progress = now
         n = self.core.num_agents

@@ -34,7 +34,7 @@ import time
 from collections.abc import Iterable, Sequence
 from functools import partial
 
-from dhc_msgs_py import codecs, qos, topics
+from dhc_msgs_py import codecs, qos, topics, values
 
 SEPARATOR = "=" * 80
 READER_DEPTH = 1000  # the recorder's own queue: a busy machine must not make it drop bursts
@@ -363,9 +363,9 @@ class Recorder:
             else:
                 status = codecs.decode_status(msg)
                 self._add_agents(len(status.positions))
-                if status.state == codecs.STATE_ALL_DONE and self.all_done_at is None:
+                if status.state == values.STATE_ALL_DONE and self.all_done_at is None:
                     self.all_done_at = time.monotonic()
-        except codecs.MessageError:
+        except values.MessageError:
             pass  # recorded as it came; only the recorder's bookkeeping skips it
 
 
@@ -405,7 +405,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if bad:
         print(f"dhc-record: not project topics (they start with {topics.PREFIX}/): {bad}", file=sys.stderr)
         return 2
-    from dhc_ros.ros_env import describe_env, make_executor, setup_ros_env
+    from dhc_msgs_py.ros_env import describe_env, make_executor, setup_ros_env
 
     setup_ros_env()
     import rclpy

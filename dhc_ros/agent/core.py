@@ -26,11 +26,9 @@ from collections import OrderedDict
 
 import numpy as np
 
-from dhc_msgs_py.codecs import ActionMessage, CommMessage, EpisodeInfo, Sensing, episode_key
-from dhc_ros.neighbours import select_neighbours
-from dhc_ros.policy import DHCPolicy
-from sim_world.heuristic import heuristic_maps
-from sim_world.observation import assemble
+from dhc_msgs_py.values import ActionMessage, CommMessage, EpisodeInfo, Sensing, episode_key
+from dhc_ros.policy.inference import DHCPolicy
+from sim_world.sensing import assemble, heuristic_maps, select_neighbours
 
 
 @dataclasses.dataclass

@@ -1,6 +1,6 @@
 """Success rate and average step against agent count, beside the paper's DHC and the lower bound.
 
-`plot_summaries` takes the dicts `dhc_ros.eval_cli.summarize` returns (one per test set) and
+`plot_summaries` takes the dicts `dhc_ros.tools.eval.summarize` returns (one per test set) and
 draws one measured line per map size; `dhc-eval --plot OUT.png` calls it.
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 
-from dhc_ros.paper import PAPER_DHC_AVG_STEPS
+from dhc_ros.tools.paper import PAPER_DHC_AVG_STEPS
 
 FIGSIZE = (10.0, 4.2)  # inches; at DPI the PNG is 1000 x 420 px
 DPI = 100
@@ -30,7 +30,7 @@ def plot_summaries(summaries: Sequence[dict], out_png: str | os.PathLike) -> Non
         raise ValueError("plot_summaries: no summaries to plot")
     missing = [k for k in ("agents", "map_size", "success_rate", "avg_steps", "lower_bound") if k not in summaries[0]]
     if missing:
-        raise ValueError(f"plot_summaries: summary lacks {missing}; pass dicts from dhc_ros.eval_cli.summarize")
+        raise ValueError(f"plot_summaries: summary lacks {missing}; pass dicts from dhc_ros.tools.eval.summarize")
     import matplotlib
 
     matplotlib.use("Agg")  # files only; never a display

@@ -17,18 +17,16 @@ Messages, one set per world status (each tick):
   id i) in the agent's colour, a flat cube on its goal in the same colour (ns "goals",
   id i) and its id as text (ns "ids", id i); and one LINE_LIST (ns "links", id 0) with a
   segment for each pair of agents that exchanged messages this tick: the spec's neighbour
-  relation (`dhc_ros.neighbours.neighbour_mask`, either direction) of the positions the
+  relation (`sim_world.sensing.neighbour_mask`, either direction) of the positions the
   agents sensed. Ticks without an exchange (joining, episode done) send DELETE for it:
   RViz warns on an empty LINE_LIST. The first array of an episode starts with DELETEALL,
   so a viewer drops the previous episode's markers.
 
 The functions here are pure (state in, messages out); `VizPublisher` is the thin part a
-node owns. The palette is the one `dhc-render` and the terminal view use.
+node owns. Colours come from `sim_world.palette`, as in `dhc-render` and the terminal view.
 """
 
 from __future__ import annotations
-
-import colorsys
 
 import numpy as np
 from geometry_msgs.msg import Point, Pose, PoseArray
@@ -36,7 +34,8 @@ from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from dhc_msgs_py.codecs import MAP_FRAME
-from dhc_ros.neighbours import neighbour_mask
+from sim_world.palette import agent_palette
+from sim_world.sensing import neighbour_mask
 
 AGENT_HEIGHT = 0.5  # cylinder height (m); its centre sits at half of it
 AGENT_DIAMETER = 0.8
@@ -47,21 +46,6 @@ LINK_WIDTH = 0.06
 LINK_Z = 0.3
 LINK_RGBA = (0.59, 0.63, 0.77, 0.9)  # the GIF's faint blue-grey
 MARKER_NAMESPACES = ("agents", "goals", "ids", "links")
-
-
-def agent_palette(n: int) -> np.ndarray:
-    """`(n, 3)` uint8 colours by agent id, the same in every view.
-
-    Hues step by the golden angle, so neighbours in id are far apart in hue; value and
-    saturation cycle through three levels on their own period, so 64 agents still get
-    distinct colours and none is as dark as an obstacle or as pale as a free cell."""
-    levels = ((0.92, 0.95), (0.70, 0.80), (0.82, 0.55))  # (value, saturation)
-    out = np.empty((n, 3), dtype=np.uint8)
-    for i in range(n):
-        v, s = levels[i % 3]
-        r, g, b = colorsys.hsv_to_rgb((0.03 + i * 0.381966) % 1.0, s, v)
-        out[i] = (round(r * 255), round(g * 255), round(b * 255))
-    return out
 
 
 def cell_centre(row: int, col: int) -> tuple[float, float]:

@@ -32,9 +32,9 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from dhc_ros.neighbours import neighbour_mask
 from sim_world.instances import InstanceError, load_npz
-from sim_world.visualization import agent_palette
+from sim_world.palette import agent_palette
+from sim_world.sensing import neighbour_mask
 
 TARGET_PX = 800  # automatic cell size aims the map's longer side at about this many pixels
 MIN_CELL, MAX_CELL = 3, 40
@@ -147,7 +147,7 @@ def load_trace(trace_path: str, instances_path: str, index: int = 0) -> Run:
 
 
 def agent_colours(n: int) -> np.ndarray:
-    """`(n, 3)` uint8 colours by id: `sim_world.visualization.agent_palette`, the one palette of
+    """`(n, 3)` uint8 colours by id: `sim_world.node.visualization.agent_palette`, the one palette of
     the GIFs, the RViz/Foxglove markers and the terminal view."""
     return agent_palette(n)
 
@@ -163,12 +163,12 @@ def load_recording(path: str, episode: int | None = None) -> Run:
     from rclpy.serialization import deserialize_message
     from std_msgs.msg import Int32MultiArray, String
 
-    from dhc_msgs_py import codecs, topics
+    from dhc_msgs_py import codecs, topics, values
 
     wanted = {topics.MAP: OccupancyGrid, topics.EPISODE: Int32MultiArray, topics.STATUS: Int32MultiArray}
     wanted[topics.RESULT] = String
     maps: dict[int, np.ndarray] = {}
-    episodes: dict[int, codecs.EpisodeInfo] = {}
+    episodes: dict[int, values.EpisodeInfo] = {}
     positions: dict[int, dict[int, np.ndarray]] = {}  # episode -> tick -> (n, 2)
     names: dict[int, str] = {}
     try:
@@ -178,7 +178,7 @@ def load_recording(path: str, episode: int | None = None) -> Run:
                     msg = deserialize_message(message.data, wanted[channel.topic])
                     if channel.topic == topics.MAP:
                         grid = codecs.decode_map(msg)
-                        maps[codecs.map_crc32(grid)] = grid
+                        maps[values.map_crc32(grid)] = grid
                     elif channel.topic == topics.EPISODE:
                         info = codecs.decode_episode(msg)
                         episodes[info.episode] = info
@@ -188,7 +188,7 @@ def load_recording(path: str, episode: int | None = None) -> Run:
                     else:
                         r = codecs.decode_result(msg)
                         names[int(r.get("episode", -1))] = str(r.get("instance", ""))
-                except codecs.MessageError as exc:
+                except values.MessageError as exc:
                     raise RenderError(f"{path}: a message on {channel.topic} is malformed: {exc}") from None
     except FileNotFoundError:
         raise RenderError(f"{path}: no such file") from None

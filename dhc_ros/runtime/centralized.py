@@ -10,9 +10,9 @@ import dataclasses
 
 import numpy as np
 
-from dhc_ros.policy import DHCPolicy
+from dhc_ros.policy.inference import DHCPolicy
 from sim_world.instances import Instance
-from sim_world.world import World
+from sim_world.world import STEP_LIMIT, World
 
 
 @dataclasses.dataclass
@@ -46,7 +46,7 @@ def run_world(world: World, choose) -> EpisodeResult:
     )
 
 
-def run_episode(policy: DHCPolicy, instance: Instance, max_steps: int = 256) -> EpisodeResult:
+def run_episode(policy: DHCPolicy, instance: Instance, max_steps: int = STEP_LIMIT) -> EpisodeResult:
     """Greedy DHC from a fresh (zero) hidden state until solved or `max_steps`."""
     world = World(instance, max_steps)
     hidden = policy.initial_hidden(world.num_agents)
@@ -60,7 +60,7 @@ def run_episode(policy: DHCPolicy, instance: Instance, max_steps: int = 256) -> 
     return run_world(world, choose)
 
 
-def replay_episode(instance: Instance, actions: np.ndarray, max_steps: int = 256) -> EpisodeResult:
+def replay_episode(instance: Instance, actions: np.ndarray, max_steps: int = STEP_LIMIT) -> EpisodeResult:
     """Feed recorded `actions (T, n)` through the world; stops early when solved.
 
     After the recording runs out the agents stay, so a short recording still yields a

@@ -12,7 +12,7 @@ import argparse
 import os
 import sys
 
-from dhc_ros.ros_env import setup_ros_env
+from dhc_msgs_py.ros_env import setup_ros_env
 
 
 def agent_node_name(agent_id: int) -> str:
@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--agents", required=True, help="agent ids, e.g. 0-7 or 0,2,5")
     parser.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each agent (default 10)")
     args = parser.parse_args(argv)
-    from dhc_ros.agent_node import parse_ids
+    from dhc_ros.agent.node import parse_ids
 
     try:
         ids = parse_ids(args.agents)

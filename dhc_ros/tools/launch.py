@@ -4,7 +4,7 @@
     dhc-launch --random-seed 1 --agents 8 --size 20 --checkpoint models/dhc_default.pt
     dhc-launch ... --single-process      # all agent nodes (one rclpy node each) in one process
     dhc-launch ... --record run.mcap     # also record every project topic (dhc-record) to MCAP
-    dhc-launch ... --view                # draw the grid live in this terminal (dhc_ros.terminal_view)
+    dhc-launch ... --view                # draw the grid live in this terminal (dhc_ros.tools.terminal_view)
 
 Each child runs in its own process group (and dies with the launcher via
 PR_SET_PDEATHSIG), and every exit path (the world done, a failure, Ctrl-C, SIGTERM, a
@@ -30,11 +30,11 @@ import time
 from collections.abc import Callable
 
 from dhc_msgs_py import params
-from dhc_ros.agent_core import AgentConfig
-from dhc_ros.record import LINKED_LINE, READY_LINE
-from dhc_ros.ros_env import describe_env, setup_ros_env
+from dhc_msgs_py.ros_env import describe_env, setup_ros_env
+from dhc_ros.agent.core import AgentConfig
+from dhc_ros.tools.record import LINKED_LINE, READY_LINE
 from sim_world.instances import InstanceError
-from sim_world.world_core import WorldConfig, load_instances
+from sim_world.node.world_core import WorldConfig, load_instances
 
 RESULT_PREFIX = "DHC_RESULT "
 _PR_SET_PDEATHSIG = 1
@@ -103,12 +103,20 @@ class Launch:
     def _start_observers(self) -> None:
         py = sys.executable
         if self.record:
-            cmd = [py, "-m", "dhc_ros.record", self.record, "--until-done", "--expect-agents", str(self.num_agents)]
+            cmd = [
+                py,
+                "-m",
+                "dhc_ros.tools.record",
+                self.record,
+                "--until-done",
+                "--expect-agents",
+                str(self.num_agents),
+            ]
             self.observers["record"] = self._spawn(cmd, "record")
             self._wait_for_line("record", READY_LINE, 60.0)
         if self.view:
             # The view draws on the launcher's own stdout (its terminal), not into a log.
-            self.observers["view"] = self._spawn([py, "-m", "dhc_ros.terminal_view"], None, stdout=sys.stdout)
+            self.observers["view"] = self._spawn([py, "-m", "dhc_ros.tools.terminal_view"], None, stdout=sys.stdout)
 
     def _wait_for_line(self, name: str, text: str, timeout: float, required: bool = True) -> bool:
         """Until an observer's log holds `text`; False if an agent died or (not `required`) time ran out."""
@@ -135,18 +143,18 @@ class Launch:
         if self.single_process:
             ids = f"0-{self.num_agents - 1}"
             self.agents["agents"] = self._spawn(
-                [py, "-m", "dhc_ros.agent_node", "--ids", ids, "--ros-args", *agent_args], "agents"
+                [py, "-m", "dhc_ros.agent.node", "--ids", ids, "--ros-args", *agent_args], "agents"
             )
         else:
             for i in range(self.num_agents):
-                cmd = [py, "-m", "dhc_ros.agent_node", "--ros-args", "-p", f"agent_id:={i}", *agent_args]
+                cmd = [py, "-m", "dhc_ros.agent.node", "--ros-args", "-p", f"agent_id:={i}", *agent_args]
                 self.agents[f"agent_{i}"] = self._spawn(cmd, f"agent_{i}")
         if self.record:
             # The world starts ticking once the agents and it see each other; by starting it only once the
             # recorder sees every agent, and (observers, recorder) holding tick 0 until the recorder and the
             # view listen to the world on every topic, the recording has every tick from 0.
             self._wait_for_line("record", LINKED_LINE, 60.0, required=False)
-        world_cmd = [py, "-m", "sim_world.world_node", "--ros-args", *params.to_ros_args(self.world_config)]
+        world_cmd = [py, "-m", "sim_world.node.world_node", "--ros-args", *params.to_ros_args(self.world_config)]
         if self.observers:
             world_cmd += ["-p", f"observers:={len(self.observers)}"]
         if self.record:

@@ -3,7 +3,7 @@
 The instances go to a temporary `.npz`, one `dhc-launch` run (world + one process per
 agent, or all agents in one process) plays them as consecutive episodes, and the
 world's JSON trace comes back as `EpisodeResult`s, comparable tick for tick with
-`dhc_ros.runner.run_episode`. Instances with different agent counts run as separate
+`dhc_ros.runtime.centralized.run_episode`. Instances with different agent counts run as separate
 launches, in order.
 """
 
@@ -16,11 +16,11 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from dhc_ros.agent_core import AgentConfig
-from dhc_ros.launch import Launch
-from dhc_ros.runner import EpisodeResult
+from dhc_ros.agent.core import AgentConfig
+from dhc_ros.runtime.centralized import EpisodeResult
+from dhc_ros.tools.launch import Launch
 from sim_world.instances import Instance, save_npz
-from sim_world.world_core import WorldConfig
+from sim_world.node.world_core import WorldConfig
 
 
 class RosRuntimeError(RuntimeError):

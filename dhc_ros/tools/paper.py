@@ -1,5 +1,7 @@
 """Published figures to print beside measured ones (DHC paper, ICRA 2021; see DHC_SPEC.md)."""
 
+from sim_world.world import STEP_LIMIT
+
 # Average steps on random maps of density 0.3, keyed by map side then agent count.
 PAPER_DHC_AVG_STEPS = {
     40: {4: 52.33, 8: 63.90, 16: 79.63, 32: 100.10, 64: 147.26},
@@ -10,7 +12,7 @@ PAPER_ODRM_AVG_STEPS = {
     80: {4: 93.40, 8: 104.92, 16: 114.75, 32: 121.31, 64: 134.42},
 }
 # The paper's step limits: 256 on 40x40, 386 on 80x80.
-PAPER_STEP_LIMIT = {40: 256, 80: 386}
+PAPER_STEP_LIMIT = {40: STEP_LIMIT, 80: 386}
 
 
 def paper_dhc(map_side: int, agents: int) -> float | None:

@@ -17,13 +17,13 @@ import time
 
 import numpy as np
 
-from dhc_msgs_py import codecs, qos, topics
-from dhc_msgs_py.codecs import MessageError
-from dhc_ros.ros_env import describe_env, setup_ros_env
+from dhc_msgs_py import codecs, qos, topics, values
+from dhc_msgs_py.ros_env import describe_env, setup_ros_env
+from dhc_msgs_py.values import MessageError
 from sim_world.grid import action_name
 
 
-def format_comm(m: codecs.CommMessage) -> str:
+def format_comm(m: values.CommMessage) -> str:
     first = ", ".join(f"{v:+.3f}" for v in m.vector[:4])
     return (
         f"episode {m.episode} tick {m.tick} round {m.round} sender {m.sender}: "
@@ -31,7 +31,7 @@ def format_comm(m: codecs.CommMessage) -> str:
     )
 
 
-def format_sensing(s: codecs.Sensing) -> str:
+def format_sensing(s: values.Sensing) -> str:
     k = s.window.shape[-1]
     rows = []
     for r in range(k):
@@ -51,28 +51,28 @@ def format_sensing(s: codecs.Sensing) -> str:
     return "\n".join([head, *rows, f"  sensed agents (id@(d_row,d_col)): {others}"])
 
 
-def format_action(a: codecs.ActionMessage) -> str:
+def format_action(a: values.ActionMessage) -> str:
     return (
         f"episode {a.episode} tick {a.tick} agent {a.agent}: {action_name(a.action)} "
         f"(skipped {a.skipped}, received {a.received}, malformed {a.malformed})"
     )
 
 
-def format_status(s: codecs.Status) -> str:
+def format_status(s: values.Status) -> str:
     return (
         f"episode {s.episode} tick {s.tick}/{s.max_steps} [{s.state_name}] on goal {s.on_goal}/{len(s.positions)}; "
         f"positions {s.positions.tolist()}"
     )
 
 
-def format_episode(e: codecs.EpisodeInfo) -> str:
+def format_episode(e: values.EpisodeInfo) -> str:
     return (
         f"episode {e.episode}: {e.num_agents} agents, {e.map_shape[0]}x{e.map_shape[1]} map "
         f"(crc32 {e.map_crc32:08x}), step limit {e.max_steps}; goals {e.goals.tolist()}"
     )
 
 
-def format_ready(r: codecs.Ready) -> str:
+def format_ready(r: values.Ready) -> str:
     return f"agent {r.agent} (pid {r.pid}): ready for episode {r.episode}, linked {r.linked}"
 
 

@@ -3,7 +3,7 @@
     dhc-agent --ros-args -p agent_id:=3 -p checkpoint:=models/dhc_default.pt
     dhc-agent --ids 0-7 --ros-args -p checkpoint:=...     # several agent nodes, one process, one executor
 
-The tick logic is `dhc_ros.agent_core.AgentCore`; this node adapts it to its topics:
+The tick logic is `dhc_ros.agent.core.AgentCore`; this node adapts it to its topics:
 the map and episode announcement (latched), its own sensing and inbox in, its comm
 messages and action out, and its readiness (latched) for the world's start barrier. The
 checkpoint is loaded and validated before the node creates any topic, so a bad file
@@ -30,13 +30,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float32MultiArray, Int32MultiArray
 
-from dhc_msgs_py import codecs, params, qos, topics
-from dhc_msgs_py.codecs import MessageError
-from dhc_ros.agent_core import AgentConfig, AgentCore
-from dhc_ros.checkpoint import CheckpointError, load_checkpoint
-from dhc_ros.neighbours import SENSING_RADIUS
-from dhc_ros.policy import DHCPolicy
-from dhc_ros.ros_env import make_executor, setup_ros_env
+from dhc_msgs_py import cdr, codecs, params, qos, topics, values
+from dhc_msgs_py.ros_env import make_executor, setup_ros_env
+from dhc_msgs_py.values import MessageError
+from dhc_ros.agent.core import AgentConfig, AgentCore
+from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint
+from dhc_ros.policy.inference import DHCPolicy
+from sim_world.sensing import SENSING_RADIUS
 
 UNTRAINED_SEED = 0
 LINK_CHECK_S = 0.1  # readiness / discovery check while not linked for the announced episode
@@ -96,7 +96,7 @@ class AgentNode(Node):
             Float32MultiArray, topics.inbox(i), self._on_inbox, qos.INBOX, event_callbacks=QUIET_SUB, raw=self.raw
         )
         self._maps: dict[int, object] = {}  # crc32 -> grid, the last few
-        self._info: codecs.EpisodeInfo | None = None
+        self._info: values.EpisodeInfo | None = None
         self._was_linked = False
         self._ready_sent: tuple | None = None
         self._warned: set[tuple[str, int | None]] = set()
@@ -143,7 +143,7 @@ class AgentNode(Node):
         except MessageError as err:
             self._malformed(topics.MAP, msg, err)
             return
-        self._maps[codecs.map_crc32(grid)] = grid
+        self._maps[values.map_crc32(grid)] = grid
         while len(self._maps) > 4:
             self._maps.pop(next(iter(self._maps)))
         self._try_episode()
@@ -176,7 +176,7 @@ class AgentNode(Node):
         info = self.core.episode
         try:
             if self.raw:
-                msg = codecs.parse_multiarray(msg, np.int32, "sensing")
+                msg = cdr.parse_multiarray(msg, np.int32, "sensing")
             s = codecs.decode_sensing(
                 msg,
                 agent=self.agent_id,
@@ -195,7 +195,7 @@ class AgentNode(Node):
         cfg = self.core.policy.config
         try:
             if self.raw:
-                msg = codecs.parse_multiarray(msg, np.float32, "inbox")
+                msg = cdr.parse_multiarray(msg, np.float32, "inbox")
             messages = codecs.decode_inbox(
                 msg,
                 dim=cfg.hidden_dim,
@@ -246,12 +246,12 @@ class AgentNode(Node):
         state = (self.core.ready_episode, self._linked(), self.core.ready_key)
         if state != self._ready_sent:
             self._ready_sent = state
-            ready = codecs.Ready(self.agent_id, state[0], state[1], os.getpid(), state[2])
+            ready = values.Ready(self.agent_id, state[0], state[1], os.getpid(), state[2])
             self.pub_ready.publish(codecs.encode_ready(ready))
 
     def _publish(self, outputs) -> None:
         for m in outputs:
-            if isinstance(m, codecs.CommMessage):
+            if isinstance(m, values.CommMessage):
                 self.pub_comm.publish(codecs.encode_comm_raw(m) if self.raw else codecs.encode_comm(m))
             else:
                 self.pub_action.publish(codecs.encode_action_raw(m) if self.raw else codecs.encode_action(m))

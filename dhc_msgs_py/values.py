@@ -1,0 +1,148 @@
+"""The stack's plain values: what travels on each topic, as dataclasses with no ROS in them.
+
+The world's and the agent's pure cores speak these, so they run and are tested without rclpy;
+`codecs` turns them into standard ROS messages and back, validating everything it decodes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from collections.abc import Sequence
+
+import numpy as np
+
+STATE_JOINING = 0  # waiting for every agent to be ready for this episode
+
+STATE_RUNNING = 1
+
+STATE_EPISODE_DONE = 2
+
+STATE_ALL_DONE = 3
+
+STATE_NAMES = ("joining", "running", "episode done", "all done")
+
+
+class MessageError(ValueError):
+    """A message that cannot be used; `field` names what is wrong, `sender` is known or None."""
+
+    def __init__(self, kind: str, field: str, problem: str, sender: int | None = None):
+        self.kind = kind
+        self.field = field
+        self.sender = sender
+        who = f" from agent {sender}" if sender is not None else ""
+        super().__init__(f"{kind} message{who}: field '{field}': {problem}")
+
+
+@dataclasses.dataclass
+class CommMessage:
+    """One agent's message of one communication round (round 1 carries e, round 2 carries e')."""
+
+    episode: int
+    tick: int
+    round: int
+    sender: int
+    vector: np.ndarray  # (D,) float32
+
+
+@dataclasses.dataclass
+class InboxBundle:
+    """Round-`round` messages of tick `tick` for one receiver: row k of `vectors` is from `senders[k]`."""
+
+    episode: int
+    tick: int
+    round: int
+    senders: list[int]
+    vectors: np.ndarray  # (m, D) float32
+
+    def messages(self) -> list[CommMessage]:
+        return [
+            CommMessage(self.episode, self.tick, self.round, int(s), self.vectors[k])
+            for k, s in enumerate(self.senders)
+        ]
+
+
+def bundle(messages: Sequence[CommMessage]) -> InboxBundle:
+    """One bundle from messages of one episode, tick and round (at least one)."""
+    first = messages[0]
+    if any((m.episode, m.tick, m.round) != (first.episode, first.tick, first.round) for m in messages):
+        raise ValueError("a bundle holds messages of one episode, tick and round")
+    vectors = np.stack([np.asarray(m.vector, dtype=np.float32).reshape(-1) for m in messages])
+    return InboxBundle(first.episode, first.tick, first.round, [int(m.sender) for m in messages], vectors)
+
+
+@dataclasses.dataclass
+class Sensing:
+    """What the world tells one agent at a tick: its own window and the agents near it."""
+
+    episode: int
+    tick: int
+    agent: int
+    position: np.ndarray  # (2,) int64 (row, col)
+    window: np.ndarray  # (2, k, k) uint8: channel 0 other agents, 1 obstacles
+    others: list[tuple[int, int, int]]  # (id, d_row, d_col) within Chebyshev sensing radius
+
+
+@dataclasses.dataclass
+class ActionMessage:
+    """An agent's action for a tick and its counters for that tick."""
+
+    episode: int
+    tick: int
+    agent: int
+    action: int
+    skipped: int = 0  # neighbour messages that did not come within the timeout
+    received: int = 0  # messages the agent received for this tick (sensing + inbox)
+    malformed: int = 0  # malformed messages it dropped since its last report
+
+
+@dataclasses.dataclass
+class EpisodeInfo:
+    """What every agent needs before tick 0: the episode id, its map (by checksum) and the goals."""
+
+    episode: int
+    max_steps: int
+    map_crc32: int
+    map_shape: tuple[int, int]
+    goals: np.ndarray  # (n, 2) int64
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.goals.shape[0])
+
+
+def map_crc32(grid: np.ndarray) -> int:
+    """Checksum that ties an episode announcement to its OccupancyGrid."""
+    return zlib.crc32(np.ascontiguousarray(np.asarray(grid, dtype=np.uint8)).tobytes())
+
+
+def episode_key(info: EpisodeInfo) -> int:
+    """31-bit checksum of a whole announcement, echoed in `Ready`: a world counts readiness only
+    for what it announced itself, not a stale one for another instance under the same id (a
+    restarted world numbers its episodes from 0 again)."""
+    head = np.array([info.episode, info.max_steps, info.map_crc32, *info.map_shape], dtype=np.int64)
+    body = np.ascontiguousarray(np.asarray(info.goals, dtype=np.int64))
+    return zlib.crc32(body.tobytes(), zlib.crc32(head.tobytes())) & 0x7FFFFFFF
+
+
+@dataclasses.dataclass
+class Ready:
+    agent: int
+    episode: int  # the episode the agent has map + goal + heuristic for, -1 for none
+    linked: bool  # it sees a peer on each of its topics (discovery done on its side)
+    pid: int = 0
+    key: int = 0  # episode_key of the announcement it is ready for (0 for none)
+
+
+@dataclasses.dataclass
+class Status:
+    episode: int
+    tick: int
+    max_steps: int
+    on_goal: int
+    state: int
+    positions: np.ndarray  # (n, 2)
+
+    @property
+    def state_name(self) -> str:
+        return STATE_NAMES[self.state] if 0 <= self.state < len(STATE_NAMES) else f"?{self.state}"

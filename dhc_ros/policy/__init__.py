@@ -1,0 +1,1 @@
+"""The DHC policy: the network, its checkpoint formats (one loader) and inference."""

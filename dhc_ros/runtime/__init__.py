@@ -1,0 +1,1 @@
+"""Ways to run episodes: the centralized runner (the reference) and real ROS processes."""
