@@ -33,7 +33,7 @@ setup(
             "dhc-launch = dhc_ros.tools.launch:main",
             "dhc-echo = dhc_ros.tools.echo:main",
             "dhc-swap-checkpoint = dhc_ros.tools.swap_checkpoint:main",
-            "dhc-train = dhc_ros.training.cli:main",
+            "dhc-train = dhc_ros.training.dqn.cli:main",
             "dhc-imitate = dhc_ros.training.imitation:main",
             "dhc-plot-training = dhc_ros.training.plot:main",
             "dhc-average-checkpoints = dhc_ros.training.average:main",

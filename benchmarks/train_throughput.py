@@ -23,10 +23,10 @@ import numpy as np
 import torch
 
 from dhc_ros.policy.network import DHCNet, NetConfig, count_parameters
-from dhc_ros.training.actor import RolloutActor
-from dhc_ros.training.config import TrainConfig
-from dhc_ros.training.learner import Learner
-from dhc_ros.training.replay import Episode, SequenceReplay, pack_obs
+from dhc_ros.training.dqn.actor import RolloutActor
+from dhc_ros.training.dqn.config import TrainConfig
+from dhc_ros.training.dqn.learner import Learner
+from dhc_ros.training.dqn.replay import Episode, SequenceReplay, pack_obs
 
 NETS = {
     "paper": NetConfig(),

@@ -7,11 +7,12 @@ import torch
 
 from dhc_ros.policy.inference import DHCPolicy
 from dhc_ros.policy.network import DHCNet, NetConfig
-from dhc_ros.training import learner
-from dhc_ros.training.actor import RolloutActor, neighbour_ids
-from dhc_ros.training.config import TrainConfig
-from dhc_ros.training.learner import Learner, comm_masks, cpu_has_bfloat16, td_targets, warn_if_bf16_emulated
-from dhc_ros.training.replay import Episode, SequenceReplay, nstep_targets, pack_obs, unpack_obs
+from dhc_ros.training import device
+from dhc_ros.training.device import cpu_has_bfloat16, warn_if_bf16_emulated
+from dhc_ros.training.dqn.actor import RolloutActor, neighbour_ids
+from dhc_ros.training.dqn.config import TrainConfig
+from dhc_ros.training.dqn.learner import Learner, comm_masks, td_targets
+from dhc_ros.training.dqn.replay import Episode, SequenceReplay, nstep_targets, pack_obs, unpack_obs
 from sim_world.instances import random_instance
 from sim_world.world import World
 
@@ -279,13 +280,13 @@ def test_bfloat16_units_are_read_from_the_cpu_flags(tmp_path):
 
 
 def test_bf16_on_a_cpu_that_would_emulate_it_is_warned_about(monkeypatch, capsys):
-    monkeypatch.setattr(learner, "cpu_has_bfloat16", lambda: False)
+    monkeypatch.setattr(device, "cpu_has_bfloat16", lambda: False)
     assert warn_if_bf16_emulated(torch.device("cpu"), True)
     assert "no bfloat16 units" in capsys.readouterr().err
     assert not warn_if_bf16_emulated(torch.device("cpu"), False)
     assert not warn_if_bf16_emulated(torch.device("cuda"), True)
-    monkeypatch.setattr(learner, "cpu_has_bfloat16", lambda: True)
+    monkeypatch.setattr(device, "cpu_has_bfloat16", lambda: True)
     assert not warn_if_bf16_emulated(torch.device("cpu"), True)
-    monkeypatch.setattr(learner, "cpu_has_bfloat16", lambda: None)
+    monkeypatch.setattr(device, "cpu_has_bfloat16", lambda: None)
     assert not warn_if_bf16_emulated(torch.device("cpu"), True)
     assert capsys.readouterr().err == ""

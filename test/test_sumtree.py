@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from dhc_ros.training.sumtree import SumTree
+from dhc_ros.training.dqn.sumtree import SumTree
 
 
 def naive_find(priorities: np.ndarray, prefix: np.ndarray) -> np.ndarray:

@@ -16,11 +16,13 @@ import torch
 
 from dhc_ros.policy.checkpoint import load_checkpoint, read_checkpoint_file, save_checkpoint
 from dhc_ros.policy.network import DHCNet
-from dhc_ros.training import cli, plot
-from dhc_ros.training.actor import evaluate
-from dhc_ros.training.cli import Trainer, latest_checkpoint
-from dhc_ros.training.config import ConfigError, load_config
-from dhc_ros.training.curriculum import Curriculum, CurriculumSettings
+from dhc_ros.training import plot
+from dhc_ros.training.config_files import ConfigError
+from dhc_ros.training.dqn import cli
+from dhc_ros.training.dqn.actor import evaluate
+from dhc_ros.training.dqn.cli import Trainer, latest_checkpoint
+from dhc_ros.training.dqn.config import load_config
+from dhc_ros.training.dqn.curriculum import Curriculum, CurriculumSettings
 from sim_world.instances import random_instance
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -48,7 +48,7 @@ from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint, read_che
 from dhc_ros.policy.inference import DHCPolicy
 from dhc_ros.policy.network import DHCNet, NetConfig
 from dhc_ros.runtime.centralized import run_episode
-from dhc_ros.training.config import ConfigError, check_scalar, read_config_file
+from dhc_ros.training.config_files import ConfigError, check_scalar, read_config_file
 from dhc_ros.training.demos import (
     NO_LABEL,
     RETURN_WINDOW,
@@ -58,7 +58,7 @@ from dhc_ros.training.demos import (
     expert_demo,
     local_expert_demo,
 )
-from dhc_ros.training.learner import pick_device, warn_if_bf16_emulated
+from dhc_ros.training.device import pick_device, warn_if_bf16_emulated
 from dhc_ros.training.lossy_rescue import lossy_rescue
 from dhc_ros.training.planner import PRIORITIES, PlannerConfig
 from dhc_ros.training.rescue import rescue_search, with_rescues

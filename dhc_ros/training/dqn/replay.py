@@ -24,7 +24,7 @@ import dataclasses
 
 import numpy as np
 
-from dhc_ros.training.sumtree import SumTree
+from dhc_ros.training.dqn.sumtree import SumTree
 
 
 @dataclasses.dataclass

@@ -19,8 +19,8 @@ import numpy as np
 import torch
 
 from dhc_ros.policy.network import DHCNet
-from dhc_ros.training.config import TrainConfig
-from dhc_ros.training.replay import Episode, pack_obs
+from dhc_ros.training.dqn.config import TrainConfig
+from dhc_ros.training.dqn.replay import Episode, pack_obs
 from sim_world.instances import Instance, InstanceError, random_instance
 from sim_world.sensing import neighbour_mask
 from sim_world.world import World

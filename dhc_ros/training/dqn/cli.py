@@ -31,17 +31,16 @@ import time
 
 from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_file, save_checkpoint
 from dhc_ros.policy.network import DHCNet
-from dhc_ros.training.config import (
-    ConfigError,
+from dhc_ros.training.config_files import ConfigError, read_config_file
+from dhc_ros.training.dqn.config import (
     TrainConfig,
     add_config_flags,
     config_from_dict,
     load_config,
     overrides_from_args,
-    read_config_file,
     save_config,
 )
-from dhc_ros.training.curriculum import Curriculum, CurriculumSettings, task_name
+from dhc_ros.training.dqn.curriculum import Curriculum, CurriculumSettings, task_name
 from dhc_ros.training.ray_setup import start_ray
 
 METHOD = "Ape-X n-step double DQN with prioritized sequence replay and the DHC curriculum (dhc-train)"
@@ -148,9 +147,9 @@ class Trainer:
         self.started_ray = init_ray(config)
         import ray
 
-        from dhc_ros.training.actor import RolloutActor
-        from dhc_ros.training.learner import Learner
-        from dhc_ros.training.replay import SequenceReplay
+        from dhc_ros.training.dqn.actor import RolloutActor
+        from dhc_ros.training.dqn.learner import Learner
+        from dhc_ros.training.dqn.replay import SequenceReplay
 
         have = ray.cluster_resources().get("CPU", 0)
         if have < required_cpus(config):

@@ -11,13 +11,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import typing
 from typing import Any
 
 from dhc_msgs_py.params import argparse_help
 from dhc_ros.policy.network import NetConfig
+from dhc_ros.training.config_files import ConfigError, check_scalar, read_config_file
 from sim_world.world import STEP_LIMIT
 
 
@@ -27,10 +27,6 @@ def _f(default, help: str, lo=None, hi=None, choices=None, **kw):
     if isinstance(default, (list, tuple, dict)):
         return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta, **kw)
     return dataclasses.field(default=default, metadata=meta, **kw)
-
-
-class ConfigError(ValueError):
-    """A bad training setting; the message names the source and the field."""
 
 
 @dataclasses.dataclass
@@ -189,21 +185,6 @@ class TrainConfig:
 _NET_POSITIVE = ("obs_channels", "fov_radius", "cnn_channels", "latent_channels", "hidden_dim", "num_heads", "head_dim")
 
 
-def check_scalar(name: str, kind: type, value: Any, source: str) -> None:
-    """Raise `ConfigError` naming `source` and `name` unless `value` is a `kind` (bool, int, float
-    or str; a bool is no number, an int is a float, a float must be finite)."""
-    if kind is bool and not isinstance(value, bool):
-        raise ConfigError(f"{source}: '{name}' must be true or false, got {value!r}")
-    if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
-        raise ConfigError(f"{source}: '{name}' must be an integer, got {value!r}")
-    if kind is float and (isinstance(value, bool) or not isinstance(value, (int, float))):
-        raise ConfigError(f"{source}: '{name}' must be a number, got {value!r}")
-    if kind is float and not math.isfinite(value):
-        raise ConfigError(f"{source}: '{name}' must be finite, got {value!r}")
-    if kind is str and not isinstance(value, str):
-        raise ConfigError(f"{source}: '{name}' must be a string, got {value!r}")
-
-
 def _check_net(net: NetConfig, source: str) -> None:
     if not isinstance(net, NetConfig):
         raise ConfigError(f"{source}: 'net' must be a mapping of NetConfig fields, got {type(net).__name__}")
@@ -233,29 +214,6 @@ def _net_from_dict(values: Any, source: str) -> NetConfig:
 
 _FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
 _NET_FIELDS = {f.name: f for f in dataclasses.fields(NetConfig)}
-
-
-def read_config_file(path: str | os.PathLike) -> dict[str, Any]:
-    """The mapping in a JSON or YAML config file (YAML when the name ends in .yaml/.yml)."""
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ConfigError(f"{path}: no such config file")
-    with open(path, encoding="utf-8") as f:
-        text = f.read()
-    try:
-        if path.endswith((".yaml", ".yml")):
-            import yaml
-
-            data = yaml.safe_load(text)
-        else:
-            data = json.loads(text)
-    except Exception as exc:  # the parsers' own errors carry line and column
-        raise ConfigError(f"{path}: cannot parse: {exc}") from None
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: the top level must be a mapping of field names, got {type(data).__name__}")
-    return data
 
 
 def config_from_dict(values: dict[str, Any], source: str = "config", base: TrainConfig | None = None) -> TrainConfig:
