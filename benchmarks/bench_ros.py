@@ -65,7 +65,6 @@ from sim_world.world import World
 HERE = os.path.dirname(os.path.abspath(__file__))
 HELPERS = os.path.join(HERE, "ros_bench_helpers.py")
 STAMPS_ENV = "DHC_BENCH_STAMPS"
-DEFAULT_CHECKPOINT = "models/dhc_default.pt"
 TESTSET = "/work/shared/data/dhc_testsets/40x40_{n}agents_0.3density.npz"
 PHASES = ("world", "sensing", "encode", "round1", "round2", "action")
 MIB = 2**20
@@ -573,7 +572,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--index", type=int, default=0, help="instance of the shared test sets")
     p.add_argument("--seed", type=int, default=0, help="seed of random instances (80x80, or a missing set)")
     group = p.add_mutually_exclusive_group()
-    group.add_argument("--checkpoint", default=None, help=f"network (default: {DEFAULT_CHECKPOINT} if present)")
+    group.add_argument("--checkpoint", default=None, help="network (default: the shipped model)")
     group.add_argument("--untrained", action="store_true", help="the paper-size untrained network (seed 0)")
     p.add_argument("--msg-timeout", type=float, default=AgentConfig.msg_timeout, help="agents' neighbour timeout s")
     p.add_argument("--action-timeout", type=float, default=30.0, help="world's action timeout s")
@@ -606,27 +605,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.warmup < 1 or args.ticks < 2:
         print("bench_ros: --warmup must be >= 1 and --ticks >= 2", file=sys.stderr)
         return 2
-    if args.untrained:
-        checkpoint = ""
-    elif args.checkpoint is not None:
-        checkpoint = args.checkpoint
-    else:
-        checkpoint = DEFAULT_CHECKPOINT if os.path.exists(DEFAULT_CHECKPOINT) else ""
-    if checkpoint:
-        checkpoint = os.path.abspath(checkpoint)
+    from dhc_ros.policy.inference import UNTRAINED, describe, load_policy
+
+    checkpoint = UNTRAINED if args.untrained else os.path.abspath(args.checkpoint) if args.checkpoint else ""
     if args.executor:
         os.environ["DHC_EXECUTOR"] = args.executor  # read by dhc_msgs_py.ros_env.make_executor in every child
     torch.set_num_threads(1)
-    from dhc_ros.agent.node import load_policy  # the agents' own loader: same weights, same refusals
     from dhc_ros.policy.checkpoint import CheckpointError
 
     try:
-        policy = load_policy(checkpoint, cache=False)
+        policy = load_policy(checkpoint)  # the agents' own loader: same weights, same refusals
     except CheckpointError as err:
         print(f"bench_ros: {err}", file=sys.stderr)
         return 2
     params_count = sum(p.numel() for p in policy.net.parameters())
-    net = f"{checkpoint or 'untrained (seed 0)'}, {params_count:,} parameters"
+    net = f"{describe(checkpoint)}, {params_count:,} parameters"
 
     cases = [make_case(n, 40, args.index, args.seed) for n in args.agents]
     if args.big:

@@ -60,7 +60,8 @@ def first_difference(ros, ref) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--checkpoint", default="", help="network of every agent ('' = untrained, seed 0)")
+    p.add_argument("--checkpoint", default="", help="network of every agent (default: the shipped model)")
+    p.add_argument("--untrained", action="store_true", help="the paper-size untrained network (seed 0) instead")
     p.add_argument("--instances", type=int, default=4, help="instances per group")
     p.add_argument("--groups", type=int, nargs="+", default=[8, 16, 32], help="agent counts (8: random 20x20)")
     p.add_argument("--max-steps", type=int, default=64, help="step limit of every episode")
@@ -72,18 +73,18 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from dhc_ros.runtime import ros as ros_runtime
-    from dhc_ros.agent.node import load_policy
     from dhc_ros.policy.checkpoint import CheckpointError
+    from dhc_ros.policy.inference import UNTRAINED, describe, load_policy
+    from dhc_ros.runtime import ros as ros_runtime
     from dhc_ros.runtime.centralized import run_episode
 
-    checkpoint = os.path.abspath(args.checkpoint) if args.checkpoint else ""
+    checkpoint = UNTRAINED if args.untrained else os.path.abspath(args.checkpoint) if args.checkpoint else ""
     try:
-        policy = load_policy(checkpoint, cache=False)  # the agents' own loader: same weights, same refusals
+        policy = load_policy(checkpoint)  # the agents' own loader: same weights, same refusals
     except CheckpointError as err:
         print(f"ros_equivalence: {err}", file=sys.stderr)
         return 2
-    print(f"network: {checkpoint or 'untrained (seed 0)'}; step limit {args.max_steps}", flush=True)
+    print(f"network: {describe(checkpoint)}; step limit {args.max_steps}", flush=True)
     summary = []
     for agents in args.groups:
         instances, source = group_instances(agents, args.instances)

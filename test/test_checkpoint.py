@@ -13,7 +13,7 @@ import torch
 from core_helpers import SMALL_CONFIG
 
 from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.policy.inference import load_policy
 from dhc_ros.policy.network import DHCNet, NetConfig, count_parameters
 
 C, D = 128, 256
@@ -88,7 +88,7 @@ def test_bare_upstream_state_dict_round_trip(tmp_path, paper_net):
     assert not ckpt.net.training
     for a, b in zip(q_of(paper_net), q_of(ckpt.net), strict=True):
         assert torch.equal(a, b)
-    policy = DHCPolicy.from_checkpoint(str(path))
+    policy = load_policy(str(path))
     assert policy.config == NetConfig()
 
 
@@ -104,7 +104,7 @@ def test_project_format_round_trip(tmp_path, small_net):
     for a, b in zip(q_of(small_net), q_of(ckpt.net), strict=True):
         assert torch.equal(a, b)
     raw = torch.load(path, weights_only=True)
-    assert raw["format"] == "dhc_ros.policy.checkpoint/1"
+    assert raw["format"] == "dhc_ros.checkpoint/1"
     assert raw["config"] == dataclasses.asdict(SMALL_CONFIG)
     assert set(raw["config"]) >= {"cnn_channels", "hidden_dim", "num_heads", "comm_rounds", "fov_radius"}
     assert {"max_neighbours", "offmap_obstacle"} <= set(raw["config"])

@@ -156,7 +156,17 @@ def recorded_run(tmp_path_factory):
     """`dhc-launch --record --view` on a seeded 10x10 run with 3 agents in one process."""
     tmp = tmp_path_factory.mktemp("recorded")
     mcap, result = str(tmp / "run.mcap"), str(tmp / "result.json")
-    cmd = [sys.executable, "-m", "dhc_ros.tools.launch", "--random-seed", str(SEED), "--agents", str(AGENTS)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "dhc_ros.tools.launch",
+        "--untrained",
+        "0",
+        "--random-seed",
+        str(SEED),
+        "--agents",
+        str(AGENTS),
+    ]
     cmd += ["--size", str(SIZE), "--max-steps", str(STEPS), "--single-process", "--view", "--record", mcap]
     cmd += ["--result-path", result, "--log-dir", str(tmp / "logs")]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=180, check=False)

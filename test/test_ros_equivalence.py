@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dhc_ros.policy.inference import UNTRAINED, DHCPolicy
 from dhc_ros.runtime import ros as ros_runtime
-from dhc_ros.policy.inference import DHCPolicy
 from dhc_ros.runtime.centralized import run_episode
 
 pytestmark = pytest.mark.timeout(240)
@@ -17,7 +17,7 @@ def test_ros_runtime_equals_centralized(saved_instances, tmp_path):
     max_steps = 24
     seen = []
     results = ros_runtime.evaluate(
-        None, instances, max_steps, progress=lambda i, r: seen.append(i), log_dir=str(tmp_path / "logs")
+        UNTRAINED, instances, max_steps, progress=lambda i, r: seen.append(i), log_dir=str(tmp_path / "logs")
     )
     assert seen == [0, 1]
     policy = DHCPolicy.untrained(0)

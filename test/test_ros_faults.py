@@ -16,7 +16,7 @@ import psutil
 import pytest
 
 from dhc_ros.agent.core import AgentConfig
-from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.policy.inference import UNTRAINED, DHCPolicy
 from dhc_ros.runtime.centralized import run_episode
 from dhc_ros.tools.launch import Launch
 from sim_world.node.world_core import WorldConfig, load_instances
@@ -84,7 +84,7 @@ def test_kill_one_agent_mid_episode_then_restart(tmp_path):
         result_path=str(tmp_path / "r.json"),
     )
     launch = Launch(
-        world, "", single_process=False, agent=AgentConfig(msg_timeout=1.0), log_dir=str(tmp_path), echo=False
+        world, UNTRAINED, single_process=False, agent=AgentConfig(msg_timeout=1.0), log_dir=str(tmp_path), echo=False
     )
     try:
         launch.start()
@@ -113,7 +113,7 @@ def test_dropped_messages_complete_and_count(tmp_path):
         random_seed=5, agents=6, size=8, density=0.1, max_steps=12, drop_probability=0.3, drop_seed=2, progress=False
     )
     launch = Launch(
-        world, "", single_process=True, agent=AgentConfig(msg_timeout=0.3), log_dir=str(tmp_path), echo=False
+        world, UNTRAINED, single_process=True, agent=AgentConfig(msg_timeout=0.3), log_dir=str(tmp_path), echo=False
     )
     assert launch.run(timeout=200) == 0
     (res,) = launch.results
@@ -149,7 +149,7 @@ def test_garbage_on_topics_is_dropped_counted_and_harmless(tmp_path, ros_context
             pubs["action"].publish(bad_action)
             time.sleep(0.05)
 
-    launch = Launch(world, "", single_process=True, log_dir=str(tmp_path), echo=False)
+    launch = Launch(world, UNTRAINED, single_process=True, log_dir=str(tmp_path), echo=False)
     spammer = threading.Thread(target=spam, daemon=True)
     try:
         launch.start()
@@ -174,7 +174,7 @@ def test_garbage_on_topics_is_dropped_counted_and_harmless(tmp_path, ros_context
 
 
 def test_sigint_of_launch_leaves_no_process(tmp_path):
-    cmd = [PY, "-m", "dhc_ros.tools.launch", "--random-seed", "1", "--agents", "3", "--size", "12"]
+    cmd = [PY, "-m", "dhc_ros.tools.launch", "--untrained", "0", "--random-seed", "1", "--agents", "3", "--size", "12"]
     cmd += ["--max-steps", "500", "--tick-rate", "5", "--log-dir", str(tmp_path)]
     # As from a script's background job (bash `cmd &`), which starts with SIGINT ignored: dhc-launch
     # still stops on it, as `ros2 launch` does.
@@ -207,7 +207,7 @@ def test_agents_outlive_their_world_take_a_restarted_one_with_another_instance_a
     from dhc_msgs_py import params
 
     world = WorldConfig(random_seed=1, agents=3, size=12, max_steps=30, tick_rate=10.0)
-    launch = Launch(world, "", single_process=False, log_dir=str(tmp_path), echo=False)
+    launch = Launch(world, UNTRAINED, single_process=False, log_dir=str(tmp_path), echo=False)
     host = world2 = None
     try:
         launch.start()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dhc_ros.policy.checkpoint import save_checkpoint
-from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.policy.inference import UNTRAINED, DHCPolicy, load_policy
 from dhc_ros.policy.network import DHCNet
 from dhc_ros.runtime.centralized import run_episode
 from dhc_ros.tools.launch import Launch
@@ -57,7 +57,7 @@ def test_checkpoint_parameter_swap(tmp_path, ros_context):
         spin_until(lambda: all(f.done() for f in futures), 60)
         return [f.result().results[0] for f in futures]
 
-    launch = Launch(world, "", single_process=True, log_dir=str(tmp_path), echo=False)
+    launch = Launch(world, UNTRAINED, single_process=True, log_dir=str(tmp_path), echo=False)
     try:
         launch.start()
         spin_until(lambda: any(s.episode == 0 and s.tick >= 2 for s in status))
@@ -78,7 +78,7 @@ def test_checkpoint_parameter_swap(tmp_path, ros_context):
     with open(world.result_path) as f:
         episodes = json.load(f)["episodes"]
     instances = load_instances(world)
-    old, new = DHCPolicy.untrained(0), DHCPolicy.from_checkpoint(str(good))
+    old, new = DHCPolicy.untrained(0), load_policy(str(good))
     for ep, inst, policy in ((episodes[0], instances[0], old), (episodes[1], instances[1], new)):
         ref = run_episode(policy, inst, 20)
         np.testing.assert_array_equal(np.array(ep["actions"]), ref.actions)

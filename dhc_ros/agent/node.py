@@ -34,11 +34,10 @@ from dhc_msgs_py import cdr, codecs, params, qos, topics, values
 from dhc_msgs_py.ros_env import make_executor, setup_ros_env
 from dhc_msgs_py.values import MessageError
 from dhc_ros.agent.core import AgentConfig, AgentCore
-from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint
-from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.policy.checkpoint import CheckpointError
+from dhc_ros.policy.inference import UNTRAINED, DHCPolicy, describe, load_policy
 from sim_world.sensing import SENSING_RADIUS
 
-UNTRAINED_SEED = 0
 LINK_CHECK_S = 0.1  # readiness / discovery check while not linked for the announced episode
 LINK_IDLE_S = 1.0  # ... once linked: only a lost link (a world gone) is left to notice
 # Tick topics: no default QoS event handlers (each would be one more entity for the executor).
@@ -46,24 +45,20 @@ QUIET_PUB = PublisherEventCallbacks(use_default_callbacks=False)
 QUIET_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
 # The node's own parameters beside AgentConfig's, one tuple each so `--help` lists what is declared.
 AGENT_ID = ("agent_id", -1, "this agent's id, 0..n-1 (read-only; --ids sets it per hosted node)")
-CHECKPOINT = ("checkpoint", "", "checkpoint file ('' = untrained network, seed 0); settable while running")
+CHECKPOINT = (
+    "checkpoint",
+    "",
+    f"checkpoint file ('' = the shipped model, '{UNTRAINED}' = a randomly initialised network); settable while running",
+)
 _policy_cache: dict[str, DHCPolicy] = {}  # agents hosted in one process share one loaded network
 
 
-def load_policy(path: str, expect=None, cache: bool = True) -> DHCPolicy:
-    """The policy of a checkpoint path ('' = untrained, seed 0); raises CheckpointError."""
-    if cache and path in _policy_cache:
-        policy = _policy_cache[path]
-    elif not path:
-        policy = DHCPolicy.untrained(UNTRAINED_SEED)
-    else:
-        ckpt = load_checkpoint(path, expect=expect)
-        policy = DHCPolicy(ckpt.net, ckpt.metadata)
-    if expect is not None and policy.config != expect:
-        raise CheckpointError(f"{path or 'untrained'}: architecture differs from the running one")
-    if cache:
-        _policy_cache[path] = policy
-    return policy
+def cached_policy(spec: str) -> DHCPolicy:
+    """`load_policy`, once per process and checkpoint value: agents hosted in one process share
+    one network (a hot swap loads afresh, since the file may have changed)."""
+    if spec not in _policy_cache:
+        _policy_cache[spec] = load_policy(spec)
+    return _policy_cache[spec]
 
 
 class AgentNode(Node):
@@ -77,7 +72,7 @@ class AgentNode(Node):
         self.checkpoint = params.declare_one(self, CHECKPOINT)
         config = params.declare(self, AgentConfig)
         # Before any topic exists: a bad checkpoint must never take part in an episode.
-        policy = load_policy(self.checkpoint)
+        policy = cached_policy(self.checkpoint)
         self.core = AgentCore(self.agent_id, policy, config)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -107,7 +102,7 @@ class AgentNode(Node):
         self._wait_due: float | None = None
         self.link_timer = self.create_timer(LINK_CHECK_S, self._on_link_timer)
         self._link_period = LINK_CHECK_S
-        self.get_logger().info(f"agent {i} up, network: {policy.metadata.get('source', self.checkpoint)}")
+        self.get_logger().info(f"agent {i} up, network: {describe(self.checkpoint)}")
 
     # ------------------------------------------------------------------ parameters
 
@@ -115,13 +110,13 @@ class AgentNode(Node):
         for p in changes:
             if p.name == "checkpoint":
                 try:
-                    new = load_policy(p.value, expect=self.core.policy.config, cache=False)
+                    new = load_policy(p.value, expect=self.core.policy.config)
                 except CheckpointError as err:
                     self.get_logger().error(f"refused checkpoint: {err}")
                     return SetParametersResult(successful=False, reason=str(err))
                 self.core.pending_policy = new
                 self.checkpoint = p.value
-                self.get_logger().info(f"checkpoint {p.value or 'untrained'} accepted, used from the next episode")
+                self.get_logger().info(f"checkpoint {describe(p.value)} accepted, used from the next episode")
             elif p.name in ("msg_timeout", "suspect_grace"):
                 if not isinstance(p.value, (int, float)) or p.value < 0:
                     return SetParametersResult(successful=False, reason=f"{p.name} must be a number >= 0")

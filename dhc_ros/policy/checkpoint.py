@@ -1,7 +1,7 @@
 """Checkpoints: the authors' bare `state_dict` and the project's self-describing format.
 
 Project format (a dict saved with `torch.save`):
-    {"format": "dhc_ros.policy.checkpoint/1", "config": NetConfig fields,
+    {"format": "dhc_ros.checkpoint/1", "config": NetConfig fields,
      "state_dict": {...}, "metadata": {how trained, steps, date, figures, ...}}
 A bare upstream file is a `state_dict` alone and means the paper's architecture.
 
@@ -23,7 +23,16 @@ import torch
 
 from dhc_ros.policy.network import DHCNet, NetConfig
 
-FORMAT = "dhc_ros.policy.checkpoint/1"
+FORMAT = "dhc_ros.checkpoint/1"
+
+
+def default_checkpoint() -> str:
+    """The shipped model, the checkpoint every command runs unless told otherwise."""
+    # The checkout's models/ (the package sits beside it); an installed package resolves it
+    # from its share folder instead (see `setup.py` data_files).
+    return os.path.join(
+        os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "models", "dhc_default.pt"
+    )
 
 
 class CheckpointError(ValueError):

@@ -13,7 +13,7 @@ import dataclasses
 import numpy as np
 import torch
 
-from dhc_ros.policy.checkpoint import Checkpoint, load_checkpoint
+from dhc_ros.policy.checkpoint import CheckpointError, default_checkpoint, load_checkpoint
 from dhc_ros.policy.network import DHCNet, NetConfig
 from sim_world.sensing import neighbour_mask
 
@@ -36,6 +36,45 @@ def greedy(q: np.ndarray) -> np.ndarray:
     return np.argmax(q, axis=-1)
 
 
+# The checkpoint value that asks for a randomly initialised network (`untrained:SEED` for
+# another seed than 0): for tests and benchmarks, never a default.
+UNTRAINED = "untrained"
+
+
+def is_untrained(spec: str) -> bool:
+    return spec == UNTRAINED or spec.startswith(UNTRAINED + ":")
+
+
+def describe(spec: str) -> str:
+    """How a checkpoint value reads in a log line."""
+    if is_untrained(spec):
+        return f"an UNTRAINED network (seed {_untrained_seed(spec)}), not the shipped model"
+    return spec or default_checkpoint()
+
+
+def _untrained_seed(spec: str) -> int:
+    _, _, seed = spec.partition(":")
+    try:
+        return int(seed) if seed else 0
+    except ValueError:
+        raise CheckpointError(f"{spec}: expected '{UNTRAINED}' or '{UNTRAINED}:SEED' with an integer seed") from None
+
+
+def load_policy(spec: str = "", expect: NetConfig | None = None) -> DHCPolicy:
+    """The one way every runtime gets a policy from a checkpoint value.
+
+    `spec` is a checkpoint path of either format, '' for the shipped model, or `untrained` /
+    `untrained:SEED`. `expect` refuses a network of another architecture (a running agent's
+    neighbours must understand its messages). Raises `CheckpointError` naming the file."""
+    if is_untrained(spec):
+        policy = DHCPolicy.untrained(_untrained_seed(spec))
+        if expect is not None and policy.config != expect:
+            raise CheckpointError(f"{spec}: architecture differs from the running one")
+        return policy
+    ckpt = load_checkpoint(spec or default_checkpoint(), expect=expect)
+    return DHCPolicy(ckpt.net, ckpt.metadata)
+
+
 class DHCPolicy:
     """A network plus the spec's neighbour rule, in inference mode."""
 
@@ -43,11 +82,6 @@ class DHCPolicy:
         self.net = net.eval()
         self.config: NetConfig = net.config
         self.metadata = metadata or {}
-
-    @classmethod
-    def from_checkpoint(cls, path: str) -> DHCPolicy:
-        ckpt: Checkpoint = load_checkpoint(path)
-        return cls(ckpt.net, ckpt.metadata)
 
     @classmethod
     def untrained(cls, seed: int = 0, config: NetConfig | None = None) -> DHCPolicy:

@@ -47,7 +47,7 @@ def _report(progress, index: int, result: EpisodeResult) -> None:
 
 
 def evaluate(
-    checkpoint: str | None,
+    checkpoint: str,
     instances: list[Instance],
     max_steps: int,
     *,
@@ -62,7 +62,7 @@ def evaluate(
 ) -> list[EpisodeResult]:
     """One `EpisodeResult` per instance, in order, from a ROS run of the instances.
 
-    `checkpoint` None or '' is the untrained network (seed 0). The timeouts are fault
+    `checkpoint` is a checkpoint value as `load_policy` takes it ('' = the shipped model). The timeouts are fault
     limits, not pacing: generous defaults, so that a busy machine never turns a slow
     tick into a skipped message (which would change the trace). `progress` is a tqdm-like
     object (`update(1)`) or a callable `(index, result)`, called per finished instance.
@@ -102,7 +102,7 @@ def evaluate(
 
             launch = Launch(
                 config,
-                checkpoint or "",
+                checkpoint,
                 single_process,
                 agent,
                 log_dir=group_log,

@@ -24,22 +24,18 @@ import numpy as np
 from sim_world.instances import Instance, InstanceError, load_npz
 from sim_world.world import STEP_LIMIT
 
-DEFAULT_CHECKPOINT = os.path.join(
-    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "models", "dhc_default.pt"
-)
-
 # One policy per worker process, loaded once by the initializer.
 _worker_policy = None
 
 
-def _init_worker(checkpoint: str | None, untrained_seed: int) -> None:
+def _init_worker(checkpoint: str) -> None:
     global _worker_policy
     import torch
 
     torch.set_num_threads(1)  # one core per worker; parallelism comes from processes
-    from dhc_ros.policy.inference import DHCPolicy
+    from dhc_ros.policy.inference import load_policy
 
-    _worker_policy = DHCPolicy.from_checkpoint(checkpoint) if checkpoint else DHCPolicy.untrained(untrained_seed)
+    _worker_policy = load_policy(checkpoint)
 
 
 def _run_one(args: tuple[Instance, int]):
@@ -65,7 +61,7 @@ def _progress(total: int, label: str):
         return None
 
 
-def run_centralized(instances, max_steps, workers, checkpoint, untrained_seed, label, recorded=None):
+def run_centralized(instances, max_steps, workers, checkpoint, label, recorded=None):
     """Results in instance order, run in `workers` processes (1 = in this process)."""
     if recorded is not None:
         fn, jobs, init = (
@@ -74,7 +70,7 @@ def run_centralized(instances, max_steps, workers, checkpoint, untrained_seed, l
             None,
         )
     else:
-        fn, jobs, init = _run_one, [(inst, max_steps) for inst in instances], (checkpoint, untrained_seed)
+        fn, jobs, init = _run_one, [(inst, max_steps) for inst in instances], (checkpoint,)
     bar = _progress(len(jobs), label)
     results = []
     try:
@@ -168,7 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="dhc-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument(
-        "--checkpoint", help=f"checkpoint (project format or bare upstream state_dict); default {DEFAULT_CHECKPOINT}"
+        "--checkpoint",
+        default="",
+        help="checkpoint (project format or bare upstream state_dict); default: the shipped model",
     )
     p.add_argument("--untrained", type=int, metavar="SEED", help="evaluate a randomly initialised network instead")
     p.add_argument("--instances", nargs="+", required=True, metavar="FILE.npz", help="test set(s) in the .npz layout")
@@ -199,13 +197,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.max_steps < 1:
         raise SystemExit("dhc-eval: --max-steps must be >= 1")
-    checkpoint = None
-    if args.actions is None and args.untrained is None:
-        checkpoint = args.checkpoint or DEFAULT_CHECKPOINT
-        from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint
+    checkpoint = ""
+    if args.actions is None:
+        from dhc_ros.policy.checkpoint import CheckpointError, default_checkpoint
+        from dhc_ros.policy.inference import UNTRAINED, load_policy
 
+        checkpoint = f"{UNTRAINED}:{args.untrained}" if args.untrained is not None else args.checkpoint
+        checkpoint = checkpoint or default_checkpoint()
         try:  # refuse a bad file here, before any worker starts
-            load_checkpoint(checkpoint)
+            load_policy(checkpoint)
         except CheckpointError as exc:
             raise SystemExit(f"dhc-eval: {exc}") from None
     if args.actions and len(args.instances) > 1:
@@ -227,10 +227,8 @@ def main(argv: list[str] | None = None) -> int:
 
             results = evaluate(checkpoint, instances, args.max_steps, single_process=args.single_process)
         else:
-            results = run_centralized(
-                instances, args.max_steps, args.workers, checkpoint, args.untrained or 0, label, recorded
-            )
-        source = args.actions or checkpoint or f"untrained seed {args.untrained}"
+            results = run_centralized(instances, args.max_steps, args.workers, checkpoint, label, recorded)
+        source = args.actions or checkpoint
         extra = {"runtime": args.runtime, "policy": source, "wall_s": round(time.perf_counter() - t0, 3)}
         summaries.append(summarize(path, instances, results, args.max_steps, extra))
         all_results.append(results)

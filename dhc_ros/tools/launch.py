@@ -32,6 +32,7 @@ from collections.abc import Callable
 from dhc_msgs_py import params
 from dhc_msgs_py.ros_env import describe_env, setup_ros_env
 from dhc_ros.agent.core import AgentConfig
+from dhc_ros.policy.inference import UNTRAINED, describe
 from dhc_ros.tools.record import LINKED_LINE, READY_LINE
 from sim_world.instances import InstanceError
 from sim_world.node.world_core import WorldConfig, load_instances
@@ -279,7 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the DHC world and one ROS node per agent as separate processes.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument("--checkpoint", default="", help="checkpoint of every agent ('' = untrained, seed 0)")
+    parser.add_argument("--checkpoint", default="", help="checkpoint of every agent (default: the shipped model)")
+    parser.add_argument(
+        "--untrained", type=int, metavar="SEED", help="run a randomly initialised network instead (tests, benchmarks)"
+    )
     parser.add_argument("--single-process", action="store_true", help="host all agent nodes in one process")
     parser.add_argument("--log-dir", default=None, help="where the children's logs go (default: a temp dir)")
     parser.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
@@ -300,8 +304,9 @@ def main(argv: list[str] | None = None) -> int:
         if ns.record and not ns.record.endswith(".mcap"):
             raise ValueError(f"--record {ns.record}: the recording must be a .mcap file")
         # With the view on, the world's progress lines would scroll the frame away: they stay in world.log.
+        checkpoint = f"{UNTRAINED}:{ns.untrained}" if ns.untrained is not None else ns.checkpoint
         launch = Launch(
-            world, ns.checkpoint, ns.single_process, agent, ns.log_dir, echo=not ns.view, record=ns.record, view=ns.view
+            world, checkpoint, ns.single_process, agent, ns.log_dir, echo=not ns.view, record=ns.record, view=ns.view
         )
     except (ValueError, InstanceError) as err:
         print(f"dhc-launch: {err}", file=sys.stderr)
@@ -312,7 +317,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _on_signal)
     print(
         f"dhc-launch: world + {launch.num_agents} agents "
-        f"({'one process' if ns.single_process else 'one process each'}), {describe_env(launch.env)}, "
+        f"({'one process' if ns.single_process else 'one process each'}), network: {describe(checkpoint)}, "
+        f"{describe_env(launch.env)}, "
         f"logs in {launch.log_dir}",
         flush=True,
     )

@@ -147,7 +147,7 @@ def load_trace(trace_path: str, instances_path: str, index: int = 0) -> Run:
 
 
 def agent_colours(n: int) -> np.ndarray:
-    """`(n, 3)` uint8 colours by id: `sim_world.node.visualization.agent_palette`, the one palette of
+    """`(n, 3)` uint8 colours by id: `sim_world.palette.agent_palette`, the one palette of
     the GIFs, the RViz/Foxglove markers and the terminal view."""
     return agent_palette(n)
 

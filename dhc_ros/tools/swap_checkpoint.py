@@ -21,7 +21,7 @@ def agent_node_name(agent_id: int) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="dhc-swap-checkpoint", description=__doc__.split("\n\n")[0])
-    parser.add_argument("checkpoint", help="checkpoint file as the agents' machines see it ('' = untrained)")
+    parser.add_argument("checkpoint", help="checkpoint file as the agents' machines see it ('' = the shipped model)")
     parser.add_argument("--agents", required=True, help="agent ids, e.g. 0-7 or 0,2,5")
     parser.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each agent (default 10)")
     args = parser.parse_args(argv)
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"agent {agent}: set_parameters did not complete within {args.timeout:g} s")
                 failures += 1
             elif result.results[0].successful:
-                print(f"agent {agent}: accepted {path or 'untrained'} (used from its next episode)")
+                print(f"agent {agent}: accepted {path or 'the shipped model'} (used from its next episode)")
             else:
                 print(f"agent {agent}: refused: {result.results[0].reason}")
                 failures += 1
