@@ -240,7 +240,8 @@ class RunFailed(RuntimeError):
     pass
 
 
-def run_ros(case: Case, single: bool, checkpoint: str, args, registry: list, processes: Processes) -> dict:
+# Many parameters on purpose: one launch, measured top to bottom: splitting it would scatter the timing.
+def run_ros(case: Case, single: bool, checkpoint: str, args, registry: list, processes: Processes) -> dict:  # noqa: PLR0913, PLR0915, PLR0917
     """One launch of the world and the agents; measurements of ticks warmup .. warmup+ticks-1."""
     steps = args.warmup + args.ticks
     tmp = tempfile.mkdtemp(prefix="dhc_bench_ros_")
@@ -344,7 +345,8 @@ def snapshot(procs: list[psutil.Process]) -> dict:
     return {"t": (t0 + time.monotonic()) / 2, "cpu": cpu}
 
 
-def analyse(case, world_rows, agent_rows, snaps, warmup, launch, mem, single) -> dict:
+# Many parameters on purpose: the measurements of one run, passed as the run made them.
+def analyse(case, world_rows, agent_rows, snaps, warmup, launch, mem, single) -> dict:  # noqa: PLR0913, PLR0917
     n = case.agents
     ticks = {r["t"]: r for r in world_rows if r.get("e") == 0}
     per_tick: dict[int, list[dict]] = {}
@@ -600,7 +602,8 @@ def _raise_interrupt(signum, _frame):
     raise KeyboardInterrupt(signum)
 
 
-def main(argv: list[str] | None = None) -> int:
+# Many parameters on purpose: the benchmark's script reads top to bottom.
+def main(argv: list[str] | None = None) -> int:  # noqa: PLR0915
     args = build_parser().parse_args(argv)
     if args.warmup < 1 or args.ticks < 2:
         print("bench_ros: --warmup must be >= 1 and --ticks >= 2", file=sys.stderr)

@@ -276,7 +276,8 @@ def encode_sensing_raw(s: Sensing) -> bytes:
     return serialize_multiarray(*_sensing_layout(s), np.int32)
 
 
-def decode_sensing(
+# Many parameters on purpose: each bound the receiver knows is one optional check.
+def decode_sensing(  # noqa: PLR0913, PLR0917
     msg: Int32MultiArray,
     agent: int | None = None,
     num_agents: int | None = None,

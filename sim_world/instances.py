@@ -139,7 +139,8 @@ def _components(free: np.ndarray) -> np.ndarray:
     return labels
 
 
-def random_instance(
+# Many parameters on purpose: the test sets' recipe: map size, agents, density, seed, retries.
+def random_instance(  # noqa: PLR0913, PLR0917
     rng: np.random.Generator | int,
     size: int | tuple[int, int],
     num_agents: int,

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from dhc_ros.tools import render
 from dhc_ros.runtime.centralized import replay_episode
+from dhc_ros.tools import render
 from dhc_ros.tools.eval import write_trace
 from dhc_ros.tools.render import Renderer, agent_colours, load_trace, main, mp4_available, neighbour_links
 from sim_world.grid import ACTION_DELTAS

@@ -46,7 +46,8 @@ def _report(progress, index: int, result: EpisodeResult) -> None:
         progress(index, result)
 
 
-def evaluate(
+# Many parameters on purpose: keyword-only fault limits and outputs, mirrored from dhc-launch.
+def evaluate(  # noqa: PLR0913
     checkpoint: str,
     instances: list[Instance],
     max_steps: int,

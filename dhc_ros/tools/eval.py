@@ -61,7 +61,8 @@ def _progress(total: int, label: str):
         return None
 
 
-def run_centralized(instances, max_steps, workers, checkpoint, label, recorded=None):
+# Many parameters on purpose: the instance set, its limits and the policy, as the CLI gathers them.
+def run_centralized(instances, max_steps, workers, checkpoint, label, recorded=None):  # noqa: PLR0913, PLR0917
     """Results in instance order, run in `workers` processes (1 = in this process)."""
     if recorded is not None:
         fn, jobs, init = (

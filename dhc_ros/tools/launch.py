@@ -50,7 +50,8 @@ def _die_with_parent() -> None:
 class Launch:
     """A running world plus agent processes. Use `run()` or start/wait/stop yourself."""
 
-    def __init__(
+    # Many parameters on purpose: one argument per dhc-launch flag.
+    def __init__(  # noqa: PLR0913, PLR0917
         self,
         world: WorldConfig,
         checkpoint: str = "",

@@ -152,7 +152,8 @@ def agent_colours(n: int) -> np.ndarray:
     return agent_palette(n)
 
 
-def load_recording(path: str, episode: int | None = None) -> Run:
+# Many parameters on purpose: one pass over the recording, topic by topic.
+def load_recording(path: str, episode: int | None = None) -> Run:  # noqa: PLR0915
     """A `Run` of one episode (default: the first) of an MCAP recording of the world's topics.
 
     Needs /dhc/map, /dhc/episode and /dhc/status; every tick 0..T of the episode must have a

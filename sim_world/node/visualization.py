@@ -208,7 +208,8 @@ class VizPublisher:
 
     GOALS_EVERY = 10  # ticks between re-sent goal cubes (a player seeking into a recording finds them)
 
-    def __init__(self, node, agents_topic: str, goals_topic: str, markers_topic: str, tick_qos, latched_qos):
+    # Many parameters on purpose: three topics and their two QoS profiles.
+    def __init__(self, node, agents_topic: str, goals_topic: str, markers_topic: str, tick_qos, latched_qos):  # noqa: PLR0913, PLR0917
         self.node = node
         self.pub_agents = node.create_publisher(PoseArray, agents_topic, tick_qos)
         # Latched so a viewer that starts mid-episode gets the goals at once.
