@@ -1,6 +1,7 @@
 # Imitation of the planner on a 2-core CPU machine: the settings of the last stage of
-# models/dhc_default.pt (runs/imitation_dagger5; the earlier stages are in the model card). Run it
-# with --init-from models/dhc_default.pt to continue that model: its counters come from the
+# models/dhc_default.pt (stage 5, runs/imitation_dagger5; the earlier stages are in the model card). Run it
+# with --init-from models/dhc_default.pt to continue that model (which was made with these plus
+# --differed-weight 4, runs/imitation_differed): its counters come from the
 # checkpoint, so the schedules below go on from its update. Fields: dhc-imitate --help.
 # Two Ray workers make the demonstrations beside the optimizer (one torch thread).
 cnn_channels: 64
@@ -23,7 +24,6 @@ agents_ramp_updates: 4000
 dagger_start: 2253
 dagger_ramp_updates: 100
 dagger_frac: 0.7
-dagger_epsilon: 0.0
 dagger_max_steps: 200
 dagger_stall_ticks: 32
 dagger_resolve_blocks: 2

@@ -24,10 +24,8 @@ agents_ramp_updates: 1500
 dagger_start: 1000
 dagger_ramp_updates: 500
 dagger_frac: 0.4
-dagger_epsilon: 0.0
 workers: 14
 worker_ticks: 3000
 max_hours: 0.15
 checkpoint_seconds: 60
 eval_seconds: 180
-eval_dir: ""

@@ -1,6 +1,6 @@
 """Imitation pre-training: a tiny net learns to imitate the planner, and a run resumes exactly."""
 
-import dataclasses
+import json
 import os
 
 import numpy as np
@@ -8,34 +8,23 @@ import pytest
 import torch
 
 from dhc_ros.policy.checkpoint import load_checkpoint, save_checkpoint
-from dhc_ros.training.average import main as average_main
-from dhc_ros.training.config import ConfigError
-from dhc_ros.training.demos import (
+from dhc_ros.training.config_files import ConfigError
+from dhc_ros.training.imitation.cli import parse_args
+from dhc_ros.training.imitation.config import ImitationConfig
+from dhc_ros.training.imitation.demos import (
     NO_LABEL,
+    DaggerSettings,
     InstanceSampler,
-    comm_mask,
     dagger_demo,
     expert_demo,
     remember_head_on,
 )
-from dhc_ros.training.imitation import (
-    METRIC_FIELDS,
-    ImitationConfig,
-    Trainer,
-    imitation_accuracy,
-    load_eval_sets,
-    make_demo,
-    parse_args,
-    tick_weights,
-    train_batch,
-)
-from dhc_ros.training.planner import plan
-from dhc_ros.training.rescue import Rescue, rescue_search, with_rescues
+from dhc_ros.training.imitation.evaluation import imitation_accuracy, validation_sets
+from dhc_ros.training.imitation.losses import train_batch
+from dhc_ros.training.imitation.trainer import METRIC_FIELDS, Trainer
 from sim_world.collisions import tick
 from sim_world.grid import ACTION_DELTAS
 from sim_world.instances import make_instance
-from sim_world.sensing import bfs_distances, heuristic_channels, observe
-from sim_world.world import World
 
 torch.set_num_threads(1)  # 2 cores shared with other work
 
@@ -80,13 +69,15 @@ def test_expert_demo_matches_its_plan():
     assert np.isfinite(demo.returns).all()
 
 
-@pytest.mark.parametrize("resolve_blocks", [0, 1, 2])
+@pytest.mark.parametrize("resolve_blocks", [0, 2])
 def test_dagger_labels_come_from_the_planner(tmp_path, resolve_blocks):
     torch.manual_seed(0)
     trainer = Trainer(ImitationConfig(run_dir=str(tmp_path), **TINY))
     rng = np.random.default_rng(5)
     inst = InstanceSampler(sizes=(10,), size_weights=(1,)).sample(rng, 6)
-    demo, _solved, steps = dagger_demo(trainer.net, inst, rng, max_steps=30, resolve_blocks=resolve_blocks)
+    demo, _solved, steps = dagger_demo(
+        trainer.net, inst, rng, DaggerSettings(max_steps=30, head_on_rule=resolve_blocks == 2)
+    )
     assert demo is not None and demo.length == steps
     assert demo.source == "dagger"
     # the first label is the first action of a valid plan: following it never collides
@@ -96,8 +87,8 @@ def test_dagger_labels_come_from_the_planner(tmp_path, resolve_blocks):
 
 
 def test_a_repeated_state_is_not_planned_again(tmp_path, monkeypatch):
-    from dhc_ros.training import demos
-    from dhc_ros.training.planner import plan as plan_real
+    from dhc_ros.training.imitation import demos
+    from dhc_ros.training.imitation.planner import plan as plan_real
 
     torch.manual_seed(0)
     net = Trainer(ImitationConfig(run_dir=str(tmp_path), **TINY)).net
@@ -108,7 +99,7 @@ def test_a_repeated_state_is_not_planned_again(tmp_path, monkeypatch):
     monkeypatch.setattr(demos, "plan", lambda *a, **k: calls.append(1) or plan_real(*a, **k))
     rng = np.random.default_rng(5)
     inst = InstanceSampler(sizes=(10,), size_weights=(1,)).sample(rng, 4)
-    demo, solved, steps = dagger_demo(net, inst, rng, max_steps=10)
+    demo, solved, steps = dagger_demo(net, inst, rng, DaggerSettings(max_steps=10))
     assert steps == 10 and not solved
     assert len(calls) == 1, "one plan for ten ticks in the same state"
     assert (demo.labels == demo.labels[0]).all(), "and the same labels every tick"
@@ -139,134 +130,15 @@ def corridor_head_on():
     return make_instance(grid, [[1, 2], [1, 4]], [[1, 5], [1, 1]], "corridor")
 
 
-def test_a_transposed_demo_is_the_episode_on_the_transposed_instance():
-    rng = np.random.default_rng(7)
-    inst = InstanceSampler(sizes=(10,), size_weights=(1,)).sample(rng, 4)
-    demo = expert_demo(inst, rng)
-    swapped = make_instance(inst.grid.T.copy(), inst.starts[:, ::-1], inst.goals[:, ::-1], "transposed")
-    t = demo.transposed()
-    heur = heuristic_channels(bfs_distances(swapped.grid, swapped.goals))
-    pos = swapped.starts.copy()
-    # what the agents see there, whom they talk to, and the moves that take them to their goals
-    for k in range(demo.length):
-        np.testing.assert_array_equal(t.obs[k], observe(swapped.grid, pos, heur).astype(np.uint8))
-        np.testing.assert_array_equal(t.comm[k], comm_mask(pos))
-        result = tick(swapped.grid, pos, t.labels[k], swapped.goals)
-        assert not result.collided.any()
-        pos = result.positions
-    np.testing.assert_array_equal(pos, swapped.goals)
-    assert (demo.labels > 0).any() and (t.labels != demo.labels).any()
-    np.testing.assert_array_equal(t.returns, demo.returns)
-
-
-def test_transposing_keeps_missing_labels_and_twice_is_the_identity():
-    demo = held_out(1)[0]
-    labels = demo.labels.copy()
-    labels[0, 0] = NO_LABEL
-    demo = dataclasses.replace(demo, labels=labels, chosen=demo.labels.copy())
-    t = demo.transposed()
-    assert t.labels[0, 0] == NO_LABEL
-    np.testing.assert_array_equal(t.differed_mask(), demo.differed_mask())
-    back = t.transposed()
-    for field in ("obs", "labels", "chosen", "comm"):
-        np.testing.assert_array_equal(getattr(back, field), getattr(demo, field))
-
-
-def test_batches_are_drawn_in_both_orientations_with_augment_transpose(tmp_path):
-    demo = held_out(1)[0]
-    for augment, orientations in ((0, 1), (1, 2)):
-        trainer = Trainer(ImitationConfig(run_dir=str(tmp_path / str(augment)), augment_transpose=augment, **TINY))
-        trainer.buffer.clear()
-        trainer.buffer.append(demo)
-        seen = {d.labels.tobytes() for _ in range(20) for d in trainer.sample_batch()}
-        assert len(seen) == orientations
-
-
 def test_dagger_marks_the_agents_that_pushed_into_another():
     inst = corridor_head_on()
-    demo, solved, steps = dagger_demo(HeuristicPusher(), inst, np.random.default_rng(0), max_steps=6)
+    demo, solved, steps = dagger_demo(HeuristicPusher(), inst, np.random.default_rng(0), DaggerSettings(max_steps=6))
     assert not solved and steps == 6
     # tick 0: both step towards each other, agent 0 wins the free cell (lower index): no agent was
     # in the loser's way. From tick 1 on they push head-on, and every later state is a blocked one.
     assert not demo.blocked[:2].any()
     assert demo.blocked[2:].all()
     assert not expert_demo(inst, np.random.default_rng(0)).blocked_mask().any()
-
-
-def play_with(net, inst, forced, max_steps):
-    """The greedy stand-in from the start, one agent-tick forced: (solved, ticks), via the world."""
-    world, hidden = World(inst, max_steps), net.initial_hidden(inst.num_agents)
-    while not world.finished:
-        q, hidden = net(torch.from_numpy(world.observe()), hidden, None)
-        act = q.numpy().argmax(1)
-        if world.tick == forced.tick:
-            act[forced.agent] = forced.action
-        world.step(act)
-    return world.solved, world.tick
-
-
-NO_FORCE = Rescue(tick=-1, agent=0, action=0, steps=0)
-
-
-def test_a_rescue_is_an_action_after_which_the_greedy_policy_solves_the_episode():
-    inst = corridor_head_on()
-    assert play_with(HeuristicPusher(), inst, NO_FORCE, 12) == (False, 12)
-    rescues = rescue_search(HeuristicPusher(), inst, max_steps=12)
-    assert rescues, "stepping into the lane lets the other agent pass"
-    for r in rescues:
-        assert play_with(HeuristicPusher(), inst, r, 12) == (True, r.steps)
-    # agent 0 won the contested cell at tick 0, so it was first refused at tick 1
-    assert all(r.tick >= 1 for r in rescues if r.agent == 0)
-    early = rescue_search(HeuristicPusher(), inst, max_steps=12, before=3)
-    assert early and all(r.tick < 3 for r in early)
-
-
-def test_an_episode_the_greedy_policy_solves_has_no_rescue():
-    grid = np.zeros((3, 7), dtype=np.uint8)
-    inst = make_instance(grid, [[0, 0], [2, 6]], [[0, 6], [2, 0]], "open")
-    assert play_with(HeuristicPusher(), inst, NO_FORCE, 20)[0]
-    assert rescue_search(HeuristicPusher(), inst, max_steps=20) == []
-
-
-def test_rescues_relabel_their_agent_ticks_and_are_weighted(tmp_path):
-    inst = corridor_head_on()
-    demo, solved, _ = dagger_demo(HeuristicPusher(), inst, np.random.default_rng(0), max_steps=12)
-    assert not solved
-    rescues = rescue_search(HeuristicPusher(), inst, max_steps=12, before=demo.length)
-    out = with_rescues(demo, rescues)
-    assert out.rescued_mask().sum() == len({(r.tick, r.agent) for r in rescues}) > 0
-    for r in rescues:
-        assert out.labels[r.tick, r.agent] == r.action
-    untouched = ~out.rescued_mask()
-    np.testing.assert_array_equal(out.labels[untouched], demo.labels[untouched])
-    assert not demo.rescued_mask().any()  # the original is left as it was
-    config = ImitationConfig(run_dir=str(tmp_path), rescued_weight=6.0, **TINY)
-    np.testing.assert_array_equal(tick_weights(out, config), np.where(out.rescued, 6.0, 1.0))
-
-
-def test_failed_dagger_rollouts_are_searched_for_rescues_when_asked(tmp_path):
-    config = ImitationConfig(
-        run_dir=str(tmp_path), rescue_share=1.0, rescue_candidates=1, dagger_epsilon=0.0, dagger_max_steps=40, **TINY
-    )
-    net = Trainer(config).net
-    rng = np.random.default_rng(3)
-    made = (make_demo(net, config, rng, 3, dagger_share=1.0) for _ in range(4))
-    failed = next(demo for demo, solved, _ in made if demo is not None and not solved)  # an untrained net fails
-    assert failed.rescued is not None and failed.rescued.shape == failed.labels.shape
-    with pytest.raises(ConfigError, match="dagger_epsilon"):
-        ImitationConfig(run_dir=str(tmp_path), rescue_share=0.5, dagger_epsilon=0.02)
-
-
-def test_every_tick_of_a_failed_dagger_rollout_takes_the_failed_weight(tmp_path):
-    config = ImitationConfig(run_dir=str(tmp_path), failed_weight=3.0, dagger_max_steps=30, **TINY)
-    net = Trainer(config).net
-    rng = np.random.default_rng(3)
-    made = [make_demo(net, config, rng, 3, dagger_share=1.0) for _ in range(4)]
-    failed = next(demo for demo, solved, _ in made if demo is not None and not solved)  # an untrained net fails
-    assert failed.failed and failed.failed_mask().all()
-    np.testing.assert_array_equal(tick_weights(failed, config), np.full(failed.labels.shape, 3.0))
-    expert, _, _ = make_demo(net, config, rng, 3, dagger_share=0.0)
-    assert not expert.failed and not expert.failed_mask().any()
 
 
 class Scripted:
@@ -293,7 +165,8 @@ def test_the_head_on_order_is_kept_after_the_block_with_rule_memory(memory):
     # (longest distance first: agent 1, 3 cells to go) would now let agent 1 go first.
     inst = corridor_head_on()
     script = Scripted([[4, 3], [4, 3]])
-    demo, _, _ = dagger_demo(script, inst, np.random.default_rng(0), max_steps=12, resolve_blocks=2, rule_memory=memory)
+    settings = DaggerSettings(max_steps=12, head_on_rule=True, rule_memory=memory)
+    demo, _, _ = dagger_demo(script, inst, np.random.default_rng(0), settings)
     after_block, after_staying = demo.labels[2], demo.labels[3]
     assert after_block.tolist() == [4, 2]  # the rule: 0 goes on right, 1 steps down into the lane
     if memory:
@@ -302,66 +175,16 @@ def test_the_head_on_order_is_kept_after_the_block_with_rule_memory(memory):
         assert after_staying[1] == 3 and after_staying[0] != 4  # the default order: 1 goes first
 
 
-@pytest.mark.parametrize("keep_order", [False, True])
-def test_a_remembered_pair_keeps_its_order_at_a_later_block_only_under_rule_3(keep_order):
+def test_a_remembered_pair_takes_the_order_of_its_latest_block():
     # tick 3: 0 pushed down into 1, so 0 goes first. Tick 5: they meet again round a corner, now
-    # 1 pushes down: rule 2 hands 1 the way, rule 3 keeps 0 first (and remembers it longer).
-    memory = remember_head_on({}, [(0, 1)], 3, 16, keep_order)
+    # 1 pushes down: the rule hands 1 the way, and the memory follows.
+    memory = remember_head_on({}, [(0, 1)], 3, 16)
     assert memory == {(0, 1): 19}
-    memory = remember_head_on(memory, [(1, 0)], 5, 16, keep_order)
-    assert memory == ({(0, 1): 21} if keep_order else {(1, 0): 21})
+    memory = remember_head_on(memory, [(1, 0)], 5, 16)
+    assert memory == {(1, 0): 21}
     # once forgotten, the rule decides again; other pairs are untouched
-    memory = remember_head_on({(0, 1): 8, (2, 3): 30}, [(1, 0)], 8, 16, keep_order)
+    memory = remember_head_on({(0, 1): 8, (2, 3): 30}, [(1, 0)], 8, 16)
     assert memory == {(1, 0): 24, (2, 3): 30}
-
-
-@pytest.mark.parametrize("rule", [2, 3])
-def test_rule_3_labels_a_single_block_as_rule_2_does(rule):
-    inst = corridor_head_on()
-    demo, _, _ = dagger_demo(
-        Scripted([[4, 3], [4, 3]]), inst, np.random.default_rng(0), max_steps=12, resolve_blocks=rule, rule_memory=4
-    )
-    assert demo.labels[2].tolist() == [4, 2] and demo.labels[3].tolist() == [4, 2]
-
-
-def detour_instance():
-    # one agent at (1, 1), goal (1, 5) in an open 3 x 7 grid: four moves right
-    return make_instance(np.zeros((3, 7), dtype=np.uint8), [[1, 1]], [[1, 5]], "open")
-
-
-@pytest.mark.parametrize("keep", [False, True])
-def test_a_detour_and_waiting_are_corrected_when_free_moves_are_kept(keep):
-    # up first is a detour of 2 (up, then down again later); then it stays, each tick 1 more
-    demo, _, _ = dagger_demo(Scripted([[1]]), detour_instance(), np.random.default_rng(0), keep_free_moves=keep)
-    assert (demo.labels[:, 0] > 0).all()  # never told to stay
-    assert demo.labels[0, 0] == 4
-    assert (demo.tolerated is not None) == keep
-    assert not demo.tolerated_mask().any()
-
-
-def test_an_equally_short_move_is_kept_and_a_refused_push_is_corrected():
-    # agent 0 at (1, 1) to (2, 3): down first and right first are equally short. Agent 1 parks on (0, 1).
-    inst = make_instance(np.zeros((3, 7), dtype=np.uint8), [[1, 1], [0, 1]], [[2, 3], [0, 1]], "open")
-    planned, _, _ = dagger_demo(Scripted([]), inst, np.random.default_rng(0), max_steps=8)
-    other = {2: 4, 4: 2}[int(planned.labels[0, 0])]
-    demo, _, _ = dagger_demo(Scripted([[other, 0]]), inst, np.random.default_rng(0), keep_free_moves=True)
-    assert demo.labels[0].tolist() == [other, 0] and demo.tolerated[0].all()
-    # agent 0 pushes up into agent 1, is refused and loses a tick: corrected
-    demo, _, _ = dagger_demo(Scripted([[1, 0]]), inst, np.random.default_rng(0), keep_free_moves=True)
-    assert demo.blocked[1, 0] and demo.labels[0].tolist() == planned.labels[0].tolist()
-    assert not demo.tolerated[0].any()
-
-
-def test_with_repaired_plans_an_agent_that_follows_its_labels_keeps_its_plan():
-    # agent 0 crosses an open 4 x 7 grid (many equally short paths) and obeys; agent 1 should go
-    # right along row 3 and stands still instead, so every tick is replanned
-    inst = make_instance(np.zeros((4, 7), dtype=np.uint8), [[0, 1], [3, 0]], [[2, 5], [3, 3]], "open")
-    planned = plan(inst.grid, inst.starts, inst.goals).actions[:, 0]
-    script = Scripted([[int(a), 0] for a in planned])
-    demo, solved, _ = dagger_demo(script, inst, np.random.default_rng(0), max_steps=8, repair_plans=True)
-    assert demo.labels[:6, 0].tolist() == planned.tolist()
-    assert (demo.labels[:6, 1] == 4).all()  # agent 1 is always told to get going
-    assert not solved
 
 
 @pytest.mark.parametrize(
@@ -380,31 +203,11 @@ def test_dagger_marks_an_agent_that_moved_back_onto_a_recent_cell(moves, marked)
     grid = np.zeros((3, 7), dtype=np.uint8)
     inst = make_instance(grid, [[1, 1], [0, 6]], [[1, 5], [0, 6]], "open")
     script = Scripted([[m, 0] for m in moves])
-    demo, _, _ = dagger_demo(script, inst, np.random.default_rng(0), max_steps=5)
+    demo, _, _ = dagger_demo(script, inst, np.random.default_rng(0), DaggerSettings(max_steps=5))
     assert demo.returned[:, 0].tolist() == marked
     assert not demo.returned[:, 1].any()
     assert not demo.blocked.any()
     assert not expert_demo(inst, np.random.default_rng(0)).returned_mask().any()
-
-
-@pytest.mark.parametrize(
-    ("moves", "cycle_ticks", "steps"),
-    [
-        ([4, 3] * 20, 4, 5),  # a swing between cols 1 and 2: positions repeat with period 2 from tick 2 on
-        ([4, 3] * 20, 0, 30),  # without the cut it swings to the tick limit
-        ([4, 4, 0], 4, 6),  # two steps, then standing still: period 1 from tick 2 on
-        ([4, 4, 4, 4], 2, 4),  # walks onto its goal: no cycle, solved
-    ],
-)
-def test_dagger_rollout_ends_once_the_joint_positions_cycle(moves, cycle_ticks, steps):
-    grid = np.zeros((3, 7), dtype=np.uint8)
-    inst = make_instance(grid, [[1, 1], [0, 6]], [[1, 5], [0, 6]], "open")
-    demo, solved, ran = dagger_demo(
-        Scripted([[m, 0] for m in moves]), inst, np.random.default_rng(0), max_steps=30, cycle_ticks=cycle_ticks
-    )
-    assert ran == steps and demo.length == steps
-    assert solved == (moves == [4, 4, 4, 4])
-    assert (demo.labels[:, 0] != NO_LABEL).all()  # the cycle's own states keep their labels
 
 
 def per_tick_cross_entropy(net, demo):
@@ -457,182 +260,6 @@ def plan_positions(inst, demo):
     return inst.starts[None] + np.concatenate([np.zeros_like(moves[:1]), np.cumsum(moves, axis=0)[:-1]])
 
 
-def test_wait_and_step_aside_masks_follow_the_goal_and_the_label():
-    rng = np.random.default_rng(5)
-    on_goal = np.zeros(1, dtype=bool)
-    while not on_goal.any():  # until some agent arrives before the others
-        inst = InstanceSampler(sizes=(10,), size_weights=(1,)).sample(rng, 6)
-        demo = expert_demo(inst, rng)
-        if demo is None:
-            continue
-        pos = plan_positions(inst, demo)
-        on_goal = (pos == inst.goals[None]).all(axis=2)
-    np.testing.assert_array_equal(demo.step_aside_mask(), on_goal & (demo.labels > 0))
-    demo.labels[:] = 0
-    np.testing.assert_array_equal(demo.wait_mask(), ~on_goal)
-    assert not demo.step_aside_mask().any()
-    demo.labels[:] = 3
-    np.testing.assert_array_equal(demo.step_aside_mask(), on_goal)
-
-
-def test_marked_ticks_are_weighted_and_counted(tmp_path):
-    torch.manual_seed(0)
-    config = ImitationConfig(
-        run_dir=str(tmp_path),
-        wait_weight=4.0,
-        returned_weight=2.0,
-        step_aside_weight=3.0,
-        differed_weight=5.0,
-        step_per_batch=1,
-        **TINY,
-    )
-    net = Trainer(config).net
-    demo = held_out(1)[0]
-    demo.labels[: demo.length - 1 : 2, 0] = 0  # agent 0 told to wait at every other tick before its goal
-    demo.returned = np.zeros(demo.labels.shape, dtype=bool)
-    demo.returned[::4, 0] = True
-    t, i = np.argwhere(~demo.off_goal())[0]
-    demo.labels[t, i] = 2  # an agent on its goal told to make way
-    waits = demo.wait_mask()
-    assert waits[:, 0].sum() > 0 and (waits & demo.returned).any()
-    ce = per_tick_cross_entropy(net, demo)
-    w = np.ones(demo.labels.shape)
-    w[demo.returned] = 2.0
-    w[waits] = 4.0
-    w[demo.step_aside_mask()] = 3.0
-    assert demo.step_aside_mask().any()
-    demo.chosen = demo.labels.copy()
-    demo.chosen[1, :] = (demo.labels[1, :] + 1) % 5  # tick 1: every agent chose otherwise
-    w[1, :] = np.maximum(w[1, :], 5.0)
-    stats = train_batch(net, torch.optim.SGD(net.parameters(), lr=0.0), [demo], config)
-    assert stats["ce"] == pytest.approx(float((ce * w).sum() / w.sum()), rel=1e-4)
-    assert stats["wait_count"] == int(waits.sum())
-    assert stats["step_aside_count"] == int(demo.step_aside_mask().sum())
-    assert stats["differed_count"] == demo.num_agents
-
-
-def test_detour_ticks_are_the_planners_moves_that_give_way_and_are_weighted(tmp_path):
-    rng = np.random.default_rng(0)
-    assert not expert_demo(detour_instance(), rng).detour_mask().any()  # alone: every move shortens the way
-    inst = corridor_head_on()
-    demo = expert_demo(inst, rng)
-    detour = demo.detour_mask()
-    assert detour.any()
-    dist = bfs_distances(inst.grid, inst.goals)
-    moves = ACTION_DELTAS[demo.labels]
-    pos = plan_positions(inst, demo)
-    for t, i in np.argwhere(demo.labels > 0):
-        before, after = dist[i][tuple(pos[t, i])], dist[i][tuple(pos[t, i] + moves[t, i])]
-        assert detour[t, i] == (after >= before)
-    torch.manual_seed(0)
-    config = ImitationConfig(run_dir=str(tmp_path), detour_weight=6.0, step_per_batch=1, **TINY)
-    net = Trainer(config).net
-    w = np.where(detour, 6.0, 1.0)
-    stats = train_batch(net, torch.optim.SGD(net.parameters(), lr=0.0), [demo], config)
-    assert stats["ce"] == pytest.approx(float((per_tick_cross_entropy(net, demo) * w).sum() / w.sum()), rel=1e-4)
-    assert stats["detour_count"] == int(detour.sum())
-    demo.labels[:] = 0
-    assert not demo.detour_mask().any()  # waiting is not a detour
-
-
-def test_communication_dropout_leaves_messages_out_of_the_training_rounds(tmp_path):
-    demo = held_out(1)[0]
-    ce = {}
-    for p in (0.0, 0.5, 1 - 1e-9):  # the last keeps no message: float32 uniforms stay below 1 - 2**-24
-        torch.manual_seed(0)
-        config = ImitationConfig(run_dir=str(tmp_path / str(p)), comm_dropout=p, step_per_batch=1, **TINY)
-        net = Trainer(config).net
-        ce[p] = train_batch(net, torch.optim.SGD(net.parameters(), lr=0.0), [demo], config)["ce"]
-    alone = dataclasses.replace(demo, comm=np.repeat(np.eye(demo.num_agents, dtype=bool)[None], demo.length, axis=0))
-    assert demo.comm.sum() > alone.comm.sum()  # the agents of the demo do talk
-    assert ce[1 - 1e-9] == pytest.approx(float(per_tick_cross_entropy(net, alone).mean()), rel=1e-4)
-    assert ce[0.5] != pytest.approx(ce[0.0], rel=1e-6)
-    with pytest.raises(ConfigError, match="comm_dropout"):
-        ImitationConfig(run_dir=str(tmp_path), comm_dropout=1.0)
-
-
-def test_the_push_again_term_names_the_blocked_move_and_only_where_the_label_is_another(tmp_path):
-    demo, _, _ = dagger_demo(HeuristicPusher(), corridor_head_on(), np.random.default_rng(0), max_steps=6)
-    again = demo.pushed_again()
-    before = np.concatenate([np.full((1, 2), NO_LABEL), demo.chosen[:-1]])
-    expected = demo.blocked & (demo.labels != before)
-    assert expected.any()
-    np.testing.assert_array_equal(again != NO_LABEL, expected)
-    np.testing.assert_array_equal(again[expected], before[expected])
-    assert (expert_demo(corridor_head_on(), np.random.default_rng(0)).pushed_again() == NO_LABEL).all()
-    grads, stats = {}, {}
-    for weight in (0.0, 2.0, 4.0):
-        torch.manual_seed(0)
-        config = ImitationConfig(
-            run_dir=str(tmp_path / str(weight)), push_again_weight=weight, dagger_epsilon=0.0, step_per_batch=1, **TINY
-        )
-        net = Trainer(config).net
-        stats[weight] = train_batch(net, torch.optim.SGD(net.parameters(), lr=0.0), [demo], config)
-        grads[weight] = torch.cat([p.grad.flatten() for p in net.parameters()])
-    h, hits = net.initial_hidden(2), 0
-    with torch.no_grad():
-        for t in range(demo.length):
-            q, h = net(torch.from_numpy(demo.obs[t].astype(np.float32)), h, torch.from_numpy(demo.comm[t]))
-            hits += int(((q.argmax(-1).numpy() == again[t]) & expected[t]).sum())
-    assert stats[4.0]["push_count"] == int(expected.sum()) and stats[4.0]["push_again"] == hits
-    assert stats[2.0]["ce"] == pytest.approx(stats[0.0]["ce"])  # an extra term, not a reweighting
-    extra = grads[2.0] - grads[0.0]
-    assert extra.abs().max() > 1e-6
-    torch.testing.assert_close(grads[4.0] - grads[0.0], 2 * extra, rtol=1e-3, atol=1e-6)
-    with pytest.raises(ConfigError, match="dagger_epsilon"):
-        ImitationConfig(run_dir=str(tmp_path), push_again_weight=1.0, dagger_epsilon=0.1)
-
-
-def test_the_blocked_memory_head_learns_the_refused_move_and_stays_out_of_the_shipped_weights(tmp_path):
-    demo, _, _ = dagger_demo(HeuristicPusher(), corridor_head_on(), np.random.default_rng(0), max_steps=6)
-    moved = demo.blocked_move()
-    before = np.concatenate([np.zeros((1, 2), dtype=np.int64), demo.chosen[:-1]])
-    np.testing.assert_array_equal(moved, np.where(demo.blocked, before, 0))
-    assert (moved > 0).any() and (moved == 0).any()
-    assert (expert_demo(corridor_head_on(), np.random.default_rng(0)).blocked_move() == NO_LABEL).all()
-    grads, stats = {}, {}
-    for weight in (0.0, 1.0):
-        torch.manual_seed(0)
-        config = ImitationConfig(
-            run_dir=str(tmp_path / str(weight)),
-            blocked_memory_weight=weight,
-            dagger_epsilon=0.0,
-            step_per_batch=1,
-            **TINY,
-        )
-        trainer = Trainer(config)
-        assert (trainer.memory is None) == (weight == 0)
-        stats[weight] = train_batch(
-            trainer.net, torch.optim.SGD(trainer.net.parameters(), lr=0.0), [demo], config, trainer.memory
-        )
-        grads[weight] = torch.cat([p.grad.flatten() for p in trainer.net.parameters()])
-    assert stats[1.0]["ce"] == pytest.approx(stats[0.0]["ce"])  # an extra term, not a reweighting
-    assert (grads[1.0] - grads[0.0]).abs().max() > 1e-6  # it reaches the encoder and the GRU
-    assert stats[1.0]["memory_pos_count"] == int((moved > 0).sum())
-    assert stats[1.0]["memory_neg_count"] == int((moved == 0).sum())
-    config = ImitationConfig(
-        run_dir=str(tmp_path / "learn"),
-        blocked_memory_weight=1.0,
-        dagger_epsilon=0.0,
-        step_per_batch=1,
-        **{**TINY, "lr": 1e-2},
-    )
-    trainer = Trainer(config)
-    for _ in range(80):
-        last = train_batch(trainer.net, trainer.opt, [demo], config, trainer.memory)
-    assert last["memory_pos_correct"] == last["memory_pos_count"]
-    assert last["memory_neg_correct"] == last["memory_neg_count"]
-    trainer.save(trainer.latest_path)
-    resumed = Trainer(config, resume=True)
-    for k, v in trainer.memory[0].state_dict().items():
-        assert torch.equal(v, resumed.memory[0].state_dict()[k]), k
-    assert resumed.memory[1].state_dict()["state"][0]["step"] == trainer.memory[1].state_dict()["state"][0]["step"]
-    snap = load_checkpoint(trainer.snapshot())
-    assert snap.net.state_dict().keys() == trainer.net.state_dict().keys()
-    with pytest.raises(ConfigError, match="dagger_epsilon"):
-        ImitationConfig(run_dir=str(tmp_path), blocked_memory_weight=1.0, dagger_epsilon=0.1)
-
-
 def test_bf16_autocast_gives_the_float32_loss_and_gradient_and_float32_weights(tmp_path):
     demos = held_out(count=4)
     stats, grads = {}, {}
@@ -654,9 +281,9 @@ def test_bf16_autocast_gives_the_float32_loss_and_gradient_and_float32_weights(t
 
 
 def test_the_trainer_warns_when_bf16_would_be_emulated(tmp_path, monkeypatch, capsys):
-    from dhc_ros.training import learner
+    from dhc_ros.training import device
 
-    monkeypatch.setattr(learner, "cpu_has_bfloat16", lambda: False)
+    monkeypatch.setattr(device, "cpu_has_bfloat16", lambda: False)
     Trainer(ImitationConfig(run_dir=str(tmp_path / "bf16"), bf16_autocast=1, **TINY))
     assert "no bfloat16 units" in capsys.readouterr().err
     Trainer(ImitationConfig(run_dir=str(tmp_path / "fp32"), **TINY))
@@ -721,7 +348,7 @@ def test_init_from_a_shipped_checkpoint(tmp_path):
         assert torch.equal(a, b)
 
 
-def test_snapshots_are_kept_and_average(tmp_path):
+def test_snapshots_are_kept(tmp_path):
     run = tmp_path / "run"
     trainer = Trainer(ImitationConfig(run_dir=str(run), max_updates=4, snapshot_seconds=1e-9, **TINY))
     trainer.run(eval_sets={})
@@ -732,55 +359,6 @@ def test_snapshots_are_kept_and_average(tmp_path):
     assert updates[-1] == final
     paths = [str(run / "snapshots" / n) for n in names]
     assert load_checkpoint(paths[-1]).metadata["updates"] == final
-    out = tmp_path / "mean.pt"
-    assert average_main(["--out", str(out), *paths]) == 0
-    assert load_checkpoint(out).metadata["updates"] == final
-
-
-def test_agents_min_leaves_out_the_small_teams_where_the_map_has_room():
-    rng = np.random.default_rng(0)
-    big = InstanceSampler(sizes=(40,), size_weights=(1,), min_agents=12)
-    counts = [big.sample(rng, 20).num_agents for _ in range(30)]
-    assert min(counts) >= 12 and max(counts) <= 20
-    small = InstanceSampler(sizes=(10,), size_weights=(1,), min_agents=12)  # room for 8 at most
-    assert all(small.sample(rng, 20).num_agents == 8 for _ in range(5))
-    assert ImitationConfig(agents_min=12).instance_sampler().min_agents == 12
-    with pytest.raises(ValueError, match="agents_min"):
-        ImitationConfig(agents_min=0)
-
-
-def test_the_weight_average_follows_polyak_averaging(tmp_path):
-    trainer = Trainer(ImitationConfig(run_dir=str(tmp_path), ema_decay=0.5, **TINY))
-    start = {k: v.clone() for k, v in trainer.net.state_dict().items()}
-    assert all(torch.equal(a, start[k]) for k, a in trainer.ema.state_dict().items()), "starts at the weights"
-    with torch.no_grad():
-        for p in trainer.net.parameters():
-            p.add_(1.0)
-    trainer.update_ema(1)  # halfway to the new weights
-    trainer.update_ema(2)  # two steps at once: 1 - 0.5**2 of the rest of the way
-    for k, e in trainer.ema.state_dict().items():
-        if e.is_floating_point() and k in dict(trainer.net.named_parameters()):
-            torch.testing.assert_close(e, start[k] + 0.5 + 0.75 * 0.5)
-    with pytest.raises(ValueError, match="ema_decay must be in"):
-        ImitationConfig(run_dir=str(tmp_path), ema_decay=1.0)
-
-
-def test_snapshots_hold_the_weight_average_and_a_resume_restores_it(tmp_path):
-    run = tmp_path / "run"
-    config = ImitationConfig(run_dir=str(run), max_updates=6, snapshot_seconds=1e-9, ema_decay=0.9, **TINY)
-    trainer = Trainer(config)
-    trainer.run(eval_sets={})
-    last = sorted(os.listdir(run / "snapshots"))[-1]
-    snap = load_checkpoint(run / "snapshots" / last)
-    assert snap.metadata["weights"] == "exponential moving average, decay 0.9"
-    assert "weights" not in load_checkpoint(run / "latest.pt").metadata, "latest.pt's main weights are the trained ones"
-    ema, net = trainer.ema.state_dict(), trainer.net.state_dict()
-    assert all(torch.equal(v, ema[k]) for k, v in snap.net.state_dict().items())
-    assert not all(torch.equal(v, net[k]) for k, v in snap.net.state_dict().items()), "not the trained weights"
-    again, _ = parse_args(["--resume", str(run)])
-    resumed = Trainer(again, resume=True)
-    assert all(torch.equal(v, ema[k]) for k, v in resumed.ema.state_dict().items())
-    assert all(torch.equal(v, net[k]) for k, v in resumed.net.state_dict().items())
 
 
 def test_ray_workers_make_the_demonstrations(tmp_path):
@@ -792,7 +370,7 @@ def test_ray_workers_make_the_demonstrations(tmp_path):
     assert trainer.counters["update"] >= 25
     assert trainer.counters["episodes"] > 0 and trainer.generated > 0
     assert trainer.dagger_results, "no DAgger rollout came back from the worker"
-    assert not trainer.workers and not trainer.pending  # actors gone with the run
+    assert trainer.pool is None  # actors gone with the run
     import ray
 
     assert not ray.is_initialized()
@@ -815,7 +393,7 @@ def test_sigterm_while_waiting_for_a_worker_saves_and_returns(tmp_path):
 
 def test_validation_instances_are_generated_not_the_test_sets(tmp_path):
     config = ImitationConfig(run_dir=str(tmp_path), eval_sets="4,8", eval_instances=3)
-    a, b = load_eval_sets(config), load_eval_sets(config)
+    a, b = validation_sets(config), validation_sets(config)
     assert sorted(a) == [4, 8] and all(len(v) == 3 for v in a.values())
     assert all(inst.num_agents == n and inst.grid.shape == (40, 40) for n, v in a.items() for inst in v)
     assert all((x.starts == y.starts).all() and (x.grid == y.grid).all() for x, y in zip(a[8], b[8], strict=True))
@@ -828,7 +406,7 @@ def test_a_best_score_is_not_compared_across_evaluation_sets(tmp_path):
     first.save(first.latest_path)
     again, _ = parse_args(["--resume", str(tmp_path / "a")])
     assert Trainer(again, resume=True).counters["best_score"] == 0.5
-    other, _ = parse_args(["--resume", str(tmp_path / "a"), "--eval-dir", "/some/test/sets"])
+    other, _ = parse_args(["--resume", str(tmp_path / "a"), "--eval-seed", "7"])
     trainer = Trainer(other, resume=True)
     assert trainer.counters["best_score"] == -1.0 and trainer.best_figures == {}
 
@@ -874,24 +452,22 @@ def test_config_file_then_flags(tmp_path, capsys):
 
 def test_shipped_imitation_configs_parse():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    for name in (
-        "imitation_cpu.yaml",
-        "imitation_gpu.yaml",
-        "imitation_local.yaml",
-        "imitation_local_scratch.yaml",
-        "imitation_local_dagger.yaml",
-    ):
+    for name in ("imitation_cpu.yaml", "imitation_gpu.yaml"):
         config, _ = parse_args(["--config", os.path.join(root, "config", name)])
-        assert config.workers >= 1 and config.eval_dir == "", name
+        assert config.workers >= 1, name
 
 
 def test_an_unknown_block_rule_is_refused_by_name(capsys):
     with pytest.raises(SystemExit):
-        parse_args(["--dagger-resolve-blocks", "4"])
-    assert "dagger_resolve_blocks must be 0, 1, 2 or 3, got 4" in capsys.readouterr().err
+        parse_args(["--dagger-resolve-blocks", "1"])
+    assert "dagger_resolve_blocks must be 0 or 2, got 1" in capsys.readouterr().err
+
+
+def test_a_run_folder_with_a_removed_field_is_refused_by_name(tmp_path, capsys):
+    run = tmp_path / "old"
+    Trainer(ImitationConfig(run_dir=str(run), **TINY))
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, "ema_decay": 0.0}))
     with pytest.raises(SystemExit):
-        parse_args(["--dagger-keep-free-moves", "2"])
-    assert "dagger_keep_free_moves must be 0 or 1, got 2" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        parse_args(["--dagger-repair-plans", "-1"])
-    assert "dagger_repair_plans must be 0 or 1, got -1" in capsys.readouterr().err
+        parse_args(["--resume", str(run)])
+    assert "unknown field 'ema_decay'" in capsys.readouterr().err

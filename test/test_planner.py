@@ -4,18 +4,14 @@ reach every goal, and match the BFS lower bound where nothing interferes."""
 import numpy as np
 import pytest
 
-from dhc_ros.training.planner import (
-    Plan,
+from dhc_ros.training.imitation.planner import (
     PlannerConfig,
     blocked_pairs,
     head_on_precedence,
-    moves_between,
     plan,
     plan_head_on_rule,
-    plan_repair,
     plan_resolving,
     precedence_order,
-    priority_order,
 )
 from sim_world.collisions import tick
 from sim_world.instances import make_instance, random_instance
@@ -163,98 +159,13 @@ def test_precedence_moves_the_first_agent_before_the_second_and_nothing_else():
     assert head_on_precedence([(2, 3), (3, 2)], actions) == [(3, 2)]
 
 
-def test_cell_priority_puts_upper_left_agents_first_and_agents_on_their_goals_last():
-    grid = np.zeros((6, 6), dtype=np.uint8)
-    starts = np.array([[3, 1], [0, 5], [3, 0], [1, 1]])
-    goals = np.array([[5, 5], [0, 5], [0, 0], [5, 0]])  # agent 1 is on its goal
-    dist = bfs_distances(grid, goals)
-    assert priority_order(dist, starts, "cell") == [3, 2, 0, 1]
-    assert priority_order(dist, starts, "distance") == [0, 3, 2, 1]
-    assert precedence_order(dist, starts, [(0, 3)], "cell") == [0, 2, 3, 1]
-
-
 def test_the_first_agent_of_the_priority_order_crosses_first():
     # agent 0 crosses the room left to right, agent 1 top to bottom; both reach the centre at tick 1
     grid = np.zeros((3, 3), dtype=np.uint8)
     inst = make_instance(grid, [[1, 0], [0, 1]], [[1, 2], [2, 1]], "cross")
     by_index = plan(inst.grid, inst.starts, inst.goals, PlannerConfig())  # equal distances: index order
-    by_cell = plan(inst.grid, inst.starts, inst.goals, PlannerConfig(priority="cell"))  # agent 1 is higher up
+    flipped = plan(inst.grid, inst.starts, inst.goals, PlannerConfig(), order=[1, 0])
     assert by_index.arrivals().tolist() == [2, 3]
-    assert by_cell.arrivals().tolist() == [3, 2]
-    for sol in (by_index, by_cell):
+    assert flipped.arrivals().tolist() == [3, 2]
+    for sol in (by_index, flipped):
         np.testing.assert_array_equal(execute(inst, sol.actions)[-1], inst.goals)
-
-
-def test_an_unknown_priority_is_refused():
-    with pytest.raises(ValueError, match="priority must be one of"):
-        PlannerConfig(priority="random")
-
-
-def swings_and_waits(sol):
-    """Off-goal A-B-A moves and off-goal waits in a plan."""
-    pos, goals = sol.positions, sol.positions[-1]
-    waits = int(((sol.actions == 0) & ~(pos[:-1] == goals).all(-1)).sum())
-    swings = sum(
-        int(((pos[t] == pos[t - 2]).all(-1) & ~(pos[t] == pos[t - 1]).all(-1) & ~(pos[t] == goals).all(-1)).sum())
-        for t in range(2, len(pos))
-    )
-    return swings, waits
-
-
-def test_fewest_moves_waits_where_plain_a_star_swings():
-    totals = {False: [0, 0], True: [0, 0]}
-    for seed in range(8):
-        inst = random_instance(np.random.default_rng([5, 16, seed]), 40, 16, 0.3)
-        sols = {fm: plan(inst.grid, inst.starts, inst.goals, PlannerConfig(fewest_moves=fm), rng=seed) for fm in totals}
-        for fm, sol in sols.items():
-            assert (execute(inst, sol.actions)[-1] == inst.goals).all()
-            totals[fm] = [a + b for a, b in zip(totals[fm], swings_and_waits(sol), strict=True)]
-        # the same arrival times: only ties between equally early paths are broken differently
-        assert sols[True].makespan == sols[False].makespan
-    (swings_plain, waits_plain), (swings_fewest, waits_fewest) = totals[False], totals[True]
-    assert swings_fewest < swings_plain / 2 and waits_fewest > 2 * waits_plain
-
-
-@pytest.mark.parametrize("seed", range(8))
-def test_a_repaired_plan_keeps_the_agents_on_the_plan_and_is_collision_free(seed):
-    rng = np.random.default_rng(seed)
-    inst = random_instance(rng, 15, 10, 0.2)
-    sol = plan(inst.grid, inst.starts, inst.goals, rng=seed)
-    # two ticks of the plan, except that agents 0 and 1 stand still (others may bump into them)
-    pos = inst.starts
-    for t in range(2):
-        act = sol.actions[t].copy()
-        act[:2] = 0
-        pos = tick(inst.grid, pos, act, inst.goals).positions
-    repaired = plan_repair(inst.grid, pos, inst.goals, sol, 2, rng=seed)
-    assert repaired is not None
-    moved = make_instance(inst.grid, pos, inst.goals, "repaired")
-    trace = execute(moved, repaired.actions)
-    np.testing.assert_array_equal(trace[-1], inst.goals)
-    on_plan = (sol.positions[2] == pos).all(1)
-    for i in np.flatnonzero(on_plan):  # the kept agents move on exactly as planned
-        rest = sol.positions[2:, i]
-        np.testing.assert_array_equal(trace[: len(rest), i], rest)
-        np.testing.assert_array_equal(trace[len(rest) :, i], np.broadcast_to(rest[-1], trace[len(rest) :, i].shape))
-
-
-def test_repair_needs_agents_both_on_and_off_the_plan():
-    inst = make_instance(np.zeros((3, 7), dtype=np.uint8), [[1, 1], [0, 1]], [[2, 3], [0, 5]], "open")
-    sol = plan(inst.grid, inst.starts, inst.goals)
-    assert plan_repair(inst.grid, sol.positions[1], inst.goals, sol, 1) is None  # all on the plan
-    assert plan_repair(inst.grid, inst.starts, inst.goals, sol, 1) is None  # none of them
-
-
-def test_repair_keeps_a_path_that_a_full_replan_would_change():
-    # agent 0 goes (0, 0) -> (2, 2) down first, one of six equally short paths; A* from scratch
-    # goes right first. Agent 1 was to go right along row 2 from (2, 4) and stood still instead.
-    inst = make_instance(np.zeros((3, 7), dtype=np.uint8), [[0, 0], [2, 4]], [[2, 2], [2, 6]], "open")
-    path0 = [[0, 0], [1, 0], [2, 0], [2, 1], [2, 2]]
-    path1 = [[2, 4], [2, 5], [2, 6], [2, 6], [2, 6]]
-    positions = np.array([path0, path1]).transpose(1, 0, 2)
-    previous = Plan(positions, moves_between(positions[:-1], positions[1:]), 0)
-    now = np.array([[1, 0], [2, 4]])
-    assert plan(inst.grid, now, inst.goals).actions[0, 0] == 4  # right first
-    repaired = plan_repair(inst.grid, now, inst.goals, previous, 1)
-    np.testing.assert_array_equal(repaired.positions[:4, 0], path0[1:])
-    assert repaired.actions[:2, 1].tolist() == [4, 4]

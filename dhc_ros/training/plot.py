@@ -141,7 +141,7 @@ def plot_run(run_dir: str, out_dir: str | None = None, x_axis: str = "learner_st
     return paths
 
 
-def plot_imitation(cols, x, figure, draw, save, title) -> list[str]:
+def plot_imitation(cols, x, figure, draw, save, title) -> list[str]:  # noqa: PLR0913, PLR0917 - plot_run's helpers, passed in
     from matplotlib import pyplot as plt
 
     counts = sorted(int(c.removeprefix("val_success_")) for c in cols if c.startswith("val_success_"))
@@ -164,17 +164,7 @@ def plot_imitation(cols, x, figure, draw, save, title) -> list[str]:
                 ("argmax Q = planner", cols.get("accuracy", [])),
                 ("same, right after a push into an agent", cols.get("blocked_accuracy", [])),
                 ("same, just back on a cell it recently left", cols.get("returned_accuracy", [])),
-                ("same, told to wait off its goal", cols.get("wait_accuracy", [])),
-                ("same, told to leave its goal", cols.get("step_aside_accuracy", [])),
-                ("same, told to give way (a move that does not shorten its way)", cols.get("detour_accuracy", [])),
                 ("same, where the rollout's policy chose otherwise", cols.get("differed_accuracy", [])),
-                ("argmax Q = a rescue's action", cols.get("rescued_accuracy", [])),
-                ("same, labelled with the rollout's own move", cols.get("tolerated_accuracy", [])),
-                ("same, in a DAgger rollout that failed", cols.get("failed_accuracy", [])),
-                ("blocked, told otherwise, would push the same way again", cols.get("pushed_again", [])),
-                ("memory head names the refused move", cols.get("memory_recall", [])),
-                ("memory head says not blocked, where it was not", cols.get("memory_specificity", [])),
-                ("searched failed rollouts with a rescue", cols.get("rescue_found", [])),
                 ("DAgger rollouts solved", cols.get("dagger_success", [])),
             ],
             "share",

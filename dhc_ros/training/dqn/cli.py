@@ -236,7 +236,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ main loop
 
-    def run(self) -> dict:
+    def run(self) -> dict:  # noqa: PLR0915 - the coordinator's loop, read top to bottom like CleanRL's
         """Train until `total_learner_steps` (or `max_wall_hours`); returns the counters."""
         import ray
 

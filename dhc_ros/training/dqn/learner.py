@@ -47,7 +47,7 @@ def comm_masks(neighbours: torch.Tensor, agent_valid: torch.Tensor) -> torch.Ten
     return mask | (eye & agent_valid[:, None, :, None])
 
 
-def td_targets(
+def td_targets(  # noqa: PLR0913, PLR0917 - the tensors of the n-step target, each named as in the formula
     q_online: torch.Tensor,
     q_target: torch.Tensor,
     boot: torch.Tensor,

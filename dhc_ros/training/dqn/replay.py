@@ -111,7 +111,7 @@ class _Stored:
 class SequenceReplay:
     """Fixed-capacity prioritized replay of `seq_len` windows (oldest windows are overwritten)."""
 
-    def __init__(
+    def __init__(  # noqa: PLR0913, PLR0917 - the replay's shapes, one per stored array
         self,
         capacity: int,
         seq_len: int,

@@ -26,7 +26,6 @@ from sim_world.sensing import UNREACHABLE, bfs_distances
 from sim_world.world import STEP_LIMIT
 
 NEVER = 1 << 30
-PRIORITIES = ("distance", "cell")  # first priority orders, see PlannerConfig.priority
 
 
 @dataclasses.dataclass
@@ -64,21 +63,6 @@ class PlannerConfig:
     max_expansions: int = dataclasses.field(
         default=20000, metadata={"help": "A* expansions per agent before it counts as failed"}
     )
-    fewest_moves: bool = dataclasses.field(
-        default=False,
-        metadata={"help": "among paths arriving at the same time, take one with the fewest moves (waits, not detours)"},
-    )
-    priority: str = dataclasses.field(
-        default="distance",
-        metadata={
-            "help": "first priority order: 'distance' (longest distance to the goal first) or 'cell' (agents off "
-            "their goals first, upper rows before lower, then left columns before right; agents on their goals last)"
-        },
-    )
-
-    def __post_init__(self):
-        if self.priority not in PRIORITIES:
-            raise ValueError(f"planner priority must be one of {', '.join(PRIORITIES)}, got {self.priority!r}")
 
 
 class _Grid:
@@ -103,8 +87,8 @@ class _Grid:
 
 @functools.lru_cache(maxsize=8)
 def _grid_of(shape: tuple[int, int], cells: bytes) -> _Grid:
-    # The local expert plans every view of every tick on the same map; building the adjacency
-    # was three quarters of a DAgger worker's time before it was kept. Read-only once built.
+    # A DAgger rollout replans on the same map many times; the adjacency is built once per map.
+    # Read-only once built.
     return _Grid(np.frombuffer(cells, dtype=np.uint8).reshape(shape))
 
 
@@ -136,7 +120,7 @@ class _Reservations:
         self.parked[path[-1]] = len(path) - 1
 
 
-def space_time_astar(
+def space_time_astar(  # noqa: PLR0913, PLR0917 - the planner's inner loop: plain arguments, no lookups
     g: _Grid,
     dist: list[int],
     start: int,
@@ -144,41 +128,25 @@ def space_time_astar(
     res: _Reservations,
     max_steps: int,
     max_expansions: int,
-    fewest_moves: bool = False,
 ) -> list[int] | None:
     """Cells of a shortest conflict-free path from t = 0 until parking on `goal`, or None.
 
-    With `fewest_moves`, among the paths arriving first one with the fewest moves. Why: with the
-    distance heuristic, plain A* reaches a cell nearer the goal before it waits, so when an agent
-    must let another pass, its plan often steps towards the goal and back (a swing) where waiting
-    arrives as early, and a decentralised policy learnt from such plans swings instead of waiting.
-    The cost is then (arrival time, moves), both bounded below by the distance; a node is closed
-    only when popped, so a later path to it with fewer moves replaces the first one. Without it the
-    first path to reach a node keeps it: plain A*.
-    """
+    The first path to reach a (cell, time) node keeps it: plain A* on arrival time."""
     # The agent may only park once nobody planned before it passes its goal any more.
     earliest = res.last_visit.get(goal, -1) + 1
     if dist[start] >= UNREACHABLE:
         return None
     size = g.size
     moves = g.moves
-    # Ties on the arrival bound go to fewer moves, then to the deeper node (lower -t), which
-    # reaches the goal with fewer expansions.
-    open_heap = [(dist[start], dist[start] if fewest_moves else 0, 0, start)]
+    # Ties on the arrival bound go to the deeper node (lower -t), which reaches the goal with
+    # fewer expansions.
+    open_heap = [(dist[start], 0, start)]
     parent: dict[int, int] = {start: -1}  # key t * size + cell
-    # Only with fewest_moves may a node be pushed again; plain A* prunes on `parent` alone, which
-    # keeps its inner loop as cheap as it was.
-    fewest: dict[int, int] = {start: 0}  # key -> fewest moves found so far
-    closed: set[int] = set()
     expansions = 0
     while open_heap:
-        _f, _fm, neg_t, c = heapq.heappop(open_heap)
+        _f, neg_t, c = heapq.heappop(open_heap)
         t = -neg_t
         here = t * size + c
-        if fewest_moves:
-            if here in closed:
-                continue  # a stale entry: this node was reached again with fewer moves
-            closed.add(here)
         if c == goal and t >= earliest:
             path = []
             key = here
@@ -193,28 +161,19 @@ def space_time_astar(
         if nt > max_steps:
             continue
         base = nt * size
-        made = fewest[here] if fewest_moves else 0
         for _a, v in moves[c]:
             key = base + v
-            seen = key in closed if fewest_moves else key in parent
-            if seen or res.blocked(nt, v) or (v != c and res.swap(t, c, v)):
+            if key in parent or res.blocked(nt, v) or (v != c and res.swap(t, c, v)):
                 continue
             d = dist[v]
             if d >= UNREACHABLE or nt + d > max_steps:
                 continue
-            m = 0
-            if fewest_moves:
-                m = made + (v != c)
-                if fewest.get(key, NEVER) <= m:
-                    continue
-                fewest[key] = m
-                m += d
             parent[key] = here
-            heapq.heappush(open_heap, (nt + d, m, -nt, v))
+            heapq.heappush(open_heap, (nt + d, -nt, v))
     return None
 
 
-def plan(
+def plan(  # noqa: PLR0913, PLR0917 - an instance (grid, starts, goals), its settings and rng, two optional precomputations
     grid: np.ndarray,
     starts: np.ndarray,
     goals: np.ndarray,
@@ -222,13 +181,11 @@ def plan(
     rng: np.random.Generator | int | None = 0,
     dist: np.ndarray | None = None,
     order: list[int] | None = None,
-    fixed: dict[int, list[int]] | None = None,
 ) -> Plan | None:
     """Prioritized plan for all agents from `starts`, or None when every order tried failed.
 
     `dist` may pass precomputed `bfs_distances(grid, goals)`; `order` the first priority order
-    (default: longest distance first). `fixed` maps agents to cell paths (flat cells from t = 0
-    until parking) that are kept as they are, ahead of every planned agent.
+    (default: longest distance first).
     """
     config = config or PlannerConfig()
     if not isinstance(rng, np.random.Generator):
@@ -243,21 +200,14 @@ def plan(
     flat = [d.ravel().tolist() for d in np.asarray(dist)]
     s_cells = (starts[:, 0] * g.w + starts[:, 1]).tolist()
     g_cells = (goals[:, 0] * g.w + goals[:, 1]).tolist()
-    fixed = fixed or {}
     if order is None:
-        order = priority_order(np.asarray(dist), starts, config.priority)
-    order = [i for i in order if i not in fixed]
+        order = priority_order(np.asarray(dist), starts)
     for attempt in range(config.restarts):
         res = _Reservations(g.size)
         paths: list[list[int] | None] = [None] * n
-        for i, path in fixed.items():
-            paths[i] = path
-            res.add(path)
         failed = None
         for i in order:
-            path = space_time_astar(
-                g, flat[i], s_cells[i], g_cells[i], res, config.max_steps, config.max_expansions, config.fewest_moves
-            )
+            path = space_time_astar(g, flat[i], s_cells[i], g_cells[i], res, config.max_steps, config.max_expansions)
             if path is None:
                 failed = i
                 break
@@ -271,40 +221,6 @@ def plan(
     return None
 
 
-def plan_repair(
-    grid: np.ndarray,
-    positions: np.ndarray,
-    goals: np.ndarray,
-    previous: Plan,
-    offset: int,
-    config: PlannerConfig | None = None,
-    rng: np.random.Generator | int | None = 0,
-    dist: np.ndarray | None = None,
-    order: list[int] | None = None,
-) -> Plan | None:
-    """A plan from `positions` that keeps the rest of `previous` (from its tick `offset`) for every
-    agent standing where `previous` put it and plans only the others, after them. None when all
-    agents or none stand where it put them (nothing to repair), or when the others find no way
-    around the kept paths.
-
-    Why: a full replan after a few agents left the plan also redecides the agents that followed
-    it, so an agent that just took its label is often told to step back (the labels swing with
-    what the agents around it did, which it cannot see). Repairing keeps each label a
-    continuation of the one before for every agent that obeyed it.
-    """
-    positions = np.asarray(positions, dtype=np.int64).reshape(-1, 2)
-    width = np.asarray(grid).shape[1]
-    t0 = min(offset, previous.makespan)
-    rest = previous.positions[t0:]
-    on_plan = (rest[0] == positions).all(1)
-    if on_plan.all() or not on_plan.any():
-        return None
-    arrivals = previous.arrivals(t0)
-    cells = rest[..., 0] * width + rest[..., 1]  # (T+1, n)
-    fixed = {int(i): cells[: arrivals[i] + 1, i].tolist() for i in np.flatnonzero(on_plan)}
-    return plan(grid, positions, goals, config, rng, dist=dist, order=order, fixed=fixed)
-
-
 def blocked_pairs(positions: np.ndarray, actions: np.ndarray, new_positions: np.ndarray) -> list[tuple[int, int]]:
     """(i, j) for each agent i that stayed although it tried to move into agent j's cell."""
     positions = np.asarray(positions)
@@ -314,7 +230,7 @@ def blocked_pairs(positions: np.ndarray, actions: np.ndarray, new_positions: np.
     return [(i, at[tuple(target[i])]) for i in np.flatnonzero(stayed).tolist() if tuple(target[i]) in at]
 
 
-def plan_resolving(
+def plan_resolving(  # noqa: PLR0913, PLR0917 - plan()'s arguments plus the blocked pairs
     grid: np.ndarray,
     starts: np.ndarray,
     goals: np.ndarray,
@@ -334,7 +250,7 @@ def plan_resolving(
     if dist is None:
         dist = bfs_distances(grid, goals)
     starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
-    base = priority_order(dist, starts, (config or PlannerConfig()).priority)
+    base = priority_order(dist, starts)
     orders = [base]
     for i, j in dict.fromkeys(tuple(sorted(p)) for p in pairs):
         order = list(base)
@@ -349,7 +265,7 @@ def plan_resolving(
     return best
 
 
-def plan_head_on_rule(
+def plan_head_on_rule(  # noqa: PLR0913, PLR0917 - plan()'s arguments plus the pairs, their moves and the rule memory
     grid: np.ndarray,
     starts: np.ndarray,
     goals: np.ndarray,
@@ -372,7 +288,7 @@ def plan_head_on_rule(
     if dist is None:
         dist = bfs_distances(grid, goals)
     starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
-    order = head_on_order(dist, starts, pairs, actions, remembered, (config or PlannerConfig()).priority)
+    order = head_on_order(dist, starts, pairs, actions, remembered)
     sol = plan(grid, starts, goals, config, rng, dist=dist, order=order)
     return sol if sol is not None else plan_resolving(grid, starts, goals, pairs, config, rng, dist)
 
@@ -392,18 +308,15 @@ def head_on_order(
     pairs: list[tuple[int, int]],
     actions: np.ndarray,
     remembered: tuple[tuple[int, int], ...] = (),
-    priority: str = "distance",
 ) -> list[int]:
-    """The priority order of the head-on rule: the `priority` one, with the first of each head-on
-    pair among `pairs` and of each `remembered` (first, second) pair before the second."""
-    return precedence_order(dist, starts, [*head_on_precedence(pairs, actions), *remembered], priority)
+    """The priority order of the head-on rule: longest distance first, with the first of each
+    head-on pair among `pairs` and of each `remembered` (first, second) pair before the second."""
+    return precedence_order(dist, starts, [*head_on_precedence(pairs, actions), *remembered])
 
 
-def precedence_order(
-    dist: np.ndarray, starts: np.ndarray, precedence: list[tuple[int, int]], priority: str = "distance"
-) -> list[int]:
-    """The `priority` order with `first` moved before `second` for each pair."""
-    order = priority_order(dist, starts, priority)
+def precedence_order(dist: np.ndarray, starts: np.ndarray, precedence: list[tuple[int, int]]) -> list[int]:
+    """The longest-distance-first order with `first` moved before `second` for each pair."""
+    order = priority_order(dist, starts)
     for first, second in precedence:
         a, b = order.index(first), order.index(second)
         if a > b:
@@ -411,14 +324,9 @@ def precedence_order(
     return order
 
 
-def priority_order(dist: np.ndarray, starts: np.ndarray, priority: str = "distance") -> list[int]:
-    """The first priority order of the agents at `starts` (see `PlannerConfig.priority`)."""
+def priority_order(dist: np.ndarray, starts: np.ndarray) -> list[int]:
+    """The first priority order of the agents at `starts`: longest distance to the goal first."""
     d0 = [int(dist[i][tuple(starts[i])]) for i in range(len(starts))]
-    if priority == "cell":
-        # Why: two agents that meet both see where the other stands, so who goes first is a function
-        # of what each observes (distance is seen by neither). Agents on their goals go last, as they
-        # do under distance order: given priority, a parked agent walls off a corridor for good.
-        return sorted(range(len(starts)), key=lambda i: (d0[i] == 0, int(starts[i][0]), int(starts[i][1])))
     return sorted(range(len(starts)), key=lambda i: -d0[i])
 
 
