@@ -1,15 +1,11 @@
-"""Speed of dhc-imitate's two hot paths on this machine, each beside its baseline in this process.
+"""Speed of dhc-imitate's optimizer update on this machine, float32 (the baseline) beside bf16.
 
-    .venv/bin/python benchmarks/imitation_speed.py                 # about 2 minutes on one core
+    .venv/bin/python benchmarks/imitation_speed.py                 # about a minute on one core
     .venv/bin/python benchmarks/imitation_speed.py --agents 32 --rounds 3
 
-1. The optimizer's update (`train_batch`, one step per batch) on one batch of real demonstrations
-   (the local expert's own rollouts on generated 40x40 instances), float32 (the baseline) against
-   `bf16_autocast 1`: seconds per update, the batch's cross-entropy under each, and the cosine
-   between the two gradients (1 = the same direction).
-2. One tick of the local expert (`LocalExpert.actions`) for every agent of a generated instance,
-   with each map's adjacency kept (`planner._grid_of`, as shipped) against rebuilt for every plan
-   (the baseline, as before it was kept), and whether both give the same actions.
+The update (`train_batch`, one step per batch) on one batch of real demonstrations (the planner's
+plans of generated 40x40 instances), float32 against `bf16_autocast 1`: seconds per update, the
+batch's cross-entropy under each, and the cosine between the two gradients (1 = the same direction).
 """
 
 from __future__ import annotations
@@ -23,13 +19,10 @@ import numpy as np
 import torch
 
 from dhc_ros.policy.network import DHCNet
-from dhc_ros.training import planner
-from dhc_ros.training.demos import local_expert_demo
-from dhc_ros.training.imitation import ImitationConfig, train_batch
-from dhc_ros.training.local_expert import LocalExpert
-from dhc_ros.training.planner import PlannerConfig
+from dhc_ros.training.imitation.config import ImitationConfig
+from dhc_ros.training.imitation.demos import expert_demo
+from dhc_ros.training.imitation.losses import train_batch
 from sim_world.instances import random_instance
-from sim_world.sensing import bfs_distances
 
 
 def median_seconds(fn, rounds: int) -> float:
@@ -47,13 +40,11 @@ def bench_update(args, rng) -> None:
         cnn_channels=args.channels,
         batch_agents=args.batch_agents,
         step_per_batch=1,
-        local_radius=4,
-        planner_priority="cell",
     )
     demos = []
     while sum(d.num_agents for d in demos) < config.batch_agents:
         inst = random_instance(rng, 40, args.agents, 0.3)
-        demo, _ = local_expert_demo(inst, rng, config.planner_config(), config.local_radius)
+        demo = expert_demo(inst, rng, config.planner_config())
         if demo is not None:
             demos.append(demo)
     ticks = sum(d.num_agents * d.length for d in demos)
@@ -76,31 +67,6 @@ def bench_update(args, rng) -> None:
     print(f"  gradient cosine, bf16 vs float32: {cosine:.5f}")
 
 
-def bench_local_expert(args, rng) -> None:
-    inst = random_instance(rng, 40, args.agents, 0.3)
-    dist = bfs_distances(inst.grid, inst.goals)
-    config = PlannerConfig(priority="cell")
-
-    def tick():
-        expert = LocalExpert(inst.grid, inst.goals, dist, np.random.default_rng(0), 4, config)
-        return expert.actions(inst.starts)
-
-    kept = planner._grid_of
-    rebuilt = lambda shape, cells: planner._Grid(np.frombuffer(cells, dtype=np.uint8).reshape(shape))  # noqa: E731
-    out = {}
-    for label, grid_of in (("rebuilt (baseline)", rebuilt), ("kept (shipped)", kept)):
-        planner._grid_of = grid_of
-        try:
-            out[label] = (median_seconds(tick, args.rounds), tick())
-        finally:
-            planner._grid_of = kept
-    base = out["rebuilt (baseline)"]
-    print(f"local expert: one tick of {args.agents} agents on 40x40")
-    for label, (seconds, actions) in out.items():
-        same = "same actions" if np.array_equal(actions, base[1]) else "ACTIONS DIFFER"
-        print(f"  {label:<22} {seconds * 1000:7.1f} ms/tick   x{base[0] / seconds:.2f}   {same}")
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--agents", type=int, default=16, help="agents per generated instance")
@@ -111,7 +77,6 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(1)  # as dhc-imitate runs
     rng = np.random.default_rng(args.seed)
-    bench_local_expert(args, rng)
     bench_update(args, rng)
 
 

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from dhc_ros.training.planner import plan
+from dhc_ros.training.imitation.planner import plan
 from sim_world.collisions import tick
 from sim_world.instances import load_npz
 

@@ -51,7 +51,7 @@ def synthetic_episode(length: int, agents: int, seq_len: int, hidden: int, rng) 
     )
 
 
-def learner_rate(
+def learner_rate(  # noqa: PLR0913, PLR0917 - one measured setting per argument, as the table prints them
     net: NetConfig, batch: int, seq: int, agents: int, repeats: int, threads: int, bf16: bool = False
 ) -> float:
     cfg = TrainConfig(
