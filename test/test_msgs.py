@@ -13,16 +13,16 @@ from dhc_msgs_py.values import MessageError
 
 
 def _comm(**kw) -> values.CommMessage:
-    values = {"episode": 3, "tick": 17, "round": 2, "sender": 5, "vector": np.arange(8, dtype=np.float32) / 7}
-    values.update(kw)
-    return values.CommMessage(**values)
+    fields = {"episode": 3, "tick": 17, "round": 2, "sender": 5, "vector": np.arange(8, dtype=np.float32) / 7}
+    fields.update(kw)
+    return values.CommMessage(**fields)
 
 
 def _sensing(**kw) -> values.Sensing:
     window = np.zeros((2, 9, 9), dtype=np.uint8)
     window[1, 0, :] = 1
     window[0, 4, 6] = 1
-    values = {
+    fields = {
         "episode": 1,
         "tick": 4,
         "agent": 2,
@@ -30,8 +30,8 @@ def _sensing(**kw) -> values.Sensing:
         "window": window,
         "others": [(0, 0, 2), (6, -5, 5)],
     }
-    values.update(kw)
-    return values.Sensing(**values)
+    fields.update(kw)
+    return values.Sensing(**fields)
 
 
 # ------------------------------------------------------------------ round trips

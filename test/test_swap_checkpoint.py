@@ -8,7 +8,7 @@ import time
 
 import torch
 
-from dhc_ros.policy.checkpoint import save_checkpoint
+from dhc_ros.policy.checkpoint import default_checkpoint, load_checkpoint, save_checkpoint
 from dhc_ros.policy.network import DHCNet
 
 
@@ -32,12 +32,15 @@ def swap(path, agents="0-1", timeout=30):
 
 
 def test_swap_accepts_good_and_refuses_bad(tmp_path):
+    # The agents run the shipped model (every command's default); a swap must keep its architecture.
+    shipped = load_checkpoint(default_checkpoint()).config
     good = tmp_path / "good.pt"
-    save_checkpoint(good, DHCNet())
-    state = DHCNet().state_dict()
-    del state["state.bias"]
+    save_checkpoint(good, DHCNet(shipped))
     bad = tmp_path / "bad.pt"
-    torch.save(state, bad)
+    save_checkpoint(bad, DHCNet(shipped))
+    payload = torch.load(bad, weights_only=True)
+    del payload["state_dict"]["state.bias"]
+    torch.save(payload, bad)
     agents = subprocess.Popen(
         [sys.executable, "-m", "dhc_ros.agent.node", "--ids", "0-1"],
         stdout=subprocess.PIPE,
