@@ -2,6 +2,7 @@
 
 import json
 import os
+import time
 
 import numpy as np
 import pytest
@@ -384,7 +385,16 @@ def test_sigterm_while_waiting_for_a_worker_saves_and_returns(tmp_path):
     settings = {**TINY, "worker_ticks": 10**9}  # the worker's first batch never comes
     trainer = Trainer(ImitationConfig(run_dir=str(tmp_path / "run"), workers=1, **settings))
     before = signal.getsignal(signal.SIGTERM)
-    threading.Timer(8.0, os.kill, (os.getpid(), signal.SIGTERM)).start()
+
+    def terminate_once_waiting():
+        # after the run installed its handler (Ray can take many seconds to start on a loaded machine)
+        deadline = time.time() + 120
+        while trainer.pool is None and time.time() < deadline:
+            time.sleep(0.2)
+        time.sleep(2.0)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=terminate_once_waiting, daemon=True).start()
     trainer.run(eval_sets={})
     assert trainer.stop_requested and trainer.counters["update"] == 0
     assert os.path.isfile(tmp_path / "run" / "latest.pt")
