@@ -14,10 +14,10 @@ Layouts (type: layout.dim header ; body dims -> data):
   layout is accepted on an inbox too.
 - sensing: Int32MultiArray: episode, tick, agent, row, col ; window 2, row k, col k, others m, field 3
   -> 2*k*k window cells (channel 0 other agents, 1 obstacles; 0/1), then m rows (id, d_row, d_col).
-- action: Int32MultiArray: episode, tick, agent ; report 4 -> action, neighbour messages skipped,
-  messages received, malformed messages received (this tick).
-- episode: Int32MultiArray: episode, max_steps, map_crc32, map_rows, map_cols ; goals n, field 2
-  -> n rows (goal row, goal col).
+- action: Int32MultiArray: episode, tick, agent ; report 5 -> action, neighbour messages skipped,
+  messages received, malformed messages received (this tick), escaped (1: an escape draw, not the argmax).
+- episode: Int32MultiArray: episode, max_steps, map_crc32, map_rows, map_cols, seed ; goals n, field 2
+  -> n rows (goal row, goal col). The seed keys the agents' action-selection draws.
 - ready: Int32MultiArray: agent ; fields 3 -> episode ready for (-1: none), linked (0/1: it sees a
   peer on each of its topics), pid.
 - status: Int32MultiArray: episode, tick, max_steps, on_goal, state ; agents n, field 2 -> n rows (row, col).
@@ -331,9 +331,9 @@ def decode_sensing(  # noqa: PLR0913, PLR0917
 
 def _action_layout(a: ActionMessage) -> tuple[list[Triple], list[int]]:
     triples = header_triples([("episode", a.episode), ("tick", a.tick), ("agent", a.agent)]) + body_triples(
-        [("report", 4)]
+        [("report", 5)]
     )
-    return triples, [int(a.action), int(a.skipped), int(a.received), int(a.malformed)]
+    return triples, [int(a.action), int(a.skipped), int(a.received), int(a.malformed), int(a.escaped)]
 
 
 def encode_action(a: ActionMessage) -> Int32MultiArray:
@@ -355,14 +355,16 @@ def decode_action(msg: Int32MultiArray, agent: int | None = None, num_actions: i
     (episode, tick, who), (size,) = _read_layout(kind, msg, ("episode", "tick", "agent"), ("report",))
     _check_expected(kind, "agent", who, agent, agent)
     data = list(msg.data)
-    if size != 4 or len(data) != 4:
-        raise MessageError(kind, "report", f"expected 4 values, layout {size}, data {len(data)}", agent)
-    act, skipped, received, malformed = (int(v) for v in data)
+    if size != 5 or len(data) != 5:
+        raise MessageError(kind, "report", f"expected 5 values, layout {size}, data {len(data)}", agent)
+    act, skipped, received, malformed, escaped = (int(v) for v in data)
     if not 0 <= act < num_actions:
         raise MessageError(kind, "action", f"{act} outside 0..{num_actions - 1}", agent)
     if min(skipped, received, malformed) < 0:
-        raise MessageError(kind, "report", f"negative counter in {data[1:]}", agent)
-    return ActionMessage(episode, tick, who, act, skipped, received, malformed)
+        raise MessageError(kind, "report", f"negative counter in {data[1:4]}", agent)
+    if escaped not in (0, 1):
+        raise MessageError(kind, "report", f"escaped must be 0 or 1, got {escaped}", agent)
+    return ActionMessage(episode, tick, who, act, skipped, received, malformed, escaped)
 
 
 # --------------------------------------------------------------------------- episode announcement
@@ -378,6 +380,7 @@ def encode_episode(info: EpisodeInfo) -> Int32MultiArray:
             ("map_crc32", info.map_crc32),
             ("map_rows", info.map_shape[0]),
             ("map_cols", info.map_shape[1]),
+            ("seed", info.seed),
         ]
     ) + _body_dims([("goals", len(goals)), ("field", 2)])
     msg.data = goals.reshape(-1)
@@ -386,8 +389,8 @@ def encode_episode(info: EpisodeInfo) -> Int32MultiArray:
 
 def decode_episode(msg: Int32MultiArray) -> EpisodeInfo:
     kind = "episode"
-    (episode, max_steps, crc, rows, cols), (n, f) = _read_layout(
-        kind, msg, ("episode", "max_steps", "map_crc32", "map_rows", "map_cols"), ("goals", "field")
+    (episode, max_steps, crc, rows, cols, seed), (n, f) = _read_layout(
+        kind, msg, ("episode", "max_steps", "map_crc32", "map_rows", "map_cols", "seed"), ("goals", "field")
     )
     if f != 2 or n < 1:
         raise MessageError(kind, "goals", f"shape ({n}, {f}), expected (n >= 1, 2)")
@@ -397,7 +400,7 @@ def decode_episode(msg: Int32MultiArray) -> EpisodeInfo:
     goals = data.reshape(n, 2)
     if (goals < 0).any() or (goals[:, 0] >= rows).any() or (goals[:, 1] >= cols).any():
         raise MessageError(kind, "goals", f"a goal is off the {rows}x{cols} map")
-    return EpisodeInfo(episode, max_steps, crc, (rows, cols), goals)
+    return EpisodeInfo(episode, max_steps, crc, (rows, cols), goals, seed)
 
 
 # --------------------------------------------------------------------------- readiness

@@ -94,6 +94,7 @@ class ActionMessage:
     skipped: int = 0  # neighbour messages that did not come within the timeout
     received: int = 0  # messages the agent received for this tick (sensing + inbox)
     malformed: int = 0  # malformed messages it dropped since its last report
+    escaped: int = 0  # 1 when this action is an escape draw rather than the argmax
 
 
 @dataclasses.dataclass
@@ -105,6 +106,7 @@ class EpisodeInfo:
     map_crc32: int
     map_shape: tuple[int, int]
     goals: np.ndarray  # (n, 2) int64
+    seed: int = 0  # run seed: keys the agents' action-selection draws with (episode, agent, tick)
 
     @property
     def num_agents(self) -> int:
@@ -120,7 +122,7 @@ def episode_key(info: EpisodeInfo) -> int:
     """31-bit checksum of a whole announcement, echoed in `Ready`: a world counts readiness only
     for what it announced itself, not a stale one for another instance under the same id (a
     restarted world numbers its episodes from 0 again)."""
-    head = np.array([info.episode, info.max_steps, info.map_crc32, *info.map_shape], dtype=np.int64)
+    head = np.array([info.episode, info.max_steps, info.map_crc32, *info.map_shape, info.seed], dtype=np.int64)
     body = np.ascontiguousarray(np.asarray(info.goals, dtype=np.int64))
     return zlib.crc32(body.tobytes(), zlib.crc32(head.tobytes())) & 0x7FFFFFFF
 

@@ -66,8 +66,8 @@ def test_the_nodes_list_their_ros_parameters_with_defaults(helps):
 
 
 def test_a_help_text_with_a_percent_sign_is_printed_literally(helps):
-    # dhc-imitate's flags say "about 1% of ..."; argparse once read that as a format and crashed.
-    assert "1% of" in " ".join(helps["dhc-imitate"].stdout.split())
+    # dhc-imitate's flags say "about 6% of ..."; argparse once read that as a format and crashed.
+    assert "6% of" in " ".join(helps["dhc-imitate"].stdout.split())
 
 
 def test_the_world_refuses_an_argument_it_does_not_know():

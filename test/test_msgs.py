@@ -175,9 +175,13 @@ def test_action_errors():
     good = values.ActionMessage(1, 2, 3, 4)
     assert _err(codecs.decode_action, codecs.encode_action(good), agent=2).field == "agent"
     bad = codecs.encode_action(values.ActionMessage(1, 2, 3, 0))
-    bad.data = [5, 0, 0, 0]
+    bad.data = [5, 0, 0, 0, 0]
     assert _err(codecs.decode_action, bad).field == "action"
-    bad.data = [1, -1, 0, 0]
+    bad.data = [1, -1, 0, 0, 0]
+    assert _err(codecs.decode_action, bad).field == "report"
+    bad.data = [1, 0, 0, 0, 2]  # escaped is a flag of this tick
+    assert _err(codecs.decode_action, bad).field == "report"
+    bad.data = [1, 0, 0, 0]  # the 4-value report of before the escape flag
     assert _err(codecs.decode_action, bad).field == "report"
     bad.data = [1]
     assert _err(codecs.decode_action, bad).field == "report"

@@ -10,8 +10,9 @@ run many cores against each other in memory. Per tick:
    spec's rule from the sensed agents; a neighbour whose message has not come within
    `msg_timeout` is skipped (counted); update the message with the ones present;
    publish round r + 1 (every agent publishes every round, neighbours or not).
-3. Q from the final message; publish the action (argmax, lowest index on ties). The
-   final message is the hidden state of the next tick.
+3. Q from the final message; publish the action chosen by the policy's action selection
+   (`dhc_ros.policy.action_selection`: the argmax, or an escape draw keyed by the run seed,
+   episode, agent and tick). The final message is the hidden state of the next tick.
 
 Hidden state resets to zero with each new episode (and on a restart, since a fresh
 process starts at zero). A newer sensing abandons a tick still waiting (counted): the
@@ -27,6 +28,7 @@ from collections import OrderedDict
 import numpy as np
 
 from dhc_msgs_py.values import ActionMessage, CommMessage, EpisodeInfo, Sensing, episode_key
+from dhc_ros.policy.action_selection import MODES, AgentSelector
 from dhc_ros.policy.inference import DHCPolicy
 from sim_world.sensing import assemble, heuristic_maps, select_neighbours
 
@@ -41,6 +43,13 @@ class AgentConfig:
     suspect_grace: float = dataclasses.field(
         default=0.05, metadata={"help": "seconds to wait for a neighbour that timed out before (until it speaks again)"}
     )
+    action_selection: str = dataclasses.field(
+        default="", metadata={"help": "greedy | escape: override the checkpoint's action selection ('' keeps it)"}
+    )
+
+    def __post_init__(self) -> None:
+        if self.action_selection not in ("", *MODES):
+            raise ValueError(f"action_selection must be one of {MODES} or '', got {self.action_selection!r}")
 
 
 IDLE = 0
@@ -59,6 +68,8 @@ class AgentCore:
         self._padded: tuple[int, np.ndarray] | None = None  # (radius, the heuristic zero-padded by it)
         self._waiting_sensing: Sensing | None = None  # a sensing that came before its announcement
         self.hidden = policy.initial_hidden(1)[0]
+        self.selector = AgentSelector(policy.selection.with_mode(self.config.action_selection), agent_id)
+        self._position = np.zeros(2, dtype=np.int64)  # where the agent stands as the current tick begins
         self.tick: int | None = None  # tick being processed or last done
         self.phase = IDLE  # 0 idle, r = waiting for round-r messages
         self.message: np.ndarray | None = None
@@ -124,6 +135,8 @@ class AgentCore:
     def _restart(self, tick: int) -> None:
         """The episode starts over at `tick`: fresh hidden state; messages for `tick` on are kept."""
         self.hidden = self.policy.initial_hidden(1)[0]
+        assert self.episode is not None
+        self.selector.start_episode(self.episode.seed, self.episode.episode)
         self.tick = None
         self.phase = IDLE
         self.message = None
@@ -136,7 +149,10 @@ class AgentCore:
     def _start_episode(self) -> None:
         if self.pending_policy is not None:
             self.policy, self.pending_policy = self.pending_policy, None
+            self.selector = AgentSelector(self.policy.selection.with_mode(self.config.action_selection), self.agent_id)
+        assert self.episode is not None
         self.hidden = self.policy.initial_hidden(1)[0]
+        self.selector.start_episode(self.episode.seed, self.episode.episode)
         self.tick = None
         self.phase = IDLE
         self.message = None
@@ -167,6 +183,7 @@ class AgentCore:
         self._tick_counts = {"skipped": 0, "received": 1 + self._early.pop(s.tick, 0)}
         self._early = {t: c for t, c in self._early.items() if t > s.tick}
         self._drop_old_buffers()
+        self._position = np.asarray(s.position, dtype=np.int64)
         heuristic = self._heuristic_window(s.position)
         obs = assemble(s.window, heuristic)
         self.message = self.policy.encode(obs, self.hidden)
@@ -268,7 +285,9 @@ class AgentCore:
                 out.append(self._open_round(self.phase + 1, now))
                 continue
             q = self.policy.q_values(self.message)
-            action = int(np.argmax(q))
+            escapes = self.selector.escapes
+            on_goal = bool((self._position == self.episode.goals[self.agent_id]).all())
+            action = self.selector.choose(q, self._position, on_goal, self.tick)
             self.hidden = self.message
             self.phase = IDLE
             self.counters["ticks"] += 1
@@ -281,6 +300,7 @@ class AgentCore:
                     skipped=self._tick_counts["skipped"],
                     received=self._tick_counts["received"],
                     malformed=self.malformed_unreported,
+                    escaped=self.selector.escapes - escapes,
                 )
             )
             self.malformed_unreported = 0

@@ -13,6 +13,7 @@ import dataclasses
 import numpy as np
 import torch
 
+from dhc_ros.policy.action_selection import SelectionConfig, greedy
 from dhc_ros.policy.checkpoint import CheckpointError, default_checkpoint, load_checkpoint
 from dhc_ros.policy.network import DHCNet, NetConfig
 from sim_world.sensing import neighbour_mask
@@ -29,11 +30,6 @@ class StepOutput:
 def _f32(x) -> np.ndarray:
     # Messages decoded from ROS or saved traces may be float64; the network is float32.
     return np.ascontiguousarray(x, dtype=np.float32)
-
-
-def greedy(q: np.ndarray) -> np.ndarray:
-    """argmax over the last axis; numpy returns the lowest index on ties, as the spec asks."""
-    return np.argmax(q, axis=-1)
 
 
 # The checkpoint value that asks for a randomly initialised network (`untrained:SEED` for
@@ -71,17 +67,22 @@ def load_policy(spec: str = "", expect: NetConfig | None = None) -> DHCPolicy:
         if expect is not None and policy.config != expect:
             raise CheckpointError(f"{spec}: architecture differs from the running one")
         return policy
-    ckpt = load_checkpoint(spec or default_checkpoint(), expect=expect)
-    return DHCPolicy(ckpt.net, ckpt.metadata)
+    path = spec or default_checkpoint()
+    ckpt = load_checkpoint(path, expect=expect)
+    try:
+        return DHCPolicy(ckpt.net, ckpt.metadata)
+    except ValueError as err:  # a malformed `action_selection` in the metadata
+        raise CheckpointError(f"{path}: metadata: {err}") from None
 
 
 class DHCPolicy:
-    """A network plus the spec's neighbour rule, in inference mode."""
+    """A network plus the spec's neighbour rule and the action selection it was measured with."""
 
     def __init__(self, net: DHCNet, metadata: dict | None = None):
         self.net = net.eval()
         self.config: NetConfig = net.config
         self.metadata = metadata or {}
+        self.selection = SelectionConfig.from_metadata(self.metadata)
 
     @classmethod
     def untrained(cls, seed: int = 0, config: NetConfig | None = None) -> DHCPolicy:

@@ -10,6 +10,7 @@ import dataclasses
 
 import numpy as np
 
+from dhc_ros.policy.action_selection import TeamSelector
 from dhc_ros.policy.inference import DHCPolicy
 from sim_world.instances import Instance
 from sim_world.world import STEP_LIMIT, World
@@ -23,6 +24,7 @@ class EpisodeResult:
     steps: int
     positions: np.ndarray
     actions: np.ndarray
+    escapes: list[int] | None = None  # per agent: ticks it took an escape draw (None: not recorded)
 
     def summary(self, index: int) -> dict:
         return {"index": index, "success": self.success, "steps": self.steps}
@@ -46,18 +48,24 @@ def run_world(world: World, choose) -> EpisodeResult:
     )
 
 
-def run_episode(policy: DHCPolicy, instance: Instance, max_steps: int = STEP_LIMIT) -> EpisodeResult:
-    """Greedy DHC from a fresh (zero) hidden state until solved or `max_steps`."""
+def run_episode(
+    policy: DHCPolicy, instance: Instance, max_steps: int = STEP_LIMIT, seed: int = 0, episode: int = 0
+) -> EpisodeResult:
+    """DHC from a fresh (zero) hidden state until solved or `max_steps`, acting with the policy's
+    action selection; `seed` and `episode` key its draws as the ROS world announces them."""
     world = World(instance, max_steps)
     hidden = policy.initial_hidden(world.num_agents)
+    selector = TeamSelector(policy.selection, world.num_agents, seed, episode)
 
     def choose(w: World):
         nonlocal hidden
         out = policy.step(w.observe(policy.config.fov_radius), w.positions, hidden)
         hidden = out.hidden
-        return out.actions
+        return selector.choose(out.q_values, w.positions, w.on_goal(), w.tick)
 
-    return run_world(world, choose)
+    result = run_world(world, choose)
+    result.escapes = selector.escapes
+    return result
 
 
 def replay_episode(instance: Instance, actions: np.ndarray, max_steps: int = STEP_LIMIT) -> EpisodeResult:

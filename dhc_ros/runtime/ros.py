@@ -60,6 +60,8 @@ def evaluate(  # noqa: PLR0913
     timeout: float | None = None,
     log_dir: str | None = None,
     counters: list | None = None,
+    seed: int = 0,
+    action_selection: str = "",
 ) -> list[EpisodeResult]:
     """One `EpisodeResult` per instance, in order, from a ROS run of the instances.
 
@@ -69,10 +71,14 @@ def evaluate(  # noqa: PLR0913
     object (`update(1)`) or a callable `(index, result)`, called per finished instance.
     `log_dir` keeps the children's logs and each group's result JSON (`group<g>/result.json`);
     `counters`, a list, receives each instance's counters (timeouts, malformed, relay, timing).
+    `seed` and `action_selection` set the world's run seed and override the agents' selection;
+    episodes are numbered from 0 within each group, as `dhc-eval` numbers the instances of a set.
     """
     if not instances:
         return []
-    agent = AgentConfig(msg_timeout=msg_timeout if msg_timeout is not None else action_timeout / 3)
+    agent = AgentConfig(
+        msg_timeout=msg_timeout if msg_timeout is not None else action_timeout / 3, action_selection=action_selection
+    )
     results: list[EpisodeResult | None] = [None] * len(instances)
     with tempfile.TemporaryDirectory(prefix="dhc_ros_eval_") as tmp:
         for g, group in enumerate(_groups(instances)):
@@ -92,6 +98,7 @@ def evaluate(  # noqa: PLR0913
                 result_path=result_path,
                 trace=True,
                 progress=False,
+                seed=seed,
             )
 
             def on_result(summary: dict, group=group) -> None:
@@ -126,6 +133,7 @@ def evaluate(  # noqa: PLR0913
                     steps=int(ep["steps"]),
                     positions=np.asarray(ep["positions"], dtype=np.int64).reshape(-1, n, 2),
                     actions=np.asarray(ep["actions"], dtype=np.int64).reshape(-1, n),
+                    escapes=ep["escapes"],
                 )
     missing = [i for i, r in enumerate(results) if r is None]
     if missing:

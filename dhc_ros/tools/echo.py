@@ -53,7 +53,7 @@ def format_sensing(s: values.Sensing) -> str:
 
 def format_action(a: values.ActionMessage) -> str:
     return (
-        f"episode {a.episode} tick {a.tick} agent {a.agent}: {action_name(a.action)} "
+        f"episode {a.episode} tick {a.tick} agent {a.agent}: {action_name(a.action)}{' (escape)' if a.escaped else ''} "
         f"(skipped {a.skipped}, received {a.received}, malformed {a.malformed})"
     )
 
@@ -68,7 +68,7 @@ def format_status(s: values.Status) -> str:
 def format_episode(e: values.EpisodeInfo) -> str:
     return (
         f"episode {e.episode}: {e.num_agents} agents, {e.map_shape[0]}x{e.map_shape[1]} map "
-        f"(crc32 {e.map_crc32:08x}), step limit {e.max_steps}; goals {e.goals.tolist()}"
+        f"(crc32 {e.map_crc32:08x}), step limit {e.max_steps}, seed {e.seed}; goals {e.goals.tolist()}"
     )
 
 

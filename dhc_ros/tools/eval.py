@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from dhc_ros.policy.action_selection import MODES
 from sim_world.instances import Instance, InstanceError, load_npz
 from sim_world.world import STEP_LIMIT
 
@@ -28,7 +29,7 @@ from sim_world.world import STEP_LIMIT
 _worker_policy = None
 
 
-def _init_worker(checkpoint: str) -> None:
+def _init_worker(checkpoint: str, selection: str) -> None:
     global _worker_policy
     import torch
 
@@ -36,13 +37,14 @@ def _init_worker(checkpoint: str) -> None:
     from dhc_ros.policy.inference import load_policy
 
     _worker_policy = load_policy(checkpoint)
+    _worker_policy.selection = _worker_policy.selection.with_mode(selection)
 
 
-def _run_one(args: tuple[Instance, int]):
+def _run_one(args: tuple[Instance, int, int, int]):
     from dhc_ros.runtime.centralized import run_episode
 
-    instance, max_steps = args
-    return run_episode(_worker_policy, instance, max_steps)
+    instance, max_steps, seed, episode = args
+    return run_episode(_worker_policy, instance, max_steps, seed, episode)
 
 
 def _replay_one(args: tuple[Instance, np.ndarray, int]):
@@ -62,8 +64,11 @@ def _progress(total: int, label: str):
 
 
 # Many parameters on purpose: the instance set, its limits and the policy, as the CLI gathers them.
-def run_centralized(instances, max_steps, workers, checkpoint, label, recorded=None):  # noqa: PLR0913, PLR0917
-    """Results in instance order, run in `workers` processes (1 = in this process)."""
+def run_centralized(instances, max_steps, workers, label, *, policy=None, seed=0, recorded=None):  # noqa: PLR0913
+    """Results in instance order, run in `workers` processes (1 = in this process).
+
+    `policy` is (checkpoint value, action-selection override); instance k is episode k of the run,
+    as the ROS world numbers it, so `seed` gives both runtimes the same draws."""
     if recorded is not None:
         fn, jobs, init = (
             _replay_one,
@@ -71,7 +76,7 @@ def run_centralized(instances, max_steps, workers, checkpoint, label, recorded=N
             None,
         )
     else:
-        fn, jobs, init = _run_one, [(inst, max_steps) for inst in instances], (checkpoint,)
+        fn, jobs, init = _run_one, [(inst, max_steps, seed, k) for k, inst in enumerate(instances)], policy
     bar = _progress(len(jobs), label)
     results = []
     try:
@@ -131,7 +136,10 @@ def summarize(path: str, instances: list[Instance], results, max_steps: int, ext
         "agents": agents,
         "map_size": list(instances[0].grid.shape),
         "max_steps": max_steps,
-        "instances": [{"index": i, "success": bool(r.success), "steps": int(r.steps)} for i, r in enumerate(results)],
+        "instances": [
+            {"index": i, "success": bool(r.success), "steps": int(r.steps), "escapes": r.escapes}
+            for i, r in enumerate(results)
+        ],
         "success_rate": float(np.mean([r.success for r in results])),
         "avg_steps": float(steps.mean()),
         "lower_bound": float(np.mean([inst.lower_bound() for inst in instances])),
@@ -170,6 +178,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="checkpoint (project format or bare upstream state_dict); default: the shipped model",
     )
     p.add_argument("--untrained", type=int, metavar="SEED", help="evaluate a randomly initialised network instead")
+    p.add_argument(
+        "--action-selection",
+        choices=MODES,
+        help="override the checkpoint's action selection (a bare authors' state_dict means greedy)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="run seed of the action-selection draws (default 0)")
     p.add_argument("--instances", nargs="+", required=True, metavar="FILE.npz", help="test set(s) in the .npz layout")
     p.add_argument("--limit", type=int, metavar="K", help="only the first K instances of each set")
     p.add_argument("--max-steps", type=int, default=STEP_LIMIT, help=f"step limit per instance (default {STEP_LIMIT})")
@@ -194,21 +208,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def checked_policy(args: argparse.Namespace):
+    """(checkpoint value, the action selection it runs with), refusing a bad file here, before any
+    worker starts; ('', None) when recorded actions replace the policy."""
+    if args.actions is not None:
+        return "", None
+    from dhc_ros.policy.checkpoint import CheckpointError, default_checkpoint
+    from dhc_ros.policy.inference import UNTRAINED, load_policy
+
+    checkpoint = f"{UNTRAINED}:{args.untrained}" if args.untrained is not None else args.checkpoint
+    checkpoint = checkpoint or default_checkpoint()
+    try:
+        return checkpoint, load_policy(checkpoint).selection.with_mode(args.action_selection)
+    except CheckpointError as exc:
+        raise SystemExit(f"dhc-eval: {exc}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.max_steps < 1:
         raise SystemExit("dhc-eval: --max-steps must be >= 1")
-    checkpoint = ""
-    if args.actions is None:
-        from dhc_ros.policy.checkpoint import CheckpointError, default_checkpoint
-        from dhc_ros.policy.inference import UNTRAINED, load_policy
-
-        checkpoint = f"{UNTRAINED}:{args.untrained}" if args.untrained is not None else args.checkpoint
-        checkpoint = checkpoint or default_checkpoint()
-        try:  # refuse a bad file here, before any worker starts
-            load_policy(checkpoint)
-        except CheckpointError as exc:
-            raise SystemExit(f"dhc-eval: {exc}") from None
+    if not 0 <= args.seed < 2**32:
+        raise SystemExit(f"dhc-eval: --seed must be in 0..2^32-1, got {args.seed}")
+    checkpoint, selection = checked_policy(args)
     if args.actions and len(args.instances) > 1:
         raise SystemExit("dhc-eval: --actions replays one set at a time")
     if args.runtime == "ros" and args.actions:
@@ -226,11 +248,28 @@ def main(argv: list[str] | None = None) -> int:
         if args.runtime == "ros":
             from dhc_ros.runtime.ros import evaluate
 
-            results = evaluate(checkpoint, instances, args.max_steps, single_process=args.single_process)
+            results = evaluate(
+                checkpoint,
+                instances,
+                args.max_steps,
+                single_process=args.single_process,
+                seed=args.seed,
+                action_selection=args.action_selection or "",
+            )
         else:
-            results = run_centralized(instances, args.max_steps, args.workers, checkpoint, label, recorded)
+            results = run_centralized(
+                instances,
+                args.max_steps,
+                args.workers,
+                label,
+                policy=(checkpoint, args.action_selection),
+                seed=args.seed,
+                recorded=recorded,
+            )
         source = args.actions or checkpoint
         extra = {"runtime": args.runtime, "policy": source, "wall_s": round(time.perf_counter() - t0, 3)}
+        if selection is not None:
+            extra |= {"action_selection": selection.to_dict(), "seed": args.seed}
         summaries.append(summarize(path, instances, results, args.max_steps, extra))
         all_results.append(results)
 

@@ -83,6 +83,9 @@ class WorldConfig:
         },
     )
     progress: bool = dataclasses.field(default=True, metadata={"help": "print progress lines"})
+    seed: int = dataclasses.field(
+        default=0, metadata={"help": "run seed, announced with each episode: keys the agents' action-selection draws"}
+    )
 
     def validate(self) -> WorldConfig:
         sources = [bool(self.instances), bool(self.map or self.scen), self.random_seed >= 0]
@@ -96,6 +99,8 @@ class WorldConfig:
         for name in ("action_timeout", "join_timeout"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.seed < 2**32:
+            raise ValueError(f"seed must be in 0..2^32-1, got {self.seed}")
         for name in ("tick_rate", "bundle_wait"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -151,6 +156,7 @@ class EpisodeStats:
         self.agent_malformed = [0] * n  # malformed messages the agent dropped (it reports them)
         self.received = [0] * n  # messages the agent received (sensing + inbox), summed over ticks
         self.reports = [0] * n  # actions received in time (ticks the agent reported)
+        self.escapes = [0] * n  # actions that were escape draws (the agent reports them)
         self.first_tick: float | None = None  # when tick 0 began (every agent ready, or the join timeout)
         self.absent_at_start: list[int] = []
         self.malformed: dict[str, int] = {}  # topic -> malformed messages the world dropped
@@ -224,6 +230,7 @@ class WorldCore:
         self._stats.agent_malformed[i] += a.malformed
         self._stats.received[i] += a.received
         self._stats.reports[i] += 1
+        self._stats.escapes[i] += a.escaped
         if all(j in self._actions or self.lost[j] for j in range(self.num_agents)):
             return self._resolve(now)
         return []
@@ -280,7 +287,9 @@ class WorldCore:
         self._stats.relay_start = dataclasses.asdict(self.relay.counters)
         self._trace_positions = [self.world.positions.copy()]
         self._trace_actions = []
-        info = EpisodeInfo(episode, self.config.max_steps, map_crc32(inst.grid), inst.shape, inst.goals)
+        info = EpisodeInfo(
+            episode, self.config.max_steps, map_crc32(inst.grid), inst.shape, inst.goals, self.config.seed
+        )
         self.key = episode_key(info)
         return [("map", inst.grid), ("episode", info), ("status", self._status()), *self.poll(now)]
 
@@ -378,6 +387,8 @@ class WorldCore:
             "absent_at_start": st.absent_at_start,
             "msg_timeouts": st.msg_timeouts,
             "agent_malformed": st.agent_malformed,
+            "seed": self.config.seed,
+            "escapes": st.escapes,
             "malformed": dict(sorted(st.malformed.items())),
             "relay": relay,
             "messages_received_per_agent_tick": round(sum(st.received) / reports, 3) if reports else None,
@@ -402,6 +413,7 @@ def totals(results: list[dict]) -> dict:
         "rejoins",
         "msg_timeouts",
         "agent_malformed",
+        "escapes",
     ):
         out[key] = int(sum(sum(r[key]) for r in results))
     malformed: dict[str, int] = {}
