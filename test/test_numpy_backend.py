@@ -201,6 +201,32 @@ def test_episodes_act_identically(pairs, capsys, record_property, case):
         )
 
 
+def test_agent_core_runs_the_numpy_backend(pairs):
+    # The agent core, unchanged, over the in-memory bus of test_ros_core_sim with the numpy policy,
+    # equals the centralized runner with the torch one (crowded: capped neighbours, collisions, escapes).
+    from test_ros_core_sim import MemoryBus
+
+    from dhc_ros.agent.core import AgentCore
+    from dhc_ros.policy.action_selection import SelectionConfig
+    from dhc_ros.runtime.centralized import run_episode
+    from sim_world.node.world_core import WorldConfig, WorldCore
+
+    selection = SelectionConfig(mode="escape", probability=0.5)  # greedy is the episodes test above
+    ref = DHCPolicy(pairs["shipped"][0].net, pairs["shipped"][0].metadata)
+    ref.selection = selection
+    fast = NumpyPolicy.from_torch_policy(ref)
+    fast.selection = selection
+    rng = np.random.default_rng(5)
+    instances = [random_instance(rng, 9, 10, 0.2, f"t{i}") for i in range(2)]
+    world = WorldCore(instances, WorldConfig(random_seed=0, max_steps=40, seed=11))
+    MemoryBus(world, [AgentCore(i, fast) for i in range(10)]).run()
+    for k, (inst, res) in enumerate(zip(instances, world.results, strict=True)):
+        expected = run_episode(ref, inst, 40, seed=11, episode=k)
+        np.testing.assert_array_equal(np.array(res["actions"]), expected.actions)
+        assert res["escapes"] == expected.escapes
+    assert sum(sum(r["escapes"]) for r in world.results) > 0, "the escape rule fired"
+
+
 # --------------------------------------------------------------------------- the file: round trip and refusals
 
 
