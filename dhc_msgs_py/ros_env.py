@@ -1,10 +1,14 @@
 """ROS environment for every script and test: discovery stays on this host, in a domain of our own.
 
-DDS discovery must never leave loopback (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST), and
-runs must not see each other (ROS_DOMAIN_ID). Scripts keep what the user set; otherwise
-standalone tools (dhc-world, dhc-agent, dhc-echo) meet in DEFAULT_DOMAIN_ID so they find
-each other from separate shells, while self-contained runs (dhc-launch without a user
-domain, dhc-eval --runtime ros, tests) claim a free domain of their own.
+DDS discovery stays on this host unless the user widens it (ROS_AUTOMATIC_DISCOVERY_RANGE,
+default LOCALHOST). One rule for the domain: every tool (dhc-launch, dhc-world, dhc-agent,
+dhc-echo, dhc-record, dhc-swap-checkpoint) uses ROS_DOMAIN_ID when it is set and
+DEFAULT_DOMAIN_ID otherwise, so a second shell finds a run without being told more. Runs
+that nobody watches from outside (dhc-eval --runtime ros, the library's `Launch` for tests
+and benchmarks) claim a free domain of their own when none is set, so they never meet a
+user's run. Two simulations can share one domain under different namespaces
+(`dhc-launch --namespace NAME`); `claim_simulation` keeps two launches from running the
+same one.
 
 A claim is an exclusive `flock` on /tmp/dhc_ros_domains/<id>.lock held for the life of
 the process (children inherit the variable, not the lock; the parent outlives them).
@@ -24,6 +28,7 @@ CLAIMABLE = range(1, 102)
 LOCK_DIR = "/tmp/dhc_ros_domains"
 
 _held_locks: dict[int, int] = {}
+_held_simulations: list[int] = []  # lock fds, held until the process exits
 
 
 def claim_free_domain(rng: random.Random | None = None) -> int:
@@ -55,6 +60,20 @@ def setup_ros_env(fresh_domain: bool = False, env: dict | None = None) -> dict:
     if not env.get(DOMAIN_ENV):
         env[DOMAIN_ENV] = str(claim_free_domain() if fresh_domain else DEFAULT_DOMAIN_ID)
     return env
+
+
+def claim_simulation(domain: str, namespace: str) -> bool:
+    """Lock (domain, namespace) for this process: False if another dhc-launch on this host runs it."""
+    os.makedirs(LOCK_DIR, exist_ok=True)
+    name = f"sim-{domain}{namespace.replace('/', '_')}.lock"
+    fd = os.open(os.path.join(LOCK_DIR, name), os.O_CREAT | os.O_RDWR, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return False
+    _held_simulations.append(fd)
+    return True
 
 
 def describe_env(env: dict | None = None) -> str:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import zipfile
+import zlib
 from collections.abc import Sequence
 
 import numpy as np
@@ -196,12 +198,7 @@ def load_npz(path: str | os.PathLike, limit: int | None = None, start: int = 0) 
     `start`, `limit`: only instances start .. start+limit-1 (all from `start` with limit None)
     are built and validated; names keep their index in the file."""
     path = os.fspath(path)
-    try:
-        data = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise InstanceError(f"{path}: no such file") from None
-    except (ValueError, OSError) as exc:
-        raise InstanceError(f"{path}: not a readable .npz file ({exc})") from None
+    data = open_npz(path)
     with data:
         missing = [k for k in NPZ_KEYS if k not in data.files]
         if missing:
@@ -210,8 +207,9 @@ def load_npz(path: str | os.PathLike, limit: int | None = None, start: int = 0) 
         for key in NPZ_KEYS:
             try:
                 arrays.append(data[key])
-            except Exception as exc:  # object arrays (pickles) are refused; damaged members fail in zlib/zipfile
-                raise InstanceError(f"{path}: key '{key}' cannot be read ({exc})") from None
+            except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+                # object arrays (pickles) are refused; damaged members fail in zlib/zipfile
+                raise InstanceError(f"{path}: key '{key}' cannot be read, the file is damaged ({exc})") from None
         maps, starts, goals = arrays
     if maps.ndim != 3:
         raise InstanceError(f"{path}: 'maps' must be (N, H, W), got {maps.shape}")
@@ -223,6 +221,26 @@ def load_npz(path: str | os.PathLike, limit: int | None = None, start: int = 0) 
     end = maps.shape[0] if limit is None else min(start + limit, maps.shape[0])
     stem = os.path.splitext(os.path.basename(path))[0]
     return [make_instance(maps[i], starts[i], goals[i], f"{stem}[{i}]") for i in range(start, end)]
+
+
+def open_npz(path: str | os.PathLike):
+    """`np.load` of a `.npz` (a test set, a trace), every way a file can fail said in one line naming it."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise InstanceError(f"{path}: is a folder, not a .npz file")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except FileNotFoundError:
+        raise InstanceError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise InstanceError(f"{path}: cannot be read ({exc.strerror})") from None
+    if head[:2] != b"PK":  # every .npz is a zip archive; numpy would call anything else pickled data
+        raise InstanceError(f"{path}: not a .npz file (it is no zip archive)")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        raise InstanceError(f"{path}: a damaged or truncated .npz file ({exc})") from None
 
 
 def save_npz(path: str | os.PathLike, instances: Sequence[Instance]) -> None:
@@ -252,6 +270,10 @@ def _read_text(path: str | os.PathLike) -> str:
             return f.read()
     except FileNotFoundError:
         raise InstanceError(f"{os.fspath(path)}: no such file") from None
+    except IsADirectoryError:
+        raise InstanceError(f"{os.fspath(path)}: is a folder, not a MovingAI file") from None
+    except OSError as exc:
+        raise InstanceError(f"{os.fspath(path)}: cannot be read ({exc.strerror})") from None
     except UnicodeDecodeError as exc:
         raise InstanceError(f"{os.fspath(path)}: not an ASCII MovingAI file ({exc})") from None
 
@@ -275,6 +297,15 @@ def load_movingai_map(path: str | os.PathLike) -> np.ndarray:
     if len(rows) != h or any(len(r) < w for r in rows):
         raise InstanceError(f"{path}: expected {h} map rows of {w} characters")
     return np.array([[0 if ch in _PASSABLE else 1 for ch in r[:w]] for r in rows], dtype=np.uint8)
+
+
+def count_scenario_agents(scen_path: str | os.PathLike) -> int:
+    """How many agents (start-goal lines) a MovingAI `.scen` file holds: the default agent count."""
+    lines = [ln.split() for ln in _read_text(scen_path).splitlines()]
+    count = sum(1 for parts in lines if parts and parts[0] != "version")
+    if count == 0:
+        raise InstanceError(f"{os.fspath(scen_path)}: no agents in the scenario")
+    return count
 
 
 def load_movingai(map_path: str | os.PathLike, scen_path: str | os.PathLike, num_agents: int | None = None) -> Instance:

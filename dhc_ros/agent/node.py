@@ -95,6 +95,7 @@ class AgentNode(Node):
         self._was_linked = False
         self._ready_sent: tuple | None = None
         self._warned: set[tuple[str, int | None]] = set()
+        self.wrong_id = ""  # set when the world has no agent of this id
         # One-shot, armed for the moment a round would give up on a missing neighbour: in a normal
         # tick every message comes first and it never fires (64 polling timers would cost a core).
         self.wait_timer = self.create_timer(1.0, self._on_wait_timer)
@@ -150,8 +151,10 @@ class AgentNode(Node):
             self._malformed(topics.EPISODE, msg, err)
             return
         if info.num_agents <= self.agent_id:
-            self.get_logger().warning(
-                f"episode {info.episode} has {info.num_agents} agents; agent {self.agent_id} idles"
+            # A world's agent count is fixed for its run: this agent would idle forever. main() exits.
+            self.wrong_id = (
+                f"agent {self.agent_id}: the world has {info.num_agents} agents (ids 0-{info.num_agents - 1}); "
+                "start this agent with an id below that"
             )
             return
         self._info = info
@@ -274,18 +277,38 @@ def _agent_id_from_args(argv: list[str] | None = None) -> str:
     return "unset"
 
 
+def _ids_from_args(argv: list[str]) -> str:
+    """The value of `--ids` outside the ROS arguments ('' without one)."""
+    for i, arg in enumerate(argv):
+        if arg == "--ros-args":
+            break
+        if arg == "--ids" and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith("--ids="):
+            return arg.split("=", 1)[1]
+    return ""
+
+
 def parse_ids(text: str) -> list[int]:
-    """`"0-3,7"` -> `[0, 1, 2, 3, 7]`."""
+    """`"0-3,7"` -> `[0, 1, 2, 3, 7]`; ValueError naming the mistake."""
     ids: list[int] = []
+    usage = "expected distinct ids >= 0 such as 0-7 or 0,2,5"
     for raw in text.split(","):
         part = raw.strip()
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            ids.extend(range(int(lo), int(hi) + 1))
-        elif part:
-            ids.append(int(part))
+        try:
+            if "-" in part:
+                lo, hi = (int(v) for v in part.split("-", 1))
+                if hi < lo:
+                    raise ValueError(f"--ids {text}: the range {part} runs backwards; write {hi}-{lo}")
+                ids.extend(range(lo, hi + 1))
+            elif part:
+                ids.append(int(part))
+        except ValueError as err:
+            if str(err).startswith("--ids"):
+                raise
+            raise ValueError(f"--ids {text}: {part!r} is not an id or a range; {usage}") from None
     if not ids or min(ids) < 0 or len(set(ids)) != len(ids):
-        raise ValueError(f"agent ids {text!r}: expected distinct ids >= 0 such as 0-7 or 0,2,5")
+        raise ValueError(f"--ids {text}: {usage}")
     return ids
 
 
@@ -293,7 +316,16 @@ def main(args=None) -> int:
     argv = sys.argv if args is None else args
     parser = params.node_parser("dhc-agent", __doc__, AGENT_ID, CHECKPOINT, AgentConfig, options=" [--ids IDS]")
     parser.add_argument("--ids", help="host several agents in this process, e.g. 0-7 (default: -p agent_id)")
-    ns = parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
+    try:
+        # Before rclpy sees them: it would crash on a missing --params-file and ignore a misspelt parameter.
+        ids_text = _ids_from_args(argv)
+        ids = parse_ids(ids_text) if ids_text else [None]
+        names = [f"dhc_agent_{i if i is not None else _agent_id_from_args(argv)}" for i in ids]
+        params.check_ros_args(argv, names, params.known_names(AGENT_ID, CHECKPOINT, AgentConfig))
+    except ValueError as err:
+        print(f"dhc-agent: {err}", file=sys.stderr)
+        return _exit(2, args)
+    parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])  # exits on --help or an unknown argument
     setup_ros_env()
     import torch
 
@@ -302,12 +334,11 @@ def main(args=None) -> int:
     nodes: list[AgentNode] = []
     code = 0
     try:
-        ids = parse_ids(ns.ids) if ns.ids else [None]
         try:
             for i in ids:
                 nodes.append(AgentNode(i))
         except (CheckpointError, ValueError) as err:
-            who = f"agent {ids[len(nodes)]}" if ns.ids else "agent"
+            who = f"agent {ids[len(nodes)]}" if ids_text else "agent"
             print(f"dhc-agent: {who}: {err}", file=sys.stderr)
             code = 2
         else:
@@ -316,9 +347,14 @@ def main(args=None) -> int:
                 executor.add_node(node)
             # spin_once with a timeout, never spin(): EventsExecutor.spin() (rclpy 7.1) runs no callback,
             # busy-loops and ignores SIGTERM; a bounded wait also ends promptly once a signal shut rclpy down.
-            while rclpy.ok():
+            while rclpy.ok() and not any(node.wrong_id for node in nodes):
                 executor.spin_once(timeout_sec=0.5)
-            code = 1  # shut down from outside (a signal): as ExternalShutdownException says
+            wrong = [node.wrong_id for node in nodes if node.wrong_id]
+            if wrong:
+                print(f"dhc-agent: {wrong[0]}", file=sys.stderr)
+                code = 2
+            else:
+                code = 1  # shut down from outside (a signal): as ExternalShutdownException says
     except KeyboardInterrupt:
         code = 130
     except ExternalShutdownException:
@@ -331,6 +367,10 @@ def main(args=None) -> int:
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
+    return _exit(code, args)
+
+
+def _exit(code: int, args) -> int:
     if args is None:
         _exit_now(code)
     return code

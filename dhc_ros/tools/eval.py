@@ -3,10 +3,14 @@
     dhc-eval --checkpoint models/dhc_default.pt --instances SET.npz [SET2.npz ...]
              [--limit K] [--max-steps 256] [--workers W] [--json OUT] [--trace OUT.npz]
              [--actions IN.npz] [--runtime centralized|ros] [--plot OUT.png]
+    dhc-eval --map M.map --scen S1.scen [S2.scen ...] [--agents N]   # MovingAI: one instance per scenario
 
 Each instance starts from a fresh (zero) hidden state. Failures count as the step limit,
 as in the paper. `--actions` replays recorded `actions_{i}` through the world instead of a
 policy (no checkpoint needed), to debug a recorded run or cross-check the world.
+
+A mistake on the command line (a missing or damaged file, a bad value) is one line on stderr,
+exit code 2. `--runtime ros` runs in a ROS domain of its own unless ROS_DOMAIN_ID is set.
 """
 
 from __future__ import annotations
@@ -21,8 +25,9 @@ import time
 
 import numpy as np
 
+from dhc_msgs_py.params import UsageExit
 from dhc_ros.policy.action_selection import MODES
-from sim_world.instances import Instance, InstanceError, load_npz
+from sim_world.instances import Instance, InstanceError, load_movingai, load_npz, open_npz
 from sim_world.world import STEP_LIMIT
 
 # One policy per worker process, loaded once by the initializer.
@@ -105,22 +110,22 @@ def run_centralized(instances, max_steps, workers, label, *, policy=None, seed=0
 
 def load_recorded_actions(path: str, instances: list[Instance]) -> list[np.ndarray]:
     try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise SystemExit(f"dhc-eval: --actions {path}: not a readable .npz ({exc})") from None
+        data = open_npz(path)
+    except InstanceError as exc:
+        raise UsageExit(f"dhc-eval: --actions {exc}") from None
     out = []
     with data:
         for i, inst in enumerate(instances):
             key = f"actions_{i}"
             if key not in data.files:
-                raise SystemExit(f"dhc-eval: --actions {path}: missing key '{key}' for instance {inst.name}")
+                raise UsageExit(f"dhc-eval: --actions {path}: missing key '{key}' for instance {inst.name}")
             acts = data[key]
             if acts.ndim != 2 or acts.shape[1] != inst.num_agents:
-                raise SystemExit(
+                raise UsageExit(
                     f"dhc-eval: --actions {path}: '{key}' has shape {acts.shape}, expected (T, {inst.num_agents})"
                 )
             if acts.size and (acts.min() < 0 or acts.max() > 4):
-                raise SystemExit(f"dhc-eval: --actions {path}: '{key}' holds actions outside 0..4")
+                raise UsageExit(f"dhc-eval: --actions {path}: '{key}' holds actions outside 0..4")
             out.append(acts.astype(np.int64))
     return out
 
@@ -184,8 +189,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="override the checkpoint's action selection (a bare authors' state_dict means greedy)",
     )
     p.add_argument("--seed", type=int, default=0, help="run seed of the action-selection draws (default 0)")
-    p.add_argument("--instances", nargs="+", required=True, metavar="FILE.npz", help="test set(s) in the .npz layout")
-    p.add_argument("--limit", type=int, metavar="K", help="only the first K instances of each set")
+    p.add_argument("--instances", nargs="+", default=[], metavar="FILE.npz", help="test set(s) in the .npz layout")
+    p.add_argument("--map", metavar="FILE.map", help="a MovingAI map (with --scen)")
+    p.add_argument("--scen", nargs="+", default=[], metavar="FILE.scen", help="MovingAI scenario(s) of --map: one set")
+    p.add_argument(
+        "--agents", type=int, metavar="N", help="with --map: the first N agents of each scenario (default: all)"
+    )
+    p.add_argument("--limit", type=int, metavar="K", help="only the first K instances of each set (K >= 1)")
     p.add_argument("--max-steps", type=int, default=STEP_LIMIT, help=f"step limit per instance (default {STEP_LIMIT})")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel processes (default: cores)")
     p.add_argument("--json", metavar="OUT", help="write per-instance results and the summary as JSON")
@@ -221,27 +231,55 @@ def checked_policy(args: argparse.Namespace):
     try:
         return checkpoint, load_policy(checkpoint).selection.with_mode(args.action_selection)
     except CheckpointError as exc:
-        raise SystemExit(f"dhc-eval: {exc}") from None
+        raise UsageExit(f"dhc-eval: {exc}") from None
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Refuse a mistake on the command line (UsageExit: one line, exit code 2) before any work."""
+    checks = [
+        (args.max_steps < 1, f"--max-steps must be >= 1, got {args.max_steps}"),
+        (not 0 <= args.seed < 2**32, f"--seed must be in 0..2^32-1, got {args.seed}"),
+        (args.limit is not None and args.limit < 1, f"--limit must be >= 1, got {args.limit}"),
+        (args.workers < 1, f"--workers must be >= 1, got {args.workers}"),
+        (not args.instances and not args.map, "give --instances SET.npz ... or --map FILE.map --scen FILE.scen ..."),
+        (bool(args.instances) and bool(args.map), "give either --instances or --map/--scen, not both"),
+        (bool(args.map) != bool(args.scen), "a MovingAI set needs both --map and --scen"),
+        (args.agents is not None and not args.map, "--agents goes with --map/--scen (a .npz set says how many)"),
+        (args.agents is not None and args.agents < 1, f"--agents must be >= 1, got {args.agents}"),
+        (bool(args.actions) and len(args.instances) > 1, "--actions replays one set at a time"),
+        (args.runtime == "ros" and bool(args.actions), "--actions replays through the world alone; use centralized"),
+    ]
+    for bad, message in checks:
+        if bad:
+            raise UsageExit(f"dhc-eval: {message}")
+
+
+def load_sets(args: argparse.Namespace) -> list[tuple[str, list[Instance]]]:
+    """`(label, instances)` per set: each .npz, or the MovingAI scenarios of --map as one set."""
+    try:
+        if args.map:
+            insts = [load_movingai(args.map, scen, args.agents) for scen in args.scen]
+            if len({i.num_agents for i in insts}) > 1:
+                counts = ", ".join(f"{s}: {i.num_agents}" for s, i in zip(args.scen, insts, strict=True))
+                raise UsageExit(f"dhc-eval: the scenarios differ in agent count ({counts}); give --agents N")
+            return [(args.map, insts[: args.limit] if args.limit else insts)]
+        return [(path, load_npz(path, args.limit)) for path in args.instances]
+    except InstanceError as exc:
+        raise UsageExit(f"dhc-eval: {exc}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.max_steps < 1:
-        raise SystemExit("dhc-eval: --max-steps must be >= 1")
-    if not 0 <= args.seed < 2**32:
-        raise SystemExit(f"dhc-eval: --seed must be in 0..2^32-1, got {args.seed}")
+    check_args(args)
+    sets = load_sets(args)
     checkpoint, selection = checked_policy(args)
-    if args.actions and len(args.instances) > 1:
-        raise SystemExit("dhc-eval: --actions replays one set at a time")
-    if args.runtime == "ros" and args.actions:
-        raise SystemExit("dhc-eval: --actions replays through the world alone; use --runtime centralized")
+    if args.runtime == "ros":
+        from dhc_msgs_py.ros_env import setup_ros_env
+
+        setup_ros_env(fresh_domain=True)  # a run nobody watches: a free domain of its own unless one is set
 
     summaries, all_results = [], []
-    for path in args.instances:
-        try:
-            instances = load_npz(path, args.limit)
-        except InstanceError as exc:
-            raise SystemExit(f"dhc-eval: {exc}") from None
+    for path, instances in sets:
         recorded = load_recorded_actions(args.actions, instances) if args.actions else None
         label = os.path.basename(path)
         t0 = time.perf_counter()
@@ -285,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.trace:
         if len(all_results) > 1:
             base, ext = os.path.splitext(args.trace)
-            for path, results in zip(args.instances, all_results, strict=True):
+            for (path, _), results in zip(sets, all_results, strict=True):
                 write_trace(f"{base}_{os.path.splitext(os.path.basename(path))[0]}{ext}", results)
         else:
             write_trace(args.trace, all_results[0])

@@ -41,7 +41,7 @@ import sys
 import numpy as np
 
 from sim_world.grid import ACTION_DELTAS, STAY
-from sim_world.instances import load_npz
+from sim_world.instances import load_npz, open_npz
 
 MOVING = ("swinging", "wandering")
 STILL = ("stays", "obstacle", "head-on", "queue", "parked", "contested")
@@ -133,7 +133,7 @@ def _free_beside(grid: np.ndarray, taken: dict, cell: np.ndarray) -> int:
 def report(instances_path: str, trace_path: str, window: int = 10) -> dict:
     """The classes of every failed instance of a trace, and their totals."""
     instances = load_npz(instances_path)
-    with np.load(trace_path) as trace:
+    with open_npz(trace_path) as trace:
         keys = sorted(int(k.split("_")[1]) for k in trace.files if k.startswith("positions_"))
         if not keys:
             raise ValueError(f"{trace_path}: no positions_<i> arrays (write it with dhc-eval --trace)")

@@ -5,6 +5,8 @@
     dhc-launch ... --single-process      # all agent nodes (one rclpy node each) in one process
     dhc-launch ... --record run.mcap     # also record every project topic (dhc-record) to MCAP
     dhc-launch ... --view                # draw the grid live in this terminal (dhc_ros.tools.terminal_view)
+    dhc-launch ... --namespace sim2      # the whole simulation under /sim2/dhc/...: runs side by side in one domain
+    dhc-launch --map M.map --scen S.scen # a MovingAI instance, as many agents as the scenario has (or --agents N)
 
 Each child runs in its own process group (and dies with the launcher via
 PR_SET_PDEATHSIG), and every exit path (the world done, a failure, Ctrl-C, SIGTERM, a
@@ -12,6 +14,11 @@ dead world) ends with every group signalled and reaped, so no process is left be
 An agent that exits with an error before the run gets going (a bad checkpoint) stops
 the launch; an agent that dies mid-run is reported and the world carries on without it
 (that is the fault tolerance under test). Progress lines come from the world.
+
+The domain is ROS_DOMAIN_ID, else 42, as for every tool (dhc_msgs_py.ros_env); the first line
+printed says the exact dhc-echo command that reaches this run from a second shell. The logs
+go to a temporary folder that is removed after a successful run (kept, and named, when it fails)
+unless --log-dir or --keep-logs asks to keep them.
 """
 
 from __future__ import annotations
@@ -21,6 +28,8 @@ import contextlib
 import ctypes
 import json
 import os
+import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -29,12 +38,12 @@ import threading
 import time
 from collections.abc import Callable
 
-from dhc_msgs_py import params
-from dhc_msgs_py.ros_env import describe_env, setup_ros_env
+from dhc_msgs_py import params, topics
+from dhc_msgs_py.ros_env import DOMAIN_ENV, claim_simulation, describe_env, setup_ros_env
 from dhc_ros.agent.core import AgentConfig
 from dhc_ros.policy.inference import UNTRAINED, describe
 from dhc_ros.tools.record import LINKED_LINE, READY_LINE
-from sim_world.instances import InstanceError
+from sim_world.instances import InstanceError, count_scenario_agents
 from sim_world.node.world_core import WorldConfig, load_instances
 
 RESULT_PREFIX = "DHC_RESULT "
@@ -63,16 +72,23 @@ class Launch:
         env: dict | None = None,
         record: str = "",
         view: bool = False,
+        namespace: str = "/",
+        keep_logs: bool = False,
     ):
         self.world_config = world
         self.num_agents = load_instances(world)[0].num_agents  # refuses a bad source before any process starts
         self.checkpoint = checkpoint
         self.single_process = single_process
         self.agent_config = agent or AgentConfig()
+        self.namespace = topics.normalize_namespace(namespace)
+        # A folder of our own making goes again after a good run, unless asked to keep it.
+        self.temp_logs = log_dir is None and not keep_logs
         self.log_dir = log_dir or tempfile.mkdtemp(prefix="dhc_launch_")
         os.makedirs(self.log_dir, exist_ok=True)
         self.echo = echo
         self.on_result = on_result
+        # Library use (tests, benchmarks, dhc-eval --runtime ros) without a domain: a free one of its own;
+        # the dhc-launch command resolves the domain first (ROS_DOMAIN_ID, else 42) and passes it in `env`.
         self.env = setup_ros_env(fresh_domain=True, env=dict(os.environ if env is None else env))
         self.env.setdefault("PYTHONUNBUFFERED", "1")
         self.world: subprocess.Popen | None = None
@@ -102,6 +118,26 @@ class Launch:
             preexec_fn=_die_with_parent,  # noqa: PLW1509
         )
 
+    def _ns_ros_args(self) -> list[str]:
+        """The remap that moves a node (and its relative topics) into this run's namespace."""
+        return ["-r", f"__ns:={self.namespace}"] if self.namespace != "/" else []
+
+    def _ns_flag(self) -> list[str]:
+        return ["--namespace", self.namespace] if self.namespace != "/" else []
+
+    def echo_command(self, topic: str = topics.STATUS) -> str:
+        """The exact command a second shell runs to see this run's `topic`."""
+        env = f"{DOMAIN_ENV}={self.env.get(DOMAIN_ENV)}"
+        args = [*self._ns_flag(), topics.resolve(topic, self.namespace)]
+        return f"{env} dhc-echo {shlex.join(args)}"
+
+    def cleanup(self, code: int) -> bool:
+        """Remove a temporary log folder after a good run (code 0); True if it went."""
+        if self.temp_logs and code == 0 and os.path.isdir(self.log_dir):
+            shutil.rmtree(self.log_dir, ignore_errors=True)
+            return True
+        return False
+
     def _start_observers(self) -> None:
         py = sys.executable
         if self.record:
@@ -113,12 +149,15 @@ class Launch:
                 "--until-done",
                 "--expect-agents",
                 str(self.num_agents),
+                *self._ns_flag(),
             ]
             self.observers["record"] = self._spawn(cmd, "record")
             self._wait_for_line("record", READY_LINE, 60.0)
         if self.view:
             # The view draws on the launcher's own stdout (its terminal), not into a log.
-            self.observers["view"] = self._spawn([py, "-m", "dhc_ros.tools.terminal_view"], None, stdout=sys.stdout)
+            self.observers["view"] = self._spawn(
+                [py, "-m", "dhc_ros.tools.terminal_view", *self._ns_flag()], None, stdout=sys.stdout
+            )
 
     def _wait_for_line(self, name: str, text: str, timeout: float, required: bool = True) -> bool:
         """Until an observer's log holds `text`; False if an agent died or (not `required`) time ran out."""
@@ -141,7 +180,12 @@ class Launch:
     def start(self) -> None:
         self._start_observers()
         py = sys.executable
-        agent_args = ["-p", f"checkpoint:={self._quote(self.checkpoint)}", *params.to_ros_args(self.agent_config)]
+        agent_args = [
+            *self._ns_ros_args(),
+            "-p",
+            f"checkpoint:={self._quote(self.checkpoint)}",
+            *params.to_ros_args(self.agent_config),
+        ]
         if self.single_process:
             ids = f"0-{self.num_agents - 1}"
             self.agents["agents"] = self._spawn(
@@ -156,7 +200,8 @@ class Launch:
             # recorder sees every agent, and (observers, recorder) holding tick 0 until the recorder and the
             # view listen to the world on every topic, the recording has every tick from 0.
             self._wait_for_line("record", LINKED_LINE, 60.0, required=False)
-        world_cmd = [py, "-m", "sim_world.node.world_node", "--ros-args", *params.to_ros_args(self.world_config)]
+        world_cmd = [py, "-m", "sim_world.node.world_node", "--ros-args", *self._ns_ros_args()]
+        world_cmd += params.to_ros_args(self.world_config)
         if self.observers:
             world_cmd += ["-p", f"observers:={len(self.observers)}"]
         if self.record:
@@ -263,12 +308,16 @@ class Launch:
             os.killpg(p.pid, sig)
 
     def run(self, timeout: float | None = None) -> int:
-        """Start, wait, stop: the world's exit code (0 when every episode ran)."""
+        """Start, wait, stop: the world's exit code (0 when every episode ran). A temporary log
+        folder is removed after a good run and kept after a failed one (its messages name it)."""
+        code = 1
         try:
             self.start()
-            return self.wait(timeout)
+            code = self.wait(timeout)
+            return code
         finally:
             self.stop()
+            self.cleanup(code)
 
 
 def _on_signal(signum, _frame) -> None:
@@ -286,29 +335,78 @@ def build_parser() -> argparse.ArgumentParser:
         "--untrained", type=int, metavar="SEED", help="run a randomly initialised network instead (tests, benchmarks)"
     )
     parser.add_argument("--single-process", action="store_true", help="host all agent nodes in one process")
-    parser.add_argument("--log-dir", default=None, help="where the children's logs go (default: a temp dir)")
+    parser.add_argument("--log-dir", default=None, help="keep the children's logs here (default: a temporary folder)")
+    parser.add_argument(
+        "--keep-logs",
+        action="store_true",
+        help="keep the temporary log folder after a good run (a failed run keeps it)",
+    )
+    parser.add_argument(
+        "--namespace",
+        default="",
+        metavar="NAME",
+        help="run the whole simulation under /NAME (topics /NAME/dhc/...), beside others in the same domain",
+    )
     parser.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
     parser.add_argument("--record", default="", metavar="OUT.mcap", help="record every project topic to this MCAP file")
     parser.add_argument("--view", action="store_true", help="draw the grid live in this terminal")
     params.add_arguments(parser, WorldConfig)
     params.add_arguments(parser, AgentConfig)
+    # No fixed default: a MovingAI scenario says how many agents it has, random instances get WorldConfig's.
+    parser.set_defaults(agents=None)
+    for action in parser._actions:
+        if action.dest == "agents":
+            action.help = f"agents of random instances (default {WorldConfig.agents}) or MovingAI ones (default: all)"
     return parser
+
+
+def world_config(ns: argparse.Namespace) -> WorldConfig:
+    """The world's config from the command line; a MovingAI run without --agents takes the scenario's count."""
+    if ns.agents is None:
+        ns.agents = count_scenario_agents(ns.scen) if ns.map and ns.scen else WorldConfig.agents
+    world = params.from_namespace(WorldConfig, ns)
+    if world.result_path:
+        world.result_path = os.path.abspath(world.result_path)
+    return world
+
+
+def _launch_from_args(ns: argparse.Namespace) -> Launch:
+    """The `Launch` a command line asks for; ValueError / InstanceError for a mistake in it."""
+    world = world_config(ns)
+    agent = params.from_namespace(AgentConfig, ns)
+    if ns.record and not ns.record.endswith(".mcap"):
+        raise ValueError(f"--record {ns.record}: the recording must be a .mcap file")
+    if ns.log_dir and os.path.exists(ns.log_dir) and not os.path.isdir(ns.log_dir):
+        raise ValueError(f"--log-dir {ns.log_dir}: exists and is not a folder")
+    namespace = topics.normalize_namespace(ns.namespace)
+    # One rule for the domain: ROS_DOMAIN_ID, else the default every standalone tool uses.
+    env = setup_ros_env(env=dict(os.environ))
+    if not claim_simulation(env[DOMAIN_ENV], namespace):
+        raise ValueError(
+            f"another dhc-launch on this host runs the simulation under {namespace} in {DOMAIN_ENV}={env[DOMAIN_ENV]}; "
+            "give this one --namespace NAME or another ROS_DOMAIN_ID"
+        )
+    checkpoint = f"{UNTRAINED}:{ns.untrained}" if ns.untrained is not None else ns.checkpoint
+    # With the view on, the world's progress lines would scroll the frame away: they stay in world.log.
+    return Launch(
+        world,
+        checkpoint,
+        ns.single_process,
+        agent,
+        ns.log_dir,
+        echo=not ns.view,
+        env=env,
+        record=ns.record,
+        view=ns.view,
+        namespace=namespace,
+        keep_logs=ns.keep_logs,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     ns = build_parser().parse_args(argv)
-    world = params.from_namespace(WorldConfig, ns)
-    agent = params.from_namespace(AgentConfig, ns)
-    if world.result_path:
-        world.result_path = os.path.abspath(world.result_path)
     try:
-        if ns.record and not ns.record.endswith(".mcap"):
-            raise ValueError(f"--record {ns.record}: the recording must be a .mcap file")
-        # With the view on, the world's progress lines would scroll the frame away: they stay in world.log.
-        checkpoint = f"{UNTRAINED}:{ns.untrained}" if ns.untrained is not None else ns.checkpoint
-        launch = Launch(
-            world, checkpoint, ns.single_process, agent, ns.log_dir, echo=not ns.view, record=ns.record, view=ns.view
-        )
+        launch = _launch_from_args(ns)
     except (ValueError, InstanceError) as err:
         print(f"dhc-launch: {err}", file=sys.stderr)
         return 2
@@ -316,11 +414,12 @@ def main(argv: list[str] | None = None) -> int:
     # ignored SIGINT, and `kill -INT` would otherwise do nothing while the whole run goes on.
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
+    logs = launch.log_dir + (" (removed after a good run; --keep-logs keeps it)" if launch.temp_logs else "")
     print(
         f"dhc-launch: world + {launch.num_agents} agents "
-        f"({'one process' if ns.single_process else 'one process each'}), network: {describe(checkpoint)}, "
-        f"{describe_env(launch.env)}, "
-        f"logs in {launch.log_dir}",
+        f"({'one process' if ns.single_process else 'one process each'}), network: {describe(launch.checkpoint)}, "
+        f"{describe_env(launch.env)}, namespace {launch.namespace}, logs in {logs}\n"
+        f"dhc-launch: to watch from another shell: {launch.echo_command()}",
         flush=True,
     )
     code = 1
@@ -338,6 +437,8 @@ def main(argv: list[str] | None = None) -> int:
     solved = sum(r["success"] for r in launch.results)
     if launch.record and os.path.exists(launch.record):
         print(f"dhc-launch: recording in {launch.record}", flush=True)
+    if not launch.cleanup(code) and launch.temp_logs:
+        print(f"dhc-launch: the run failed; its logs stay in {launch.log_dir}", flush=True)
     print(f"dhc-launch: {len(launch.results)} episode(s) ran, {solved} solved; exit {code}", flush=True)
     return code
 

@@ -48,7 +48,12 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--density must be in [0, 1), got {args.density}")
     if args.size < 2:
         p.error(f"--size must be at least 2, got {args.size}")
-    os.makedirs(args.out_dir, exist_ok=True)
+    if os.path.exists(args.out_dir) and not os.path.isdir(args.out_dir):
+        p.error(f"--out-dir {args.out_dir}: exists and is not a folder")
+    try:
+        os.makedirs(args.out_dir, exist_ok=True)
+    except OSError as exc:
+        p.error(f"--out-dir {args.out_dir}: cannot make the folder ({exc.strerror})")
     for n in args.agents:
         try:
             instances = make_set(args.seed, args.size, n, args.density, args.count)

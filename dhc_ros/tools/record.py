@@ -3,6 +3,7 @@
     dhc-record run.mcap                              # every /dhc topic, until Ctrl-C
     dhc-record run.mcap --until-done                 # ... until the world says all episodes ran
     dhc-record run.mcap --topics /dhc/status '/dhc/viz/*' --duration 60
+    dhc-record run.mcap --namespace sim2             # the simulation of dhc-launch --namespace sim2
 
 The file follows the layout `ros2 bag record -s mcap` uses, for Foxglove and `ros2 bag play
 run.mcap` on a full ROS install: profile `ros2`; one `ros2msg` schema per type (the type's
@@ -274,6 +275,7 @@ class Recorder:
 
     def __init__(self, node, sink: McapSink, patterns: Sequence[str] = (), expect_agents: int = 0):
         self.node = node
+        self.namespace = node.get_namespace()  # topics are recorded by their absolute names under it
         self.sink = sink
         self.patterns = list(patterns)
         self.subscribed: dict[str, str] = {}  # topic -> type
@@ -297,7 +299,7 @@ class Recorder:
             return
         n = self.expect_agents
         names = [topics.comm(i) for i in range(n)] + [topics.action(i) for i in range(n)]
-        subs = [self.subscriptions.get(t) for t in [topics.READY, *names]]
+        subs = [self.subscriptions.get(self._abs(t)) for t in [topics.READY, *names]]
         if any(s is None for s in subs):
             self.linked = True  # filtered out by --topics: nothing to wait for there
         elif subs[0].get_publisher_count() >= n and all(s.get_publisher_count() > 0 for s in subs[1:]):
@@ -306,14 +308,18 @@ class Recorder:
             self.link_timer.cancel()
             print(f"{LINKED_LINE} to {n} agents", flush=True)
 
+    def _abs(self, topic: str) -> str:
+        return topics.resolve(topic, self.namespace)
+
     def wanted(self, topic: str) -> bool:
-        if not topics.is_project_topic(topic):
+        if not topics.is_project_topic(topic, self.namespace):
             return False
         return not self.patterns or any(fnmatch.fnmatchcase(topic, p) for p in self.patterns)
 
     def _subscribe(self, topic: str, type_name: str, offered, profiles: list | None = None) -> None:
         """Subscribe matching `offered` and register the channel at once (as rosbag2 does: a topic
         without traffic is still in the file), with `profiles` (default `[offered]`) as its QoS."""
+        topic = self._abs(topic)
         if topic in self.subscribed or not self.wanted(topic):
             return
         try:
@@ -349,7 +355,7 @@ class Recorder:
         received = int(info.get("received_timestamp", 0)) or time.time_ns()
         published = int(info.get("source_timestamp", 0)) or received
         self.sink.write(self.channels[topic], topic, data, received, published)
-        if topic in (topics.EPISODE, topics.STATUS):
+        if topic in (self._abs(topics.EPISODE), self._abs(topics.STATUS)):
             self._watch(topic, data)
 
     def _watch(self, topic: str, data: bytes) -> None:
@@ -358,7 +364,7 @@ class Recorder:
 
         try:
             msg = deserialize_message(data, Int32MultiArray)
-            if topic == topics.EPISODE:
+            if topic == self._abs(topics.EPISODE):
                 self._add_agents(codecs.decode_episode(msg).num_agents)
             else:
                 status = codecs.decode_status(msg)
@@ -381,6 +387,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="TOPIC",
         help="record only these topics (names or shell patterns such as '/dhc/agent_*/action'); default all /dhc",
     )
+    p.add_argument(
+        "--namespace", default="", metavar="NAME", help="the simulation's namespace (dhc-launch --namespace NAME)"
+    )
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--until-done", action="store_true", help="stop once the world reports that every episode ran")
     p.add_argument(
@@ -393,17 +402,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _checked_namespace(args: argparse.Namespace) -> str:
+    """The namespace of a valid command line; ValueError naming the mistake otherwise."""
+    if not args.out.endswith(".mcap"):
+        raise ValueError(f"{args.out}: the recording must be a .mcap file")
+    if args.duration is not None and args.duration <= 0:
+        raise ValueError(f"--duration must be > 0, got {args.duration}")
+    namespace = topics.normalize_namespace(args.namespace)
+    head = topics.resolve(topics.BASE, namespace) + "/"
+    bad = [t for t in args.topics if not t.startswith(head)]
+    if bad:
+        raise ValueError(f"not project topics (they start with {head}): {bad}")
+    return namespace
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if not args.out.endswith(".mcap"):
-        print(f"dhc-record: {args.out}: the recording must be a .mcap file", file=sys.stderr)
-        return 2
-    if args.duration is not None and args.duration <= 0:
-        print(f"dhc-record: --duration must be > 0, got {args.duration}", file=sys.stderr)
-        return 2
-    bad = [t for t in args.topics if not t.startswith(topics.PREFIX + "/")]
-    if bad:
-        print(f"dhc-record: not project topics (they start with {topics.PREFIX}/): {bad}", file=sys.stderr)
+    try:
+        namespace = _checked_namespace(args)
+    except ValueError as err:
+        print(f"dhc-record: {err}", file=sys.stderr)
         return 2
     from dhc_msgs_py.ros_env import describe_env, make_executor, setup_ros_env
 
@@ -423,7 +441,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: stop.append(signum))
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    node = Node("dhc_record")
+    node = Node("dhc_record", namespace=namespace)
     code = 0
     try:
         recorder = Recorder(node, sink, args.topics, max(0, args.expect_agents))

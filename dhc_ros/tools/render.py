@@ -32,7 +32,7 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from sim_world.instances import InstanceError, load_npz
+from sim_world.instances import InstanceError, load_npz, open_npz
 from sim_world.palette import agent_palette
 from sim_world.sensing import neighbour_mask
 
@@ -120,11 +120,9 @@ def load_trace(trace_path: str, instances_path: str, index: int = 0) -> Run:
         raise RenderError(f"{instances_path}: has {len(instances)} instances, no index {index}")
     inst = instances[index]
     try:
-        data = np.load(trace_path, allow_pickle=False)
-    except FileNotFoundError:
-        raise RenderError(f"{trace_path}: no such file") from None
-    except (OSError, ValueError) as exc:
-        raise RenderError(f"{trace_path}: not a readable .npz trace ({exc})") from None
+        data = open_npz(trace_path)
+    except InstanceError as exc:
+        raise RenderError(str(exc)) from None
     key = f"positions_{index}"
     with data:
         if key not in data.files:
@@ -168,22 +166,30 @@ def load_recording(path: str, episode: int | None = None) -> Run:  # noqa: PLR09
 
     wanted = {topics.MAP: OccupancyGrid, topics.EPISODE: Int32MultiArray, topics.STATUS: Int32MultiArray}
     wanted[topics.RESULT] = String
+
+    def project_name(name: str) -> str | None:
+        # `/dhc/map`, or `/sim2/dhc/map` from a run under a namespace: the relative name it was published as.
+        return next((rel for rel in wanted if name == rel or name.endswith("/" + rel)), None)
+
     maps: dict[int, np.ndarray] = {}
     episodes: dict[int, values.EpisodeInfo] = {}
     positions: dict[int, dict[int, np.ndarray]] = {}  # episode -> tick -> (n, 2)
     names: dict[int, str] = {}
     try:
         with open(path, "rb") as f:
-            for _schema, channel, message in make_reader(f).iter_messages(topics=list(wanted)):
+            for _schema, channel, message in make_reader(f).iter_messages():
+                name = project_name(channel.topic)
+                if name is None:
+                    continue
                 try:
-                    msg = deserialize_message(message.data, wanted[channel.topic])
-                    if channel.topic == topics.MAP:
+                    msg = deserialize_message(message.data, wanted[name])
+                    if name == topics.MAP:
                         grid = codecs.decode_map(msg)
                         maps[values.map_crc32(grid)] = grid
-                    elif channel.topic == topics.EPISODE:
+                    elif name == topics.EPISODE:
                         info = codecs.decode_episode(msg)
                         episodes[info.episode] = info
-                    elif channel.topic == topics.STATUS:
+                    elif name == topics.STATUS:
                         s = codecs.decode_status(msg)
                         positions.setdefault(s.episode, {})[s.tick] = s.positions
                     else:
@@ -196,22 +202,24 @@ def load_recording(path: str, episode: int | None = None) -> Run:  # noqa: PLR09
     except (McapError, OSError, ValueError, EOFError) as exc:
         raise RenderError(f"{path}: not a readable MCAP recording ({type(exc).__name__}: {exc})") from None
     if not positions:
-        raise RenderError(f"{path}: no messages on {topics.STATUS}; was it recorded?")
+        raise RenderError(f"{path}: no messages on {topics.resolve(topics.STATUS)}; was it recorded?")
     e = min(positions) if episode is None else episode
     if e not in positions:
         raise RenderError(f"{path}: no episode {e}; the recording has episodes {sorted(positions)}")
     info = episodes.get(e)
     if info is None:
-        raise RenderError(f"{path}: no announcement of episode {e} on {topics.EPISODE}")
+        raise RenderError(f"{path}: no announcement of episode {e} on {topics.resolve(topics.EPISODE)}")
     grid = maps.get(info.map_crc32)
     if grid is None:
-        raise RenderError(f"{path}: no map on {topics.MAP} matching episode {e} (crc32 {info.map_crc32:08x})")
+        raise RenderError(
+            f"{path}: no map on {topics.resolve(topics.MAP)} matching episode {e} (crc32 {info.map_crc32:08x})"
+        )
     ticks = positions[e]
     last = max(ticks)
     missing = [t for t in range(last + 1) if t not in ticks]
     if missing:
         shown = ", ".join(map(str, missing[:10])) + (" ..." if len(missing) > 10 else "")
-        raise RenderError(f"{path}: episode {e} has no {topics.STATUS} for ticks {shown} of 0..{last}")
+        raise RenderError(f"{path}: episode {e} has no {topics.resolve(topics.STATUS)} for ticks {shown} of 0..{last}")
     pos = np.stack([ticks[t] for t in range(last + 1)]).astype(np.int64)
     if pos.shape[1] != info.num_agents:
         raise RenderError(f"{path}: episode {e} status has {pos.shape[1]} agents, its announcement {info.num_agents}")
@@ -415,10 +423,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.tail is not None and args.tail < 1:
-        raise SystemExit("dhc-render: --tail must be >= 1")
+        print("dhc-render: --tail must be >= 1", file=sys.stderr)
+        return 2
     recording = args.trace.lower().endswith(".mcap")
     if not recording and not args.instances:
-        raise SystemExit("dhc-render: a trace needs --instances SET.npz (the test set it was run on)")
+        print("dhc-render: a trace needs --instances SET.npz (the test set it was run on)", file=sys.stderr)
+        return 2
     suffix = ("" if args.episode is None else args.episode) if recording else args.index
     out = args.out or f"{os.path.splitext(args.trace)[0]}{f'_{suffix}' if suffix != '' else ''}.gif"
     try:
@@ -436,7 +446,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             renderer.frame(run.ticks).save(args.png)
             print(f"{args.png}: final state, tick {run.ticks}")
     except RenderError as exc:
-        raise SystemExit(f"dhc-render: {exc}") from None
+        print(f"dhc-render: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

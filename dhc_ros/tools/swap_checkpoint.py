@@ -12,11 +12,13 @@ import argparse
 import os
 import sys
 
+from dhc_msgs_py import topics
 from dhc_msgs_py.ros_env import setup_ros_env
 
 
-def agent_node_name(agent_id: int) -> str:
-    return f"dhc_agent_{agent_id}"
+def agent_node_name(agent_id: int, namespace: str = "/") -> str:
+    """The agent node's fully qualified name: `/dhc_agent_3`, or `/sim2/dhc_agent_3` under a namespace."""
+    return f"{topics.normalize_namespace(namespace).rstrip('/')}/dhc_agent_{agent_id}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,11 +26,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("checkpoint", help="checkpoint file as the agents' machines see it ('' = the shipped model)")
     parser.add_argument("--agents", required=True, help="agent ids, e.g. 0-7 or 0,2,5")
     parser.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each agent (default 10)")
+    parser.add_argument("--namespace", default="", help="the simulation's namespace (dhc-launch --namespace NAME)")
     args = parser.parse_args(argv)
     from dhc_ros.agent.node import parse_ids
 
     try:
         ids = parse_ids(args.agents)
+        topics.normalize_namespace(args.namespace)
     except ValueError as exc:
         parser.error(str(exc))
     # A path is sent as the agents will open it; absolute unless it is meant for another machine.
@@ -46,9 +50,10 @@ def main(argv: list[str] | None = None) -> int:
         value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=path)
         request = SetParameters.Request(parameters=[Parameter(name="checkpoint", value=value)])
         for agent in ids:
-            client = node.create_client(SetParameters, f"/{agent_node_name(agent)}/set_parameters")
+            name = agent_node_name(agent, args.namespace)
+            client = node.create_client(SetParameters, f"{name}/set_parameters")
             if not client.wait_for_service(timeout_sec=args.timeout):
-                print(f"agent {agent}: no answer from /{agent_node_name(agent)} within {args.timeout:g} s")
+                print(f"agent {agent}: no answer from {name} within {args.timeout:g} s")
                 failures += 1
                 continue
             future = client.call_async(request)

@@ -1,6 +1,7 @@
 """The live terminal view of `dhc-launch --view`: the grid redrawn each tick, one character per cell.
 
     python -m dhc_ros.tools.terminal_view            # in any shell of the run's ROS domain
+    python -m dhc_ros.tools.terminal_view --namespace sim2   # the run of dhc-launch --namespace sim2
 
 Cells: `#` obstacle, `.` free, agent i as a capital letter (`A` for 0, ... `Z` for 25, then
 again from `A`) on a background of its colour (the palette of `dhc-render` and the RViz
@@ -257,7 +258,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="dhc-view", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--no-colour", action="store_true", help="plain text even on a terminal")
     p.add_argument("--keep-running", action="store_true", help="stay after the world reports all episodes ran")
+    p.add_argument("--namespace", default="", help="the simulation's namespace (dhc-launch --namespace NAME)")
     args = p.parse_args(argv)
+    try:
+        namespace = topics.normalize_namespace(args.namespace)
+    except ValueError as err:
+        print(f"dhc-view: {err}", file=sys.stderr)
+        return 2
     from dhc_msgs_py.ros_env import make_executor, setup_ros_env
 
     setup_ros_env()
@@ -270,7 +277,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: stop.append(signum))
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    node = Node("dhc_view")
+    node = Node("dhc_view", namespace=namespace)  # the view's relative topic names resolve under it
     view = TerminalView(node, colour=False if args.no_colour else None)
     node.create_timer(1.0 / TerminalView.MAX_FPS, view.flush)
     executor = make_executor()

@@ -34,7 +34,7 @@ from std_msgs.msg import Float32MultiArray, Int32MultiArray, String
 from dhc_msgs_py import cdr, codecs, params, qos, topics, values
 from dhc_msgs_py.ros_env import make_executor, setup_ros_env
 from dhc_msgs_py.values import MessageError
-from sim_world.instances import InstanceError
+from sim_world.instances import InstanceError, count_scenario_agents
 from sim_world.node.visualization import VizPublisher
 from sim_world.node.world_core import WorldConfig, WorldCore, load_instances, totals
 
@@ -55,7 +55,12 @@ RECORDER = ("recorder", False, "hold tick 0 until a subscriber beyond the agents
 class WorldNode(Node):
     def __init__(self, config: WorldConfig | None = None, **node_kwargs):
         super().__init__("dhc_world", **node_kwargs)
-        self.config = (config or params.declare(self, WorldConfig)).validate()
+        if config is None:
+            config = params.declare(self, WorldConfig)
+            # A MovingAI scenario says how many agents it has: that many, unless `agents` was given.
+            if config.map and config.scen and "agents" not in self._parameter_overrides:
+                config.agents = count_scenario_agents(config.scen)
+        self.config = config.validate()
         instances = load_instances(self.config)
         self.core = WorldCore(instances, self.config, linked=self._linked)
         n = self.core.num_agents
@@ -267,7 +272,14 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 
 def main(args=None) -> int:
-    parse_args(sys.argv if args is None else args)  # exits on --help or an unknown argument
+    argv = sys.argv if args is None else args
+    try:
+        # Before rclpy sees them: it would crash on a missing --params-file and ignore a misspelt parameter.
+        params.check_ros_args(argv, ["dhc_world"], params.known_names(WorldConfig, OBSERVERS, RECORDER))
+    except ValueError as err:
+        print(f"dhc-world: {err}", file=sys.stderr)
+        return 2
+    parse_args(argv)  # exits on --help or an unknown argument
     setup_ros_env()
     rclpy.init(args=args)
     node = None
