@@ -80,3 +80,25 @@ def worlds_and_actions(draw, **kwargs):
         st.lists(st.sampled_from([0, 1, 1, 2, 2, 3, 3, 4, 4]), min_size=len(positions), max_size=len(positions))
     )
     return grid, positions, np.array(actions, dtype=np.int64)
+
+
+def exercised(results, instances, radius: int = 4, k: int = 2) -> dict[str, int]:
+    """What a set of episodes actually exercised, for a test to assert as its precondition: distinct
+    actions taken, collisions (a move that left its agent in place), agent-ticks where the 2-nearest
+    cap dropped an agent in radio range, solved episodes, and escape draws."""
+    from sim_world.sensing import neighbour_mask
+
+    actions: set[int] = set()
+    collisions = capped = solved = escapes = 0
+    for res, inst in zip(results, instances, strict=True):
+        acts = np.asarray(res["actions"] if isinstance(res, dict) else res.actions).reshape(-1, inst.num_agents)
+        pos = np.asarray(res["positions"] if isinstance(res, dict) else res.positions).reshape(-1, inst.num_agents, 2)
+        actions |= set(np.unique(acts).tolist())
+        collisions += int(((acts != 0) & (pos[1:] == pos[:-1]).all(-1)).sum())
+        for p in pos[:-1]:
+            in_range = (np.abs(p[None] - p[:, None]).max(-1) <= radius).sum(1) - 1
+            capped += int((in_range > neighbour_mask(p, k, radius).sum(1)).sum())
+        solved += bool(res["success"] if isinstance(res, dict) else res.success)
+        esc = res["escapes"] if isinstance(res, dict) else res.escapes
+        escapes += int(sum(esc or []))
+    return {"actions": len(actions), "collisions": collisions, "capped": capped, "solved": solved, "escapes": escapes}

@@ -10,14 +10,16 @@ from collections import deque
 
 import numpy as np
 import pytest
-from core_helpers import SMALL_CONFIG
+from core_helpers import exercised
 
 from dhc_msgs_py import values
 from dhc_ros.agent.core import AgentConfig, AgentCore
-from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.policy.action_selection import SelectionConfig
+from dhc_ros.policy.inference import DHCPolicy, load_policy
 from dhc_ros.runtime.centralized import run_episode
 from sim_world.instances import random_instance
 from sim_world.node.world_core import WorldConfig, WorldCore
+from sim_world.world import World
 
 
 class MemoryBus:
@@ -82,28 +84,42 @@ class MemoryBus:
 
 @pytest.fixture(scope="module")
 def policy():
-    return DHCPolicy.untrained(0, SMALL_CONFIG)  # the logic under test does not depend on the size
+    # The shipped model: a network that acts (turns, meets, collides, solves), so an agent that
+    # kept its memory across episodes or listened to every message in range would act otherwise.
+    return load_policy()
 
 
-def _instances(n_agents, count=2, size=12, seed=3):
+def _instances(n_agents, count=2, size=12, seed=3, density=0.2):
     rng = np.random.default_rng(seed)
-    return [random_instance(rng, size, n_agents, 0.2, f"t{i}") for i in range(count)]
+    return [random_instance(rng, size, n_agents, density, f"t{i}") for i in range(count)]
 
 
-def test_memory_loop_equals_centralized(policy):
-    instances = _instances(5)
-    config = WorldConfig(random_seed=0, max_steps=24)
-    world = WorldCore(instances, config)
-    agents = [AgentCore(i, policy) for i in range(5)]
-    MemoryBus(world, agents).run()
+def _with_selection(policy, selection):
+    p = DHCPolicy(policy.net, policy.metadata)
+    p.selection = selection
+    return p
+
+
+@pytest.mark.parametrize("mode", ["greedy", "escape"])
+def test_memory_loop_equals_centralized(policy, mode):
+    # Crowded (10 agents on 9x9): the 2-nearest cap drops agents in radio range, agents collide, and
+    # greedy leaves the second instance stuck at the step limit (escape frees it).
+    instances = _instances(10, count=2, size=9, seed=5, density=0.2)
+    team = _with_selection(policy, SelectionConfig(mode=mode, probability=0.5))
+    world = WorldCore(instances, WorldConfig(random_seed=0, max_steps=40, seed=11))
+    MemoryBus(world, [AgentCore(i, team) for i in range(10)]).run()
     assert len(world.results) == 2
-    for inst, res in zip(instances, world.results, strict=True):
-        ref = run_episode(policy, inst, 24)
+    for k, (inst, res) in enumerate(zip(instances, world.results, strict=True)):
+        ref = run_episode(team, inst, 40, seed=11, episode=k)
         np.testing.assert_array_equal(np.array(res["actions"]), ref.actions)
         np.testing.assert_array_equal(np.array(res["positions"]), ref.positions)
         assert res["success"] == ref.success and res["steps"] == ref.steps
+        assert res["escapes"] == ref.escapes
         assert sum(res["msg_timeouts"]) == 0 and sum(res["action_timeouts"]) == 0
         assert res["messages_received_per_agent_tick"] >= 1
+    seen = exercised(world.results, instances)
+    assert seen["actions"] >= 4 and seen["collisions"] > 0 and seen["capped"] > 0, seen
+    assert (seen["escapes"] > 0) == (mode == "escape"), seen
 
 
 def test_dropped_messages_are_skipped_and_counted(policy):
@@ -121,7 +137,8 @@ def test_dropped_messages_are_skipped_and_counted(policy):
 def test_dead_agent_stays_and_is_waited_for_once(policy):
     instances = _instances(4, count=1, size=8)
     world = WorldCore(instances, WorldConfig(random_seed=0, max_steps=8, action_timeout=2.0))
-    agents = [AgentCore(i, policy) for i in range(4)]
+    # Its neighbours give up on its messages well before the world gives up on their actions.
+    agents = [AgentCore(i, policy, AgentConfig(msg_timeout=0.5)) for i in range(4)]
     dead = agents[2]
     dead.on_sensing = lambda s, now: []  # never answers
     MemoryBus(world, agents).run()
@@ -286,12 +303,17 @@ def test_agent_heuristic_window_equals_the_cores_windows(policy):
 
 
 def test_agents_start_over_with_a_world_that_restarted_the_same_episode(policy):
-    instances = _instances(4, count=1, size=10, seed=8)
-    agents = [AgentCore(i, policy) for i in range(4)]
-    first = WorldCore(instances, WorldConfig(random_seed=0, max_steps=5))
-    MemoryBus(first, agents).run()  # the agents end at tick 4, hidden state warm
-    again = WorldCore(instances, WorldConfig(random_seed=0, max_steps=5))  # the same announcement, from tick 0
+    instances = _instances(10, count=1, size=9, seed=5, density=0.2)
+    agents = [AgentCore(i, policy) for i in range(10)]
+    first = WorldCore(instances, WorldConfig(random_seed=0, max_steps=12))
+    MemoryBus(first, agents).run()  # the agents end at tick 11, hidden state warm
+    warm = np.stack([a.hidden for a in agents])
+    again = WorldCore(instances, WorldConfig(random_seed=0, max_steps=12))  # the same announcement, from tick 0
     MemoryBus(again, agents).run()
-    ref = run_episode(policy, instances[0], 5)
+    ref = run_episode(policy, instances[0], 12)
     np.testing.assert_array_equal(np.array(again.results[0]["actions"]), ref.actions)
     assert all(a.counters["restarts"] == 1 and a.counters["episodes"] == 1 for a in agents)
+    # Precondition: had they kept their warm memory, they would have acted otherwise.
+    world = World(instances[0], 12)
+    kept = policy.step(world.observe(), world.positions, warm).actions
+    assert not np.array_equal(kept, ref.actions[0]), "the hidden state does not matter here: test nothing"
