@@ -145,16 +145,35 @@ class Topology:
         _ip("-n", self.ns[host], "link", "set", HOST_IF, "up" if up else "down")
 
 
+class Terminated(BaseException):
+    """SIGTERM arrived during a test: it unwinds through every `finally` (processes killed, namespaces
+    deleted), then the fixture stops the session."""
+
+
+_signalled: list[int] = []
+
+
+def _terminated(signum, _frame):
+    _signalled.append(signum)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not cut the clean-up short
+    raise Terminated(f"signal {signum}")
+
+
 @pytest.fixture
 def topology(netns_ok):
     root_links = _root_links()
     topo = Topology()
+    # A CI job stopped with SIGTERM would otherwise end pytest at once and leave the namespaces behind.
+    previous = signal.signal(signal.SIGTERM, _terminated)
     try:
         topo.create()
         yield topo
     finally:
         left = topo.remove()
+        signal.signal(signal.SIGTERM, previous)
         assert not left, f"namespaces not removed: {left}"
+        if _signalled:
+            pytest.exit("SIGTERM: processes stopped and namespaces removed", returncode=128 + signal.SIGTERM)
     assert _root_links() == root_links  # nothing was added to (or left in) the root namespace
 
 
