@@ -209,7 +209,7 @@ def load_npz(path: str | os.PathLike, limit: int | None = None, start: int = 0) 
                 arrays.append(data[key])
             except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
                 # object arrays (pickles) are refused; damaged members fail in zlib/zipfile
-                raise InstanceError(f"{path}: key '{key}' cannot be read, the file is damaged ({exc})") from None
+                raise InstanceError(f"{path}: key '{key}' cannot be read ({exc})") from None
         maps, starts, goals = arrays
     if maps.ndim != 3:
         raise InstanceError(f"{path}: 'maps' must be (N, H, W), got {maps.shape}")
@@ -236,11 +236,11 @@ def open_npz(path: str | os.PathLike):
     except OSError as exc:
         raise InstanceError(f"{path}: cannot be read ({exc.strerror})") from None
     if head[:2] != b"PK":  # every .npz is a zip archive; numpy would call anything else pickled data
-        raise InstanceError(f"{path}: not a .npz file (it is no zip archive)")
+        raise InstanceError(f"{path}: not a readable .npz file: it is no zip archive, as every .npz is")
     try:
         return np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
-        raise InstanceError(f"{path}: a damaged or truncated .npz file ({exc})") from None
+        raise InstanceError(f"{path}: not a readable .npz file: damaged or truncated ({exc})") from None
 
 
 def save_npz(path: str | os.PathLike, instances: Sequence[Instance]) -> None:

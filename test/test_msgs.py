@@ -106,7 +106,8 @@ def test_result_round_trip():
 
 
 def test_topics():
-    assert topics.comm(3) == "/dhc/agent_3/comm"
+    assert topics.comm(3) == "dhc/agent_3/comm"  # relative: resolved under the node's namespace
+    assert topics.resolve(topics.comm(3)) == "/dhc/agent_3/comm"
     assert topics.parse_agent_topic("/dhc/agent_12/inbox") == (12, "inbox")
     assert topics.parse_agent_topic("/dhc/agent_x/inbox") is None
     assert topics.parse_agent_topic("/other/agent_1/comm") is None

@@ -32,6 +32,7 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from dhc_msgs_py.params import UsageExit
 from sim_world.instances import InstanceError, load_npz, open_npz
 from sim_world.palette import agent_palette
 from sim_world.sensing import neighbour_mask
@@ -423,12 +424,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.tail is not None and args.tail < 1:
-        print("dhc-render: --tail must be >= 1", file=sys.stderr)
-        return 2
+        raise UsageExit("dhc-render: --tail must be >= 1")
     recording = args.trace.lower().endswith(".mcap")
     if not recording and not args.instances:
-        print("dhc-render: a trace needs --instances SET.npz (the test set it was run on)", file=sys.stderr)
-        return 2
+        raise UsageExit("dhc-render: a trace needs --instances SET.npz (the test set it was run on)")
     suffix = ("" if args.episode is None else args.episode) if recording else args.index
     out = args.out or f"{os.path.splitext(args.trace)[0]}{f'_{suffix}' if suffix != '' else ''}.gif"
     try:
@@ -446,8 +445,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             renderer.frame(run.ticks).save(args.png)
             print(f"{args.png}: final state, tick {run.ticks}")
     except RenderError as exc:
-        print(f"dhc-render: {exc}", file=sys.stderr)
-        return 2
+        raise UsageExit(f"dhc-render: {exc}") from None  # one line, exit code 2
     return 0
 
 
