@@ -182,12 +182,12 @@ def test_recording_has_every_topic_and_tick(recorded_run):
     ticks = len(trace) - 1
     by_topic: dict[str, list] = {}
     schemas = {}
-    for ch, schema, msg in _read(path):
-        by_topic.setdefault(ch.topic, []).append(msg)
-        schemas[ch.topic] = schema.name
+    for ch, schema, msg in _read(path):  # recorded by absolute name, compared by the relative one
+        by_topic.setdefault(topics.relative(ch.topic), []).append(msg)
+        schemas[topics.relative(ch.topic)] = schema.name
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
-    channels = {c.topic for c in summary.channels.values()}
+    channels = {topics.relative(c.topic) for c in summary.channels.values()}
     expected = {topics.MAP, topics.EPISODE, topics.READY, topics.STATUS, topics.RESULT}
     expected |= {topics.VIZ_AGENTS, topics.VIZ_GOALS, topics.VIZ_MARKERS}
     expected |= {topics.agent_topic(i, k) for i in range(AGENTS) for k in topics.AGENT_KINDS}
@@ -239,13 +239,15 @@ def test_an_independent_rosbag2_reader_decodes_the_recording(recorded_run):
     compared = (topics.STATUS, topics.comm(0))
     ours: dict[str, list] = {}
     for ch, _, msg in _read(path):
-        ours.setdefault(ch.topic, []).append(content(msg) if ch.topic in compared else None)
+        name = topics.relative(ch.topic)
+        ours.setdefault(name, []).append(content(msg) if name in compared else None)
     theirs: dict[str, list] = {}
     with AnyReader([Path(path)]) as reader:
-        qos_of = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+        qos_of = {topics.relative(c.topic): c.ext.offered_qos_profiles for c in reader.connections}
         for conn, _stamp, raw in reader.messages():
             msg = reader.deserialize(raw, conn.msgtype)
-            theirs.setdefault(conn.topic, []).append(content(msg) if conn.topic in compared else None)
+            name = topics.relative(conn.topic)
+            theirs.setdefault(name, []).append(content(msg) if name in compared else None)
     assert {t: len(v) for t, v in theirs.items()} == {t: len(v) for t, v in ours.items()}
     for t in compared:
         assert theirs[t] == ours[t], t
