@@ -211,15 +211,17 @@ def test_agents_outlive_their_world_take_a_restarted_one_with_another_instance_a
     host = world2 = None
     try:
         launch.start()
-        # Also a process hosting several agent nodes, as --single-process starts it (ids beyond this
-        # episode's agents: they idle).
+        # Also a process hosting several agent nodes, as --single-process starts it, with ids beyond this
+        # world's agents: it exits naming the world's agent count (it would idle forever).
         host = launch._spawn([PY, "-m", "dhc_ros.agent.node", "--ids", "3-4", "--ros-args"], "host")
         _wait_for_tick(str(tmp_path / "world.log"), 2)
         os.killpg(launch.world.pid, signal.SIGKILL)
         launch.world.wait(timeout=10)
         time.sleep(2.5)  # long enough for every agent to see its world gone
-        agents = [*launch.agents.values(), host]
+        agents = list(launch.agents.values())
         assert all(p.poll() is None for p in agents), "agents must outlive their world (it may come back)"
+        assert host.wait(timeout=30) == 2
+        assert "the world has 3 agents (ids 0-2)" in (tmp_path / "host.log").read_text()
         again = dataclasses.replace(world, random_seed=2, result_path=str(tmp_path / "again.json"))
         world2 = launch._spawn(
             [PY, "-m", "sim_world.node.world_node", "--ros-args", *params.to_ros_args(again)], "world2"
