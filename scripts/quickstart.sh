@@ -4,8 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-# Discovery stays on this machine; dhc-launch picks a free private ROS_DOMAIN_ID itself.
+# Discovery stays on this machine; the domain is ROS_DOMAIN_ID, else 42, as for every tool, and
+# dhc-launch prints the dhc-echo command that reaches it from a second shell. The agents run the
+# shipped model (models/dhc_default.pt), the default checkpoint.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}
-CHECKPOINT=models/dhc_default.pt
-[ -f "$CHECKPOINT" ] || CHECKPOINT=""  # '' = an untrained network, until a model is shipped
-.venv/bin/dhc-launch --instances data/quickstart_40x40_8agents.npz --index 0 --checkpoint "$CHECKPOINT" "$@"
+.venv/bin/dhc-launch --instances data/quickstart_40x40_8agents.npz --index 0 "$@"
