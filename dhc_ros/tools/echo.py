@@ -36,6 +36,7 @@ def format_comm(m: values.CommMessage) -> str:
 
 
 OFF_MAP = "~"
+EPISODE_WAIT_S = 2.0  # for the latched announcement before echoing a window
 
 
 def format_sensing(s: values.Sensing, map_shape: tuple[int, int] | None = None) -> str:
@@ -214,11 +215,15 @@ def _echo(node, topic: str, namespace: str, count: int) -> int:
         with contextlib.suppress(MessageError):
             shape[0] = tuple(codecs.decode_episode(msg).map_shape)
 
-    node.create_subscription(msg_type, topic, callback, profile)
     if topics.parse_agent_topic(topic, namespace) is not None:
-        # The announcement gives the map size, so that a window's off-map cells can be told from free ones.
+        # The announcement (latched) gives the map size, so that a window's off-map cells can be told from
+        # free ones: it is awaited briefly before the first window is shown.
         episode = topics.resolve(topics.EPISODE, namespace)
         node.create_subscription(Int32MultiArray, episode, on_episode, qos.LATCHED)
+        end = time.monotonic() + EPISODE_WAIT_S
+        while rclpy.ok() and shape[0] is None and time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+    node.create_subscription(msg_type, topic, callback, profile)
     while rclpy.ok() and (count <= 0 or seen < count):
         rclpy.spin_once(node, timeout_sec=0.1)
     return 0
