@@ -3,8 +3,6 @@ draws depend on (run seed, episode, agent, tick) alone, so every runtime makes t
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -13,7 +11,7 @@ from dhc_ros.policy.action_selection import (
     GREEDY,
     AgentSelector,
     SelectionConfig,
-    sample_softmax,
+    free_moves,
     uniform,
 )
 from dhc_ros.policy.inference import load_policy
@@ -21,8 +19,10 @@ from dhc_ros.runtime.centralized import run_episode, run_world
 from sim_world.instances import random_instance
 from sim_world.world import World
 
-ALWAYS = SelectionConfig(mode=ESCAPE, window=3, max_cells=1, probability=1.0)
+ALWAYS = SelectionConfig(mode=ESCAPE, window=3, max_cells=1, probability=1.0, hold=2)
 Q = np.array([0.0, 5.0, 4.0, 1.0, -2.0], dtype=np.float32)  # argmax 1 (up)
+OPEN = np.zeros((2, 9, 9), dtype=np.uint8)  # nothing sensed around the agent
+MAP = (20, 20)
 
 
 def test_draws_are_a_function_of_their_key():
@@ -34,11 +34,13 @@ def test_draws_are_a_function_of_their_key():
         assert other != a[0]  # each part of the key matters
 
 
-def test_sampling_follows_the_softmax():
-    draws = np.array([sample_softmax(Q, 1.0, uniform(1, 0, 0, t)) for t in range(4000)])
-    p = np.exp(Q - Q.max()) / np.exp(Q - Q.max()).sum()
-    np.testing.assert_allclose(np.bincount(draws, minlength=5) / len(draws), p, atol=0.03)
-    assert sample_softmax(Q, 1.0, 0.0) == 0 and sample_softmax(Q, 1.0, 1 - 1e-12) == 4
+def test_free_moves_are_on_the_map_and_empty_in_the_window():
+    window = OPEN.copy()
+    window[1, 3, 4] = 1  # an obstacle above
+    window[0, 4, 5] = 1  # an agent to the right
+    assert free_moves(window, (5, 5), MAP) == [2, 3]  # down, left
+    assert free_moves(OPEN, (0, 0), MAP) == [2, 4]  # up and left are off the map (read free in the window)
+    assert free_moves(OPEN, (19, 19), MAP) == [1, 3]
 
 
 def test_greedy_is_the_argmax_with_ties_to_the_lower_index():
@@ -46,7 +48,7 @@ def test_greedy_is_the_argmax_with_ties_to_the_lower_index():
     sel.start_episode(seed=1, episode=0)
     tied = np.array([1.0, 3.0, 3.0, 0.0, 0.0])
     for t in range(20):  # standing still forever: greedy never escapes
-        assert sel.choose(tied, (5, 5), on_goal=False, tick=t) == 1
+        assert sel.choose(tied, (5, 5), False, t, OPEN, MAP) == 1
     assert sel.escapes == 0
 
 
@@ -54,31 +56,44 @@ def test_escape_fires_only_for_a_stuck_agent_off_its_goal():
     sel = AgentSelector(ALWAYS, agent=2)
     sel.start_episode(seed=4, episode=1)
     # Moving: three different cells in the window, never stuck.
-    assert [sel.choose(Q, (r, 0), False, r) for r in range(3)] == [1, 1, 1]
+    assert [sel.choose(Q, (r, 5), False, r, OPEN, MAP) for r in range(3)] == [1, 1, 1]
     # Standing still on its goal: never, however long.
     sel.start_episode(seed=4, episode=1)
-    assert all(sel.choose(Q, (0, 0), True, t) == 1 for t in range(30))
+    assert all(sel.choose(Q, (5, 5), True, t, OPEN, MAP) == 1 for t in range(30))
     assert sel.escapes == 0
-    # Standing still off its goal: from the tick the window is full, every tick (probability 1).
+    # Standing still off its goal: from the tick the window is full, a free move drawn uniformly,
+    # then repeated for `hold` ticks without a new draw; then stuck again, a new draw.
     sel.start_episode(seed=4, episode=1)
-    got = [sel.choose(Q, (0, 0), False, t) for t in range(30)]
-    assert got[:2] == [1, 1] and sel.escapes == 28
-    expected = [sample_softmax(Q, 1.0, uniform(4, 1, 2, t, 1)) for t in range(2, 30)]
-    assert got[2:] == expected and len(set(got)) > 1
+    got = [sel.choose(Q, (5, 5), False, t, OPEN, MAP) for t in range(11)]
+    assert got[:2] == [1, 1]
+    first = [1, 2, 3, 4][int(uniform(4, 1, 2, 2, 1) * 4)]
+    assert got[2:5] == [first] * 3
+    second = [1, 2, 3, 4][int(uniform(4, 1, 2, 5, 1) * 4)]
+    assert got[5:8] == [second] * 3 and sel.escapes == 9
+    # Nowhere to go: no escape.
+    walled = OPEN.copy()
+    walled[1] = 1
+    sel.start_episode(seed=4, episode=1)
+    assert all(sel.choose(Q, (5, 5), False, t, walled, MAP) == 1 for t in range(10)) and sel.escapes == 0
+    # Reaching its goal drops a held escape.
+    sel.start_episode(seed=4, episode=1)
+    for t in range(3):
+        sel.choose(Q, (5, 5), False, t, OPEN, MAP)
+    assert sel.choose(Q, (5, 5), True, 3, OPEN, MAP) == 1
 
 
 def test_a_new_episode_forgets_the_cells_of_the_last():
     sel = AgentSelector(ALWAYS, agent=0)
     sel.start_episode(0, 0)
-    for t in range(5):
-        sel.choose(Q, (1, 1), False, t)
+    for t in range(3):
+        sel.choose(Q, (1, 1), False, t, OPEN, MAP)
     sel.start_episode(0, 1)
     assert sel.escapes == 0
-    assert sel.choose(Q, (1, 1), False, 0) == 1  # the window is empty again
+    assert sel.choose(Q, (1, 1), False, 0, OPEN, MAP) == 1  # the window is empty again, nothing held
 
 
 def test_config_refuses_what_it_cannot_run():
-    for bad in ({"mode": "softmax"}, {"window": 1}, {"max_cells": 8}, {"probability": 1.5}, {"temperature": 0}):
+    for bad in ({"mode": "softmax"}, {"window": 1}, {"max_cells": 8}, {"probability": 1.5}, {"hold": -1}):
         with pytest.raises(ValueError):
             SelectionConfig(**bad)
     with pytest.raises(ValueError, match="unknown field"):
@@ -116,7 +131,7 @@ def test_greedy_runner_is_the_reference_argmax(shipped, crowded):
 
 
 def test_the_same_seed_gives_the_same_episode_and_another_seed_other_draws(shipped, crowded):
-    policy = _with(shipped, dataclasses.replace(SelectionConfig(mode=ESCAPE), probability=0.5))
+    policy = _with(shipped, SelectionConfig(mode=ESCAPE))
     a, b = run_episode(policy, crowded, 64, seed=1), run_episode(policy, crowded, 64, seed=1)
     np.testing.assert_array_equal(a.actions, b.actions)
     assert a.escapes == b.escapes and sum(a.escapes) > 0  # the rule fired: this tests something

@@ -314,6 +314,10 @@ def test_agents_start_over_with_a_world_that_restarted_the_same_episode(policy):
     np.testing.assert_array_equal(np.array(again.results[0]["actions"]), ref.actions)
     assert all(a.counters["restarts"] == 1 and a.counters["episodes"] == 1 for a in agents)
     # Precondition: had they kept their warm memory, they would have acted otherwise.
-    world = World(instances[0], 12)
-    kept = policy.step(world.observe(), world.positions, warm).actions
-    assert not np.array_equal(kept, ref.actions[0]), "the hidden state does not matter here: test nothing"
+    world, hidden, kept = World(instances[0], 12), warm, []
+    while not world.finished:
+        out = policy.step(world.observe(), world.positions, hidden)
+        hidden = out.hidden
+        kept.append(out.actions)
+        world.step(out.actions)
+    assert not np.array_equal(np.array(kept), ref.actions), "the hidden state does not matter here: test nothing"

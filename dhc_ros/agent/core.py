@@ -69,7 +69,7 @@ class AgentCore:
         self._waiting_sensing: Sensing | None = None  # a sensing that came before its announcement
         self.hidden = policy.initial_hidden(1)[0]
         self.selector = AgentSelector(policy.selection.with_mode(self.config.action_selection), agent_id)
-        self._position = np.zeros(2, dtype=np.int64)  # where the agent stands as the current tick begins
+        self._sensing: Sensing | None = None  # the current tick's: where the agent stands, what it senses
         self.tick: int | None = None  # tick being processed or last done
         self.phase = IDLE  # 0 idle, r = waiting for round-r messages
         self.message: np.ndarray | None = None
@@ -183,7 +183,7 @@ class AgentCore:
         self._tick_counts = {"skipped": 0, "received": 1 + self._early.pop(s.tick, 0)}
         self._early = {t: c for t, c in self._early.items() if t > s.tick}
         self._drop_old_buffers()
-        self._position = np.asarray(s.position, dtype=np.int64)
+        self._sensing = s
         heuristic = self._heuristic_window(s.position)
         obs = assemble(s.window, heuristic)
         self.message = self.policy.encode(obs, self.hidden)
@@ -286,8 +286,10 @@ class AgentCore:
                 continue
             q = self.policy.q_values(self.message)
             escapes = self.selector.escapes
-            on_goal = bool((self._position == self.episode.goals[self.agent_id]).all())
-            action = self.selector.choose(q, self._position, on_goal, self.tick)
+            s = self._sensing
+            assert s is not None
+            on_goal = bool((np.asarray(s.position) == self.episode.goals[self.agent_id]).all())
+            action = self.selector.choose(q, s.position, on_goal, self.tick, s.window, self.episode.map_shape)
             self.hidden = self.message
             self.phase = IDLE
             self.counters["ticks"] += 1

@@ -2,15 +2,19 @@
 
 Why an escape: with the greedy argmax every failure of the shipped model ends in an exact cycle of
 the joint positions, entered early, and a longer step limit solves nothing more; a deterministic
-policy turns each such trap into a permanent one. The escape rule uses only what the agent itself
-knows (its own recent cells, whether it stands on its goal, its Q-values), so it runs unchanged in
+policy turns each such trap into a permanent one. The escape uses only what the agent itself knows
+(its own recent cells, whether it stands on its goal, and its 9x9 sensing), so it runs unchanged in
 every runtime, decentralised.
+
+The rule: an agent off its goal whose last `window` cells (this tick's included) cover at most
+`max_cells` cells fires with `probability`; it then steps into one of the neighbouring cells that
+are on the map and free of obstacles and agents in its window, drawn uniformly, and repeats that
+move for `hold` more ticks (dropped once it stands on its goal). Chosen on generated selection sets
+against sampling from softmax(Q) (fewer fires, more solved in crowds: models/dhc_default.md).
 
 Why counter-based draws: each random number is a hash of (run seed, episode, agent, tick, stream),
 never the state of a generator, so the centralized runner, one process per agent and one-process
-hosting draw the same numbers, whatever order they run in, and stay equal tick for tick. The
-sample is taken from softmax(Q) in float64: the per-agent and batched network paths agree on Q to
-float32 rounding, so a draw flips only if it lands within that rounding of a boundary.
+hosting draw the same numbers whatever order they run in, and stay equal tick for tick.
 """
 
 from __future__ import annotations
@@ -21,9 +25,12 @@ from typing import Any
 
 import numpy as np
 
+from sim_world.grid import ACTION_DELTAS
+
 GREEDY = "greedy"
 ESCAPE = "escape"
 MODES = (GREEDY, ESCAPE)
+MOVES = (1, 2, 3, 4)  # up, down, left, right
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,10 +44,10 @@ class SelectionConfig:
     max_cells: int = dataclasses.field(
         default=2, metadata={"help": "escape: stuck when those ticks cover at most this many cells"}
     )
-    probability: float = dataclasses.field(
-        default=0.3, metadata={"help": "escape: chance per stuck tick of sampling from softmax(Q / temperature)"}
+    probability: float = dataclasses.field(default=0.3, metadata={"help": "escape: chance per stuck tick of firing"})
+    hold: int = dataclasses.field(
+        default=2, metadata={"help": "escape: ticks the escape move is repeated after the first"}
     )
-    temperature: float = dataclasses.field(default=1.0, metadata={"help": "escape: softmax temperature"})
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -49,10 +56,8 @@ class SelectionConfig:
             raise ValueError(
                 f"escape needs window >= 2 and 1 <= max_cells < window, got {self.window}, {self.max_cells}"
             )
-        if not 0.0 <= self.probability <= 1.0 or not self.temperature > 0:
-            raise ValueError(
-                f"escape needs 0 <= probability <= 1 and temperature > 0, got {self.probability}, {self.temperature}"
-            )
+        if not 0.0 <= self.probability <= 1.0 or self.hold < 0:
+            raise ValueError(f"escape needs 0 <= probability <= 1 and hold >= 0, got {self.probability}, {self.hold}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -102,39 +107,62 @@ def greedy(q: np.ndarray) -> np.ndarray:
     return np.argmax(q, axis=-1)
 
 
-def sample_softmax(q: np.ndarray, temperature: float, u: float) -> int:
-    """The action at `u` of the cumulative softmax(q / temperature), in float64."""
-    z = (np.asarray(q, dtype=np.float64) - float(np.max(q))) / temperature
-    cdf = np.cumsum(np.exp(z))
-    return int(min(np.searchsorted(cdf, u * cdf[-1], side="right"), len(cdf) - 1))
+def free_moves(window: np.ndarray, position, map_shape: tuple[int, int]) -> list[int]:
+    """The moves into neighbouring cells that are on the map and hold neither an obstacle nor an
+    agent in the agent's own `(2, k, k)` sensing (channel 0 agents, 1 obstacles). Off-map cells read
+    0 in the window (the reference's zero padding), so the map's shape decides those."""
+    r = window.shape[-1] // 2
+    out = []
+    for a in MOVES:
+        dr, dc = (int(v) for v in ACTION_DELTAS[a])
+        row, col = int(position[0]) + dr, int(position[1]) + dc
+        if 0 <= row < map_shape[0] and 0 <= col < map_shape[1] and not window[:, r + dr, r + dc].any():
+            out.append(a)
+    return out
 
 
 class AgentSelector:
-    """One agent's action selection over an episode: its own cells so far and its draws."""
+    """One agent's action selection over an episode: its own cells so far, a held escape, its draws."""
 
     def __init__(self, config: SelectionConfig, agent: int):
         self.config = config
         self.agent = agent
         self.seed = 0
         self.episode = 0
-        self.escapes = 0  # escape draws taken this episode
+        self.escapes = 0  # escape moves taken this episode (the first of each and its repeats)
         self._cells: collections.deque[tuple[int, int]] = collections.deque(maxlen=config.window)
+        self._held: tuple[int, int] = (0, 0)  # (move, ticks it is still repeated)
 
     def start_episode(self, seed: int, episode: int) -> None:
         self.seed, self.episode, self.escapes = int(seed), int(episode), 0
         self._cells.clear()
+        self._held = (0, 0)
 
-    def choose(self, q: np.ndarray, position, on_goal: bool, tick: int) -> int:
-        """The action for tick `tick`, at `position` (where the agent stands as the tick begins)."""
+    # Many parameters on purpose: each is one thing the agent knows this tick, from its own sensing.
+    def choose(self, q: np.ndarray, position, on_goal: bool, tick: int, window: np.ndarray, map_shape) -> int:  # noqa: PLR0913, PLR0917
+        """The action for tick `tick`, at `position` (where the agent stands as the tick begins),
+        with its `(2, k, k)` sensing of that tick and the map's shape."""
         self._cells.append((int(position[0]), int(position[1])))
-        action = int(greedy(q))
         c = self.config
-        if c.mode != ESCAPE or on_goal or len(self._cells) < c.window or len(set(self._cells)) > c.max_cells:
-            return action
+        if c.mode != ESCAPE or on_goal:
+            self._held = (0, 0)
+            return int(greedy(q))
+        move, left = self._held
+        if left > 0:
+            self._held = (move, left - 1)
+            self.escapes += 1
+            return move
+        if len(self._cells) < c.window or len(set(self._cells)) > c.max_cells:
+            return int(greedy(q))
         if uniform(self.seed, self.episode, self.agent, tick, 0) >= c.probability:
-            return action
+            return int(greedy(q))
+        moves = free_moves(window, position, map_shape)
+        if not moves:
+            return int(greedy(q))
+        move = moves[int(uniform(self.seed, self.episode, self.agent, tick, 1) * len(moves))]
+        self._held = (move, c.hold)
         self.escapes += 1
-        return sample_softmax(q, c.temperature, uniform(self.seed, self.episode, self.agent, tick, 1))
+        return move
 
 
 class TeamSelector:
@@ -145,9 +173,16 @@ class TeamSelector:
         for s in self.agents:
             s.start_episode(seed, episode)
 
-    def choose(self, q: np.ndarray, positions: np.ndarray, on_goal: np.ndarray, tick: int) -> np.ndarray:
+    def choose(self, q: np.ndarray, world) -> np.ndarray:
+        """Actions of every agent of `world` (a `sim_world.world.World` at the tick being chosen)."""
+        windows = world.sensing()
+        on_goal = world.on_goal()
         return np.array(
-            [s.choose(q[i], positions[i], bool(on_goal[i]), tick) for i, s in enumerate(self.agents)], dtype=np.int64
+            [
+                s.choose(q[i], world.positions[i], bool(on_goal[i]), world.tick, windows[i], world.grid.shape)
+                for i, s in enumerate(self.agents)
+            ],
+            dtype=np.int64,
         )
 
     @property

@@ -61,7 +61,7 @@ def run_episode(
         nonlocal hidden
         out = policy.step(w.observe(policy.config.fov_radius), w.positions, hidden)
         hidden = out.hidden
-        return selector.choose(out.q_values, w.positions, w.on_goal(), w.tick)
+        return selector.choose(out.q_values, w)
 
     result = run_world(world, choose)
     result.escapes = selector.escapes
