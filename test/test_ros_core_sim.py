@@ -86,7 +86,8 @@ class MemoryBus:
 def policy():
     # The shipped model: a network that acts (turns, meets, collides, solves), so an agent that
     # kept its memory across episodes or listened to every message in range would act otherwise.
-    return load_policy()
+    # Greedy, as in the paper, unless a test asks for the escape rule.
+    return _with_selection(load_policy(), SelectionConfig())
 
 
 def _instances(n_agents, count=2, size=12, seed=3, density=0.2):
