@@ -40,7 +40,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
-        (f"share/{PACKAGE}/models", ["models/dhc_default.pt", "models/dhc_default.md"]),
+        (f"share/{PACKAGE}/models", ["models/dhc_default.pt", "models/dhc_default.npz", "models/dhc_default.md"]),
         (f"share/{PACKAGE}/data", sorted(glob("data/*.npz"))),
     ],
     install_requires=["setuptools", *RUNTIME],
@@ -53,6 +53,7 @@ setup(
     entry_points={
         "console_scripts": [
             "dhc-eval = dhc_ros.tools.eval:main",
+            "dhc-export = dhc_ros.tools.export:main",
             "dhc-world = sim_world.node.world_node:main",
             "dhc-agent = dhc_ros.agent.node:main",
             "dhc-launch = dhc_ros.tools.launch:main",

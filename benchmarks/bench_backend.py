@@ -40,7 +40,7 @@ AGENT_PROCESS = textwrap.dedent(
     if backend == "torch":
         import torch
         torch.set_num_threads(1)
-        from dhc_ros.policy.inference import load_policy
+        from dhc_ros.policy.loader import load_policy
         policy = load_policy(path)
     elif backend == "numpy":
         from dhc_ros.policy.numpy_net import load_npz
@@ -161,9 +161,10 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(1)
-    from dhc_ros.policy.checkpoint import default_checkpoint
-    from dhc_ros.policy.inference import DHCPolicy, load_policy
-    from dhc_ros.policy.numpy_net import NumpyPolicy, export_npz, write_npz
+    from dhc_ros.policy.inference import DHCPolicy
+    from dhc_ros.policy.loader import default_checkpoint, load_policy
+    from dhc_ros.policy.numpy_net import NumpyPolicy, write_npz
+    from dhc_ros.tools.export import export_npz
 
     print(f"command: {' '.join([os.path.relpath(sys.executable, ROOT), *sys.argv])}")
     print(

@@ -608,13 +608,13 @@ def main(argv: list[str] | None = None) -> int:  # noqa: PLR0915
     if args.warmup < 1 or args.ticks < 2:
         print("bench_ros: --warmup must be >= 1 and --ticks >= 2", file=sys.stderr)
         return 2
-    from dhc_ros.policy.inference import UNTRAINED, describe, load_policy
+    from dhc_ros.policy.loader import UNTRAINED, describe, load_policy
 
     checkpoint = UNTRAINED if args.untrained else os.path.abspath(args.checkpoint) if args.checkpoint else ""
     if args.executor:
         os.environ["DHC_EXECUTOR"] = args.executor  # read by dhc_msgs_py.ros_env.make_executor in every child
     torch.set_num_threads(1)
-    from dhc_ros.policy.checkpoint import CheckpointError
+    from dhc_ros.policy.contract import CheckpointError
 
     try:
         policy = load_policy(checkpoint)  # the agents' own loader: same weights, same refusals

@@ -73,8 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from dhc_ros.policy.checkpoint import CheckpointError
-    from dhc_ros.policy.inference import UNTRAINED, describe, load_policy
+    from dhc_ros.policy.contract import CheckpointError
+    from dhc_ros.policy.loader import UNTRAINED, describe, load_policy
     from dhc_ros.runtime import ros as ros_runtime
     from dhc_ros.runtime.centralized import run_episode
 

@@ -14,7 +14,7 @@ from dhc_ros.policy.action_selection import (
     free_moves,
     uniform,
 )
-from dhc_ros.policy.inference import load_policy
+from dhc_ros.policy.loader import load_policy
 from dhc_ros.runtime.centralized import run_episode, run_world
 from sim_world.instances import random_instance
 from sim_world.world import World
@@ -104,7 +104,7 @@ def test_config_refuses_what_it_cannot_run():
 
 @pytest.fixture(scope="module")
 def shipped():
-    return load_policy()
+    return load_policy(backend="torch")
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,9 @@ import pytest
 import torch
 from core_helpers import SMALL_CONFIG
 
-from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from dhc_ros.policy.inference import load_policy
+from dhc_ros.policy.checkpoint import load_checkpoint, save_checkpoint
+from dhc_ros.policy.contract import CheckpointError
+from dhc_ros.policy.loader import load_policy
 from dhc_ros.policy.network import DHCNet, NetConfig, count_parameters
 
 C, D = 128, 256

@@ -31,7 +31,7 @@ import numpy as np
 import pytest
 
 from dhc_msgs_py.ros_env import claim_free_domain
-from dhc_ros.policy.inference import load_policy
+from dhc_ros.policy.loader import load_policy
 from dhc_ros.runtime.centralized import run_episode
 from sim_world.node.world_core import WorldConfig, load_instances
 

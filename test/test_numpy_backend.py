@@ -4,11 +4,11 @@ broken files by name; and an agent process running it never imports torch."""
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import textwrap
@@ -18,20 +18,19 @@ import pytest
 import torch
 from core_helpers import SMALL_CONFIG
 
-from dhc_ros.policy.checkpoint import default_checkpoint
-from dhc_ros.policy.inference import DHCPolicy, greedy, load_policy
+from dhc_ros.policy.contract import CheckpointError
+from dhc_ros.policy.inference import DHCPolicy, greedy
+from dhc_ros.policy.loader import default_checkpoint, load_policy
 from dhc_ros.policy.network import DHCNet, NetConfig
 from dhc_ros.policy.numpy_net import (
     FORMAT,
     META_KEY,
-    ArchConfig,
     NumpyPolicy,
-    PolicyFileError,
-    export_npz,
     load_npz,
     source_sha256,
     state_shapes,
 )
+from dhc_ros.tools.export import export_npz
 from sim_world.instances import random_instance
 from sim_world.sensing import select_neighbours, sensed_agents
 from sim_world.world import World
@@ -53,7 +52,7 @@ def one_thread():
 def pairs():
     """{name: (torch policy, numpy policy over the same weights)} for the shipped model and a random paper-size net."""
     out = {}
-    for name, policy in (("shipped", load_policy("")), ("paper", DHCPolicy.untrained(seed=3))):
+    for name, policy in (("shipped", load_policy("", backend="torch")), ("paper", DHCPolicy.untrained(seed=3))):
         out[name] = (policy, NumpyPolicy.from_torch_policy(policy))
     return out
 
@@ -68,17 +67,13 @@ def exported(tmp_path_factory):
 # --------------------------------------------------------------------------- the architecture contract
 
 
-def test_arch_config_mirrors_netconfig():
-    fields = {f.name: f.default for f in dataclasses.fields(NetConfig)}
-    assert {f.name: f.default for f in dataclasses.fields(ArchConfig)} == fields
+def test_netconfig_from_a_file_refuses_unknown_and_non_integer_fields():
     for config in (NetConfig(), SMALL_CONFIG):
-        arch = ArchConfig.from_dict(config.to_dict())
-        assert arch.to_dict() == config.to_dict()
-        assert (arch.window, arch.latent_dim) == (config.window, config.latent_dim)
+        assert NetConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError, match="unknown architecture field"):
-        ArchConfig.from_dict({"cnn_chanels": 64})
+        NetConfig.from_dict({"cnn_chanels": 64})
     with pytest.raises(ValueError, match="must be an integer"):
-        ArchConfig.from_dict({"hidden_dim": 256.0})
+        NetConfig.from_dict({"hidden_dim": 256.0})
 
 
 @pytest.mark.parametrize(
@@ -86,7 +81,7 @@ def test_arch_config_mirrors_netconfig():
 )
 def test_state_shapes_are_dhcnets(config):
     expected = {k: tuple(v.shape) for k, v in DHCNet(config).state_dict().items()}
-    shapes = state_shapes(ArchConfig.from_dict(config.to_dict()))
+    shapes = state_shapes(config)
     assert list(shapes) == list(expected)  # same keys, same order (the first missing key is the same one)
     assert shapes == expected
 
@@ -235,7 +230,7 @@ def test_export_load_round_trip(exported):
     with open(default_checkpoint(), "rb") as f:
         assert sha == hashlib.sha256(f.read()).hexdigest()
     assert source_sha256(path) == sha
-    ref = load_policy("")
+    ref = load_policy("", backend="torch")
     loaded = load_npz(path, source=default_checkpoint(), expect=ref.config.to_dict())
     direct = NumpyPolicy.from_torch_policy(ref)
     assert loaded.config.to_dict() == ref.config.to_dict()
@@ -270,40 +265,40 @@ def test_refuses_a_truncated_file(exported, tmp_path):
     for cut in (len(data) // 2, len(data) - 10, 100):
         bad = tmp_path / f"cut{cut}.npz"
         bad.write_bytes(data[:cut])
-        with pytest.raises(PolicyFileError, match=rf"{re.escape(str(bad))}: not a readable \.npz"):
+        with pytest.raises(CheckpointError, match=rf"{re.escape(str(bad))}: not a readable \.npz"):
             load_npz(bad)
-    with pytest.raises(PolicyFileError, match="no such numpy policy file"):
+    with pytest.raises(CheckpointError, match="no such numpy policy file"):
         load_npz(tmp_path / "absent.npz")
 
 
 def test_refuses_a_missing_key(exported, tmp_path):
     bad = rewrite(exported[0], tmp_path / "missing.npz", drop=["comm.self_attn.W_O.weight"])
-    with pytest.raises(PolicyFileError, match=rf"{re.escape(str(bad))}: missing key 'comm.self_attn.W_O.weight'"):
+    with pytest.raises(CheckpointError, match=rf"{re.escape(str(bad))}: missing key 'comm.self_attn.W_O.weight'"):
         load_npz(bad)
     bad = rewrite(exported[0], tmp_path / "nometa.npz", drop=[META_KEY])
-    with pytest.raises(PolicyFileError, match=rf"{re.escape(str(bad))}: missing key '{META_KEY}'"):
+    with pytest.raises(CheckpointError, match=rf"{re.escape(str(bad))}: missing key '{META_KEY}'"):
         load_npz(bad)
     bad = rewrite(exported[0], tmp_path / "extra.npz", replace={"adv.scale": np.ones(5, np.float32)})
-    with pytest.raises(PolicyFileError, match=rf"{re.escape(str(bad))}: unexpected key 'adv.scale'"):
+    with pytest.raises(CheckpointError, match=rf"{re.escape(str(bad))}: unexpected key 'adv.scale'"):
         load_npz(bad)
 
 
 def test_refuses_a_wrong_shape_or_bad_values(exported, tmp_path):
     bad = rewrite(exported[0], tmp_path / "shape.npz", replace={"adv.weight": np.zeros((4, 256), np.float32)})
     with pytest.raises(
-        PolicyFileError, match=rf"{re.escape(str(bad))}: key 'adv.weight' has shape \(4, 256\), the network expects"
+        CheckpointError, match=rf"{re.escape(str(bad))}: key 'adv.weight' has shape \(4, 256\), the network expects"
     ):
         load_npz(bad)
     weights = np.zeros((1, 256), np.float32)
     weights[0, 3] = np.nan
     bad = rewrite(exported[0], tmp_path / "nan.npz", replace={"state.weight": weights})
-    with pytest.raises(PolicyFileError, match=rf"{re.escape(str(bad))}: key 'state.weight' holds non-finite values"):
+    with pytest.raises(CheckpointError, match=rf"{re.escape(str(bad))}: key 'state.weight' holds non-finite values"):
         load_npz(bad)
     bad = rewrite(exported[0], tmp_path / "int.npz", replace={"state.bias": np.zeros(1, np.int32)})
-    with pytest.raises(PolicyFileError, match=rf"{re.escape(str(bad))}: key 'state.bias' has dtype int32"):
+    with pytest.raises(CheckpointError, match=rf"{re.escape(str(bad))}: key 'state.bias' has dtype int32"):
         load_npz(bad)
     bad = rewrite(exported[0], tmp_path / "pickle.npz", replace={"state.bias": np.array([{"a": 1}], dtype=object)})
-    with pytest.raises(PolicyFileError, match=rf"{re.escape(str(bad))}: refused, the file holds pickled objects"):
+    with pytest.raises(CheckpointError, match=rf"{re.escape(str(bad))}: refused, the file holds pickled objects"):
         load_npz(bad)
 
 
@@ -313,22 +308,22 @@ def test_refuses_a_source_hash_mismatch_and_another_architecture(exported, tmp_p
     with open(default_checkpoint(), "rb") as f:
         other.write_bytes(f.read() + b"\0")
     with pytest.raises(
-        PolicyFileError,
+        CheckpointError,
         match=rf"{re.escape(path)}: exported from a checkpoint with SHA-256 {sha}, but {re.escape(str(other))}",
     ):
         load_npz(path, source=other)
-    with pytest.raises(PolicyFileError, match=r"architecture differs .*'cnn_channels': \(128, 64\)"):
+    with pytest.raises(CheckpointError, match=r"architecture differs .*'cnn_channels': \(128, 64\)"):
         load_npz(path, expect=NetConfig())
 
 
 def test_from_state_refuses_bad_input():
     ref = DHCPolicy.untrained(seed=0, config=SMALL_CONFIG)
     state = {k: v.numpy() for k, v in ref.net.state_dict().items()}
-    with pytest.raises(PolicyFileError, match="state: config: unknown architecture field"):
+    with pytest.raises(CheckpointError, match="state: config: unknown architecture field"):
         NumpyPolicy.from_state({**SMALL_CONFIG.to_dict(), "extra": 1}, state)
-    with pytest.raises(PolicyFileError, match=r"state: missing key 'recurrent\.weight_ih'"):
+    with pytest.raises(CheckpointError, match=r"state: missing key 'recurrent\.weight_ih'"):
         NumpyPolicy.from_state(SMALL_CONFIG.to_dict(), {k: v for k, v in state.items() if k != "recurrent.weight_ih"})
-    with pytest.raises(PolicyFileError, match="state: metadata: action selection mode"):
+    with pytest.raises(CheckpointError, match="state: metadata: action selection mode"):
         NumpyPolicy.from_state(SMALL_CONFIG.to_dict(), state, {"action_selection": {"mode": "boltzmann"}})
     # Float64 weights are accepted and computed in float32, as load_state_dict casts them.
     fast = NumpyPolicy.from_state(SMALL_CONFIG, {k: v.astype(np.float64) for k, v in state.items()})
@@ -379,7 +374,34 @@ def test_agent_process_never_imports_torch(exported):
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert result["torch"] is False, "the numpy backend pulled torch into the agent process"
-    ref = load_policy("")
+    ref = load_policy("", backend="torch")
     world = World(random_instance(5, 10, 6, 0.2))
     out = ref.step(world.observe(ref.config.fov_radius), world.positions, ref.initial_hidden(world.num_agents))
     np.testing.assert_allclose(np.array(result["q"], dtype=np.float32), out.q_values, atol=ATOL, rtol=0)
+
+
+def test_a_real_agent_node_on_the_shipped_model_runs_without_torch():
+    """`dhc-agent` as users start it: the default checkpoint, backend auto -> the numpy export, no torch mapped."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dhc_ros.agent.node", "--ros-args", "-p", "agent_id:=0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},
+        start_new_session=True,
+    )
+    try:
+        lines = []
+        for line in proc.stdout:  # the node logs one line once it is up, its policy loaded
+            lines.append(line)
+            if "agent 0 up" in line:
+                break
+        assert lines and "agent 0 up" in lines[-1], "".join(lines)
+        assert "numpy backend" in lines[-1], lines[-1]
+        with open(f"/proc/{proc.pid}/maps") as f:
+            mapped = f.read()
+        assert "libtorch" not in mapped and "torch/_C" not in mapped, "torch is loaded in the agent process"
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=30)

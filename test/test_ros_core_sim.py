@@ -15,7 +15,8 @@ from core_helpers import exercised
 from dhc_msgs_py import values
 from dhc_ros.agent.core import AgentConfig, AgentCore
 from dhc_ros.policy.action_selection import SelectionConfig
-from dhc_ros.policy.inference import DHCPolicy, load_policy
+from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.policy.loader import load_policy
 from dhc_ros.runtime.centralized import run_episode
 from sim_world.instances import random_instance
 from sim_world.node.world_core import WorldConfig, WorldCore
@@ -87,7 +88,7 @@ def policy():
     # The shipped model: a network that acts (turns, meets, collides, solves), so an agent that
     # kept its memory across episodes or listened to every message in range would act otherwise.
     # Greedy, as in the paper, unless a test asks for the escape rule.
-    return _with_selection(load_policy(), SelectionConfig())
+    return _with_selection(load_policy(backend="torch"), SelectionConfig())
 
 
 def _instances(n_agents, count=2, size=12, seed=3, density=0.2):

@@ -9,7 +9,7 @@ import pytest
 from core_helpers import exercised
 
 from dhc_ros.policy.action_selection import ESCAPE, SelectionConfig
-from dhc_ros.policy.inference import load_policy
+from dhc_ros.policy.loader import load_policy
 from dhc_ros.runtime import ros as ros_runtime
 from dhc_ros.runtime.centralized import run_episode
 from sim_world.instances import random_instance

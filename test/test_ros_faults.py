@@ -16,7 +16,8 @@ import psutil
 import pytest
 
 from dhc_ros.agent.core import AgentConfig
-from dhc_ros.policy.inference import UNTRAINED, DHCPolicy
+from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.policy.loader import UNTRAINED
 from dhc_ros.runtime.centralized import run_episode
 from dhc_ros.tools.launch import Launch
 from sim_world.node.world_core import WorldConfig, load_instances

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from dhc_ros.policy.checkpoint import save_checkpoint
-from dhc_ros.policy.inference import UNTRAINED, DHCPolicy, load_policy
+from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.policy.loader import UNTRAINED, load_policy
 from dhc_ros.policy.network import DHCNet
 from dhc_ros.runtime.centralized import run_episode
 from dhc_ros.tools.launch import Launch

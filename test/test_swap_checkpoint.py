@@ -8,7 +8,8 @@ import time
 
 import torch
 
-from dhc_ros.policy.checkpoint import default_checkpoint, load_checkpoint, save_checkpoint
+from dhc_ros.policy.checkpoint import load_checkpoint, save_checkpoint
+from dhc_ros.policy.loader import default_checkpoint
 from dhc_ros.policy.network import DHCNet
 
 

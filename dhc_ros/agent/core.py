@@ -24,13 +24,17 @@ from __future__ import annotations
 
 import dataclasses
 from collections import OrderedDict
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dhc_msgs_py.values import ActionMessage, CommMessage, EpisodeInfo, Sensing, episode_key
 from dhc_ros.policy.action_selection import MODES, AgentSelector
-from dhc_ros.policy.inference import DHCPolicy
+from dhc_ros.policy.loader import AUTO, BACKENDS
 from sim_world.sensing import assemble, heuristic_maps, select_neighbours
+
+if TYPE_CHECKING:  # either backend: torch's DHCPolicy or numpy_net's NumpyPolicy, same per-agent API
+    from dhc_ros.policy.inference import DHCPolicy
 
 
 @dataclasses.dataclass
@@ -46,10 +50,19 @@ class AgentConfig:
     action_selection: str = dataclasses.field(
         default="", metadata={"help": "greedy | escape: override the checkpoint's action selection ('' keeps it)"}
     )
+    backend: str = dataclasses.field(
+        default=AUTO,
+        metadata={
+            "help": "auto | torch | numpy: who computes the network (auto: numpy for .npz files and the shipped "
+            "model, so the agent never imports torch; torch for other .pt files)"
+        },
+    )
 
     def __post_init__(self) -> None:
         if self.action_selection not in ("", *MODES):
             raise ValueError(f"action_selection must be one of {MODES} or '', got {self.action_selection!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
 
 
 IDLE = 0

@@ -34,8 +34,8 @@ from dhc_msgs_py import cdr, codecs, params, qos, topics, values
 from dhc_msgs_py.ros_env import make_executor, setup_ros_env
 from dhc_msgs_py.values import MessageError
 from dhc_ros.agent.core import AgentConfig, AgentCore
-from dhc_ros.policy.checkpoint import CheckpointError
-from dhc_ros.policy.inference import UNTRAINED, DHCPolicy, describe, load_policy
+from dhc_ros.policy.contract import CheckpointError
+from dhc_ros.policy.loader import UNTRAINED, describe, load_policy
 from sim_world.sensing import SENSING_RADIUS
 
 LINK_CHECK_S = 0.1  # readiness / discovery check while not linked for the announced episode
@@ -50,15 +50,17 @@ CHECKPOINT = (
     "",
     f"checkpoint file ('' = the shipped model, '{UNTRAINED}' = a randomly initialised network); settable while running",
 )
-_policy_cache: dict[str, DHCPolicy] = {}  # agents hosted in one process share one loaded network
+_policy_cache: dict[tuple[str, str], object] = {}  # agents hosted in one process share one loaded network
 
 
-def cached_policy(spec: str) -> DHCPolicy:
-    """`load_policy`, once per process and checkpoint value: agents hosted in one process share
-    one network (a hot swap loads afresh, since the file may have changed)."""
-    if spec not in _policy_cache:
-        _policy_cache[spec] = load_policy(spec)
-    return _policy_cache[spec]
+def cached_policy(spec: str, backend: str):
+    """`load_policy`, once per process, checkpoint value and backend: agents hosted in one process
+    share one network (a hot swap loads afresh, since the file may have changed)."""
+    if (spec, backend) not in _policy_cache:
+        _policy_cache[spec, backend] = load_policy(spec, backend=backend)
+        if "torch" in sys.modules:  # a .pt file or random weights: many agents share two cores, and
+            sys.modules["torch"].set_num_threads(1)  # intra-op threads would only fight each other
+    return _policy_cache[spec, backend]
 
 
 class AgentNode(Node):
@@ -72,7 +74,7 @@ class AgentNode(Node):
         self.checkpoint = params.declare_one(self, CHECKPOINT)
         config = params.declare(self, AgentConfig)
         # Before any topic exists: a bad checkpoint must never take part in an episode.
-        policy = cached_policy(self.checkpoint)
+        policy = cached_policy(self.checkpoint, config.backend)
         self.core = AgentCore(self.agent_id, policy, config)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -103,7 +105,7 @@ class AgentNode(Node):
         self._wait_due: float | None = None
         self.link_timer = self.create_timer(LINK_CHECK_S, self._on_link_timer)
         self._link_period = LINK_CHECK_S
-        self.get_logger().info(f"agent {i} up, network: {describe(self.checkpoint)}")
+        self.get_logger().info(f"agent {i} up, network: {describe(self.checkpoint)}, {policy.backend} backend")
 
     # ------------------------------------------------------------------ parameters
 
@@ -111,7 +113,7 @@ class AgentNode(Node):
         for p in changes:
             if p.name == "checkpoint":
                 try:
-                    new = load_policy(p.value, expect=self.core.policy.config)
+                    new = load_policy(p.value, expect=self.core.policy.config, backend=self.core.config.backend)
                 except CheckpointError as err:
                     self.get_logger().error(f"refused checkpoint: {err}")
                     return SetParametersResult(successful=False, reason=str(err))
@@ -327,9 +329,6 @@ def main(args=None) -> int:
         return _exit(2, args)
     parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])  # exits on --help or an unknown argument
     setup_ros_env()
-    import torch
-
-    torch.set_num_threads(1)  # many agents share two cores; intra-op threads only fight each other
     rclpy.init(args=argv)  # installs rclpy's SIGINT/SIGTERM handlers: they shut the context down
     nodes: list[AgentNode] = []
     code = 0

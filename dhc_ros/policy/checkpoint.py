@@ -17,39 +17,14 @@ import datetime
 import io
 import os
 import pickle
-import sys
 from typing import Any
 
 import torch
 
-from dhc_ros.policy.network import DHCNet, NetConfig
+from dhc_ros.policy.contract import CheckpointError, NetConfig
+from dhc_ros.policy.network import DHCNet
 
 FORMAT = "dhc_ros.checkpoint/1"
-
-
-def default_checkpoint() -> str:
-    """The shipped model, the checkpoint every command runs unless told otherwise.
-
-    In a checkout it is `models/dhc_default.pt` beside the packages; installed (a wheel, pip or
-    colcon), `share/dhc_ros/models/dhc_default.pt` under the install prefix (setup.py's
-    data_files), found from this environment, from the prefix the package sits in, or from
-    AMENT_PREFIX_PATH as the ament index would. Raises `CheckpointError` naming where it looked."""
-    model = "dhc_default.pt"
-    here = os.path.dirname(os.path.abspath(__file__))
-    packages = os.path.dirname(os.path.dirname(here))  # the checkout, or site-packages
-    share = os.path.join("share", "dhc_ros", "models", model)
-    prefixes = [sys.prefix, os.path.dirname(os.path.dirname(os.path.dirname(packages)))]
-    prefixes += [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
-    candidates = [os.path.join(packages, "models", model)] + [os.path.join(p, share) for p in prefixes]
-    for path in candidates:
-        if os.path.isfile(path):
-            return path
-    looked = ", ".join(dict.fromkeys(candidates))
-    raise CheckpointError(f"the shipped model {model} is not installed; looked in {looked}")
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used; the message names the file and the problem."""
 
 
 @dataclasses.dataclass

@@ -8,23 +8,13 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import torch
 
 from dhc_ros.policy.action_selection import SelectionConfig, greedy
-from dhc_ros.policy.checkpoint import CheckpointError, default_checkpoint, load_checkpoint
-from dhc_ros.policy.network import DHCNet, NetConfig
+from dhc_ros.policy.contract import NetConfig, StepOutput
+from dhc_ros.policy.network import DHCNet
 from sim_world.sensing import neighbour_mask
-
-
-@dataclasses.dataclass
-class StepOutput:
-    actions: np.ndarray  # (n,) int64
-    q_values: np.ndarray  # (n, 5) float32
-    hidden: np.ndarray  # (n, D) float32, e'' = next tick's GRU state
-    neighbours: np.ndarray  # (n, n) bool, [i, j] j talked to i
 
 
 def _f32(x) -> np.ndarray:
@@ -32,51 +22,10 @@ def _f32(x) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float32)
 
 
-# The checkpoint value that asks for a randomly initialised network (`untrained:SEED` for
-# another seed than 0): for tests and benchmarks, never a default.
-UNTRAINED = "untrained"
-
-
-def is_untrained(spec: str) -> bool:
-    return spec == UNTRAINED or spec.startswith(UNTRAINED + ":")
-
-
-def describe(spec: str) -> str:
-    """How a checkpoint value reads in a log line."""
-    if is_untrained(spec):
-        return f"an UNTRAINED network (seed {_untrained_seed(spec)}), not the shipped model"
-    return spec or default_checkpoint()
-
-
-def _untrained_seed(spec: str) -> int:
-    _, _, seed = spec.partition(":")
-    try:
-        return int(seed) if seed else 0
-    except ValueError:
-        raise CheckpointError(f"{spec}: expected '{UNTRAINED}' or '{UNTRAINED}:SEED' with an integer seed") from None
-
-
-def load_policy(spec: str = "", expect: NetConfig | None = None) -> DHCPolicy:
-    """The one way every runtime gets a policy from a checkpoint value.
-
-    `spec` is a checkpoint path of either format, '' for the shipped model, or `untrained` /
-    `untrained:SEED`. `expect` refuses a network of another architecture (a running agent's
-    neighbours must understand its messages). Raises `CheckpointError` naming the file."""
-    if is_untrained(spec):
-        policy = DHCPolicy.untrained(_untrained_seed(spec))
-        if expect is not None and policy.config != expect:
-            raise CheckpointError(f"{spec}: architecture differs from the running one")
-        return policy
-    path = spec or default_checkpoint()
-    ckpt = load_checkpoint(path, expect=expect)
-    try:
-        return DHCPolicy(ckpt.net, ckpt.metadata)
-    except ValueError as err:  # a malformed `action_selection` in the metadata
-        raise CheckpointError(f"{path}: metadata: {err}") from None
-
-
 class DHCPolicy:
     """A network plus the spec's neighbour rule and the action selection it was measured with."""
+
+    backend = "torch"
 
     def __init__(self, net: DHCNet, metadata: dict | None = None):
         self.net = net.eval()

@@ -31,68 +31,14 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from dhc_ros.policy.action_selection import SelectionConfig, greedy
+from dhc_ros.policy.contract import MASKED_SCORE, NUM_ACTIONS, CheckpointError, NetConfig, StepOutput
 from sim_world.sensing import neighbour_mask
 
 FORMAT = "dhc_ros.numpy_policy/1"
 META_KEY = "__meta__"
-NUM_ACTIONS = 5
-MASKED_SCORE = -1e9  # as in network.py: exp() of it is exactly 0 in float32
 
 
-class PolicyFileError(ValueError):
-    """A numpy policy file (or weights) that cannot be used; the message names the file and the problem.
-
-    A ValueError like `dhc_ros.policy.checkpoint.CheckpointError`, which cannot be used here
-    because its module imports torch at its top level."""
-
-
-@dataclasses.dataclass(frozen=True)
-class ArchConfig:
-    """The architecture fields of `dhc_ros.policy.network.NetConfig`, field for field (a test checks
-    they match), kept here because network.py imports torch."""
-
-    obs_channels: int = 6
-    fov_radius: int = 4
-    cnn_channels: int = 128
-    res_blocks: int = 3
-    latent_channels: int = 16
-    hidden_dim: int = 256
-    num_heads: int = 2
-    head_dim: int = 64
-    comm_rounds: int = 2
-    max_neighbours: int = 2
-    offmap_obstacle: int = 0
-
-    @property
-    def window(self) -> int:
-        return 2 * self.fov_radius + 1
-
-    @property
-    def latent_dim(self) -> int:
-        side = self.window - 2  # the first conv has no padding
-        return self.latent_channels * side * side
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: Any) -> ArchConfig:
-        """From a NetConfig-like dict (or a NetConfig / ArchConfig itself); refuses unknown fields by name."""
-        if hasattr(values, "to_dict"):
-            values = values.to_dict()
-        if not isinstance(values, dict):
-            raise ValueError(f"architecture must be a dict, got {type(values).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown architecture field(s) {unknown}; known: {sorted(known)}")
-        for name, value in values.items():
-            if not isinstance(value, int) or isinstance(value, bool):
-                raise ValueError(f"architecture field {name!r} must be an integer, got {value!r}")
-        return cls(**values)
-
-
-def state_shapes(config: ArchConfig) -> dict[str, tuple[int, ...]]:
+def state_shapes(config: NetConfig) -> dict[str, tuple[int, ...]]:
     """The state_dict keys and shapes of `DHCNet(config)`, in its order (a test checks against DHCNet)."""
     c, ch, d = config, config.cnn_channels, config.hidden_dim
     heads = c.num_heads * c.head_dim
@@ -127,15 +73,15 @@ def state_shapes(config: ArchConfig) -> dict[str, tuple[int, ...]]:
     return shapes
 
 
-def check_state(config: ArchConfig, state: dict, label: str) -> dict[str, np.ndarray]:
-    """The weights as float32 arrays, or a PolicyFileError naming `label` and the first missing or
+def check_state(config: NetConfig, state: dict, label: str) -> dict[str, np.ndarray]:
+    """The weights as float32 arrays, or a CheckpointError naming `label` and the first missing or
     unexpected key, non-float array, wrong shape or non-finite value (the order of check_state_dict)."""
     expected = state_shapes(config)
 
     def first(keys: list[str], what: str) -> None:
         if keys:
             more = f" (+{len(keys) - 1} more)" if len(keys) > 1 else ""
-            raise PolicyFileError(f"{label}: {what} key '{keys[0]}'{more}")
+            raise CheckpointError(f"{label}: {what} key '{keys[0]}'{more}")
 
     first([k for k in expected if k not in state], "missing")
     first([k for k in state if k not in expected], "unexpected")
@@ -143,13 +89,13 @@ def check_state(config: ArchConfig, state: dict, label: str) -> dict[str, np.nda
     for key, shape in expected.items():
         value = state[key]
         if not isinstance(value, np.ndarray):
-            raise PolicyFileError(f"{label}: key '{key}' is a {type(value).__name__}, not an array")
+            raise CheckpointError(f"{label}: key '{key}' is a {type(value).__name__}, not an array")
         if not np.issubdtype(value.dtype, np.floating):
-            raise PolicyFileError(f"{label}: key '{key}' has dtype {value.dtype}, expected floating point")
+            raise CheckpointError(f"{label}: key '{key}' has dtype {value.dtype}, expected floating point")
         if value.shape != shape:
-            raise PolicyFileError(f"{label}: key '{key}' has shape {value.shape}, the network expects {shape}")
+            raise CheckpointError(f"{label}: key '{key}' has shape {value.shape}, the network expects {shape}")
         if not np.isfinite(value).all():
-            raise PolicyFileError(f"{label}: key '{key}' holds non-finite values")
+            raise CheckpointError(f"{label}: key '{key}' holds non-finite values")
         out[key] = value.astype(np.float32)
     return out
 
@@ -211,20 +157,12 @@ def _conv3x3(x: np.ndarray, w: np.ndarray, b: np.ndarray, pad: bool) -> np.ndarr
     return (cols @ w + b).reshape(n, ho, wo, -1)
 
 
-@dataclasses.dataclass
-class StepOutput:
-    """As `dhc_ros.policy.inference.StepOutput` (which lives beside torch)."""
-
-    actions: np.ndarray  # (n,) int64
-    q_values: np.ndarray  # (n, 5) float32
-    hidden: np.ndarray  # (n, D) float32, e'' = next tick's GRU state
-    neighbours: np.ndarray  # (n, n) bool, [i, j] j talked to i
-
-
 class NumpyPolicy:
     """The DHC network in float32 numpy, with the spec's neighbour rule and the checkpoint's action selection."""
 
-    def __init__(self, config: ArchConfig, state: dict[str, np.ndarray], metadata: dict | None = None):
+    backend = "numpy"
+
+    def __init__(self, config: NetConfig, state: dict[str, np.ndarray], metadata: dict | None = None):
         """`state` must already be checked (`check_state`); use `from_state` or `load_npz`."""
         self.config = config
         self.metadata = dict(metadata or {})
@@ -255,7 +193,7 @@ class NumpyPolicy:
     @classmethod
     def from_state(cls, config: Any, state: dict[str, np.ndarray], metadata: dict | None = None) -> NumpyPolicy:
         """From a NetConfig-like dict (or object with `to_dict`) and a state_dict of numpy arrays;
-        raises PolicyFileError on a bad architecture, bad weights or a malformed action selection."""
+        raises CheckpointError on a bad architecture, bad weights or a malformed action selection."""
         return _build(config, state, metadata, "state")
 
     @classmethod
@@ -348,16 +286,16 @@ class NumpyPolicy:
 
 def _build(config: Any, state: dict, metadata: dict | None, label: str) -> NumpyPolicy:
     try:
-        arch = ArchConfig.from_dict(config)
+        arch = NetConfig.from_dict(config)
     except (TypeError, ValueError) as err:
-        raise PolicyFileError(f"{label}: config: {err}") from None
+        raise CheckpointError(f"{label}: config: {err}") from None
     if not isinstance(state, dict):
-        raise PolicyFileError(f"{label}: weights must be a dict of arrays, got {type(state).__name__}")
+        raise CheckpointError(f"{label}: weights must be a dict of arrays, got {type(state).__name__}")
     weights = check_state(arch, state, label)
     try:
         return NumpyPolicy(arch, weights, metadata)
     except ValueError as err:  # a malformed `action_selection` in the metadata
-        raise PolicyFileError(f"{label}: metadata: {err}") from None
+        raise CheckpointError(f"{label}: metadata: {err}") from None
 
 
 # --------------------------------------------------------------------------- the file format
@@ -382,63 +320,48 @@ def write_npz(
     """Write a numpy policy file (checked first, written atomically). `source`: {"file", "sha256"}
     of the checkpoint it comes from, or None for weights with no file behind them."""
     out_path = os.fspath(out_path)
-    arch = ArchConfig.from_dict(config)
+    arch = NetConfig.from_dict(config)
     weights = check_state(arch, state, out_path)
     meta = {"format": FORMAT, "config": arch.to_dict(), "metadata": dict(metadata or {}), "source": source}
     try:
         text = json.dumps(meta, sort_keys=True)
     except (TypeError, ValueError) as err:
-        raise PolicyFileError(f"{out_path}: metadata is not plain JSON data: {err}") from None
+        raise CheckpointError(f"{out_path}: metadata is not plain JSON data: {err}") from None
     tmp = f"{out_path}.tmp"
     with open(tmp, "wb") as f:  # a file object: np.savez would append '.npz' to a name
         np.savez(f, **{META_KEY: np.array(text)}, **weights)
     os.replace(tmp, out_path)  # a reader never sees half a file
 
 
-def export_npz(checkpoint_path: str | os.PathLike, out_path: str | os.PathLike) -> str:
-    """Convert a torch checkpoint (either format; '' = the shipped model) to a numpy policy file.
-    Returns the checkpoint's SHA-256, recorded in the file. The one function here that imports torch."""
-    from dhc_ros.policy.checkpoint import default_checkpoint, load_checkpoint
-
-    path = os.fspath(checkpoint_path) or default_checkpoint()
-    sha = sha256_file(path)  # hashed before it is read: what was loaded is what was hashed, barring a race
-    ckpt = load_checkpoint(path)
-    state = {k: v.detach().cpu().numpy() for k, v in ckpt.net.state_dict().items()}
-    write_npz(
-        out_path, ckpt.config.to_dict(), state, ckpt.metadata, source={"file": os.path.basename(path), "sha256": sha}
-    )
-    return sha
-
-
 def read_npz(path: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
     """The JSON header and the raw arrays of a numpy policy file, never unpickling anything."""
     path = os.fspath(path)
     if not os.path.isfile(path):
-        raise PolicyFileError(f"{path}: no such numpy policy file")
+        raise CheckpointError(f"{path}: no such numpy policy file")
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
     except ValueError as err:
         if "pickle" in str(err):
-            raise PolicyFileError(f"{path}: refused, the file holds pickled objects") from None
-        raise PolicyFileError(f"{path}: not a readable .npz (truncated or corrupt: {err!r})") from None
+            raise CheckpointError(f"{path}: refused, the file holds pickled objects") from None
+        raise CheckpointError(f"{path}: not a readable .npz (truncated or corrupt: {err!r})") from None
     except (OSError, EOFError, zipfile.BadZipFile, KeyError) as err:
-        raise PolicyFileError(f"{path}: not a readable .npz (truncated or corrupt: {err!r})") from None
+        raise CheckpointError(f"{path}: not a readable .npz (truncated or corrupt: {err!r})") from None
     header = arrays.pop(META_KEY, None)
     if header is None:
-        raise PolicyFileError(f"{path}: missing key '{META_KEY}' (not a numpy policy file)")
+        raise CheckpointError(f"{path}: missing key '{META_KEY}' (not a numpy policy file)")
     if header.shape != () or header.dtype.kind != "U":
-        raise PolicyFileError(f"{path}: key '{META_KEY}' must be a JSON string")
+        raise CheckpointError(f"{path}: key '{META_KEY}' must be a JSON string")
     try:
         meta = json.loads(str(header))
     except ValueError as err:
-        raise PolicyFileError(f"{path}: key '{META_KEY}' is not JSON: {err}") from None
+        raise CheckpointError(f"{path}: key '{META_KEY}' is not JSON: {err}") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         fmt = meta.get("format") if isinstance(meta, dict) else None
-        raise PolicyFileError(f"{path}: format is {fmt!r}, expected {FORMAT!r}")
+        raise CheckpointError(f"{path}: format is {fmt!r}, expected {FORMAT!r}")
     for key in ("config", "metadata"):
         if not isinstance(meta.get(key), dict):
-            raise PolicyFileError(f"{path}: header key '{key}' missing or not a dict")
+            raise CheckpointError(f"{path}: header key '{key}' missing or not a dict")
     return meta, arrays
 
 
@@ -454,36 +377,19 @@ def load_npz(path: str | os.PathLike, source: str | os.PathLike | None = None, e
         recorded = (meta.get("source") or {}).get("sha256")
         actual = sha256_file(source)
         if recorded != actual:
-            raise PolicyFileError(
+            raise CheckpointError(
                 f"{path}: exported from a checkpoint with SHA-256 {recorded}, but {os.fspath(source)} has {actual}"
             )
     policy = _build(meta["config"], arrays, meta["metadata"], path)
     if expect is not None:
-        want = ArchConfig.from_dict(expect)
+        want = NetConfig.from_dict(expect)
         if want != policy.config:
             have = policy.config.to_dict()
             diff = {f: (v, have[f]) for f, v in want.to_dict().items() if v != have[f]}
-            raise PolicyFileError(f"{path}: architecture differs from the running one (field: (running, file)) {diff}")
+            raise CheckpointError(f"{path}: architecture differs from the running one (field: (running, file)) {diff}")
     return policy
 
 
 def source_sha256(path: str | os.PathLike) -> str | None:
     """The SHA-256 of the checkpoint a numpy policy file was exported from (None: not recorded)."""
     return (read_npz(path)[0].get("source") or {}).get("sha256")
-
-
-def main(argv: list[str] | None = None) -> int:
-    """`python -m dhc_ros.policy.numpy_net CHECKPOINT OUT.npz`: export for torch-free agents."""
-    import argparse
-
-    parser = argparse.ArgumentParser(description=main.__doc__)
-    parser.add_argument("checkpoint", help="torch checkpoint of either format ('' = the shipped model)")
-    parser.add_argument("out", help="numpy policy file to write (.npz)")
-    args = parser.parse_args(argv)
-    sha = export_npz(args.checkpoint, args.out)
-    print(f"{args.out}: exported from {args.checkpoint or 'the shipped model'} (SHA-256 {sha})")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -39,7 +39,7 @@ def _init_worker(checkpoint: str, selection: str) -> None:
     import torch
 
     torch.set_num_threads(1)  # one core per worker; parallelism comes from processes
-    from dhc_ros.policy.inference import load_policy
+    from dhc_ros.policy.loader import load_policy
 
     _worker_policy = load_policy(checkpoint)
     _worker_policy.selection = _worker_policy.selection.with_mode(selection)
@@ -223,8 +223,8 @@ def checked_policy(args: argparse.Namespace):
     worker starts; ('', None) when recorded actions replace the policy."""
     if args.actions is not None:
         return "", None
-    from dhc_ros.policy.checkpoint import CheckpointError, default_checkpoint
-    from dhc_ros.policy.inference import UNTRAINED, load_policy
+    from dhc_ros.policy.contract import CheckpointError
+    from dhc_ros.policy.loader import UNTRAINED, default_checkpoint, load_policy
 
     checkpoint = f"{UNTRAINED}:{args.untrained}" if args.untrained is not None else args.checkpoint
     checkpoint = checkpoint or default_checkpoint()

@@ -41,7 +41,7 @@ from collections.abc import Callable
 from dhc_msgs_py import params, topics
 from dhc_msgs_py.ros_env import DOMAIN_ENV, claim_simulation, describe_env, setup_ros_env
 from dhc_ros.agent.core import AgentConfig
-from dhc_ros.policy.inference import UNTRAINED, describe
+from dhc_ros.policy.loader import UNTRAINED, describe
 from dhc_ros.tools.record import LINKED_LINE, READY_LINE
 from sim_world.instances import InstanceError, count_scenario_agents
 from sim_world.node.world_core import WorldConfig, load_instances
@@ -91,6 +91,10 @@ class Launch:
         # the dhc-launch command resolves the domain first (ROS_DOMAIN_ID, else 42) and passes it in `env`.
         self.env = setup_ros_env(fresh_domain=True, env=dict(os.environ if env is None else env))
         self.env.setdefault("PYTHONUNBUFFERED", "1")
+        # One BLAS/OpenMP thread per process: many agents share few cores, and a numpy agent reads
+        # these as it imports numpy, before any code of its own could set them.
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            self.env.setdefault(var, "1")
         self.world: subprocess.Popen | None = None
         self.agents: dict[str, subprocess.Popen] = {}
         self.results: list[dict] = []
