@@ -172,7 +172,7 @@ def describe(work: Path, name: str, file: str) -> tuple[int, str]:
     diff = subprocess.run(
         [str(VENV_BIN / "mutmut"), "show", name], cwd=work, env=env(), capture_output=True, text=True, check=False
     ).stdout.splitlines()
-    tail = name.split(".")[-1].rsplit("__mutmut_", 1)[0]
+    tail = name.rsplit(".", maxsplit=1)[-1].rsplit("__mutmut_", 1)[0]
     parts = tail.split("ǁ")  # mutmut's mangling: xǁClassǁmethod or x_function
     cls, func = (parts[1], parts[2]) if len(parts) == 3 else (None, tail[2:])
     source = (work / file).read_text()
@@ -194,16 +194,58 @@ def describe(work: Path, name: str, file: str) -> tuple[int, str]:
     return line, text
 
 
+def measure(work: Path, files: list[str], chosen: list[str], minutes: float, log) -> dict:
+    """Run mutmut on `chosen` mutants of `files`; counts, survivors and whether it finished in time."""
+    t0 = time.monotonic()
+    finished = run_mutmut(work, chosen, minutes * 60, log)
+    elapsed = time.monotonic() - t0
+    wanted = set(chosen)
+    codes = {k: v for k, v in load_results(work, files).items() if k in wanted}
+    counts = {c: 0 for c in CATEGORIES}
+    for v in codes.values():
+        counts[status(v)] += 1
+    survivors = []
+    for k in sorted(codes):
+        if status(codes[k]) == "survived":
+            file = next(f for f in files if k.startswith(f[:-3].replace("/", ".") + "."))
+            line, text = describe(work, k, file)
+            survivors.append({"name": k, "file": file, "line": line, "mutation": text})
+    survivors.sort(key=lambda s: (s["file"], s["line"]))
+    return {**counts, "finished": finished, "seconds": round(elapsed), "survivors": survivors}
+
+
+def print_report(report: dict[str, dict]) -> None:
+    print()
+    print("| module | mutants | tested | killed | survived | timeout | other | not checked | score |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    total = dict.fromkeys(("mutants", "tested", *CATEGORIES), 0)
+    for m, r in [*report.items(), ("all", total)]:
+        if m != "all":
+            for key in total:
+                total[key] += r[key]
+        checked = r["killed"] + r["survived"] + r["timeout"]
+        score = f"{100 * (r['killed'] + r['timeout']) / checked:.1f}%" if checked else "-"
+        print(
+            f"| {m} | {r['mutants']} | {r['tested']} | {r['killed']} | {r['survived']} | {r['timeout']} "
+            f"| {r['other']} | {r['not checked']} | {score} |"
+        )
+    print("\nscore = (killed + timeout) / (killed + survived + timeout); other = no tests reach it / suspicious")
+    print("\nSurviving mutants:")
+    for r in report.values():
+        for s in r["survivors"]:
+            print(f"  {s['file']}:{s['line']}  {s['mutation']}   [{s['name']}]")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--rev", default="HEAD", help="commit to measure (its sources and tests; default HEAD)")
     p.add_argument("--extra-tests", nargs="*", type=Path, default=[], help="test files of the checkout to add")
-    p.add_argument("--layout", choices=sorted(LAYOUTS), default="current", help="module paths of that tree")
+    p.add_argument("--layout", choices=sorted(LAYOUTS), default="current", help="module paths of that commit")
     p.add_argument("--modules", nargs="+", help="modules to run, in order (default: all of the layout)")
     p.add_argument("--max-minutes", type=float, default=12.0, help="time limit of each module's mutmut run")
     p.add_argument("--sample", type=int, default=0, help="test only this many mutants per module, drawn uniformly")
     p.add_argument("--seed", type=int, default=0, help="seed of --sample")
-    p.add_argument("--workdir", type=Path, help="scratch folder (default: a new temporary one, removed after)")
+    p.add_argument("--workdir", type=Path, help="scratch folder outside the checkout (default: a temporary one)")
     p.add_argument("--json", type=Path, help="also write the results here")
     a = p.parse_args()
 
@@ -212,75 +254,32 @@ def main() -> None:
     unknown = [m for m in modules if m not in layout]
     if unknown:
         p.error(f"unknown module(s) {unknown}; {a.layout} layout has {list(layout)}")
-    files = [f for m in layout for f in layout[m]]
+    if a.workdir is not None and a.workdir.resolve().is_relative_to(ROOT):
+        p.error("--workdir must be outside the checkout")
 
-    tmp = None
-    if a.workdir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="mutrun-")
-        work = Path(tmp.name)
-    else:
-        work = a.workdir
-        if work.resolve().is_relative_to(ROOT):
-            p.error("--workdir must be outside the checkout")
-        if work.exists():
-            shutil.rmtree(work)
-        work.mkdir(parents=True)
-    log_path = work / "mutmut.log"
-    report: dict[str, dict] = {}
-    try:
-        scratch_copy(a.rev, work, files, TESTS, a.extra_tests)
-        with open(log_path, "a", encoding="utf-8") as log:
-            t0 = time.monotonic()
-            generate(work, log)
-            print(f"mutants generated and tests traced in {time.monotonic() - t0:.0f} s ({work})", flush=True)
-            for m in modules:
-                names = sorted(k for f in layout[m] for k in load_results(work, [f]))
-                chosen = names
-                if a.sample and a.sample < len(names):
-                    chosen = sorted(random.Random(a.seed).sample(names, a.sample))
-                t0 = time.monotonic()
-                finished = run_mutmut(work, chosen, a.max_minutes * 60, log)
-                elapsed = time.monotonic() - t0
-                codes = {k: v for k, v in load_results(work, layout[m]).items() if k in set(chosen)}
-                counts = {c: 0 for c in CATEGORIES}
-                for v in codes.values():
-                    counts[status(v)] += 1
-                survivors = []
-                for k in sorted(codes):
-                    if status(codes[k]) == "survived":
-                        file = next(f for f in layout[m] if k.startswith(f[:-3].replace("/", ".") + "."))
-                        line, text = describe(work, k, file)
-                        survivors.append({"name": k, "file": file, "line": line, "mutation": text})
-                survivors.sort(key=lambda s: (s["file"], s["line"]))
-                report[m] = {
-                    "mutants": len(names),
-                    "tested": len(chosen),
-                    **counts,
-                    "finished": finished,
-                    "seconds": round(elapsed),
-                    "survivors": survivors,
-                }
-                print(f"{m}: {counts} in {elapsed:.0f} s{'' if finished else ' (time limit)'}", flush=True)
-    finally:
-        if tmp is not None and os.environ.get("MUTATION_KEEP") != "1":
-            tmp.cleanup()
-
-    print()
-    print("| module | mutants | killed | survived | timeout | other | not checked | score |")
-    print("|---|---|---|---|---|---|---|---|")
-    for m, r in report.items():
-        checked = r["killed"] + r["survived"] + r["timeout"]
-        score = f"{100 * (r['killed'] + r['timeout']) / checked:.1f}%" if checked else "-"
-        sampled = f" (sample of {r['tested']})" if r["tested"] < r["mutants"] else ""
-        print(
-            f"| {m} | {r['mutants']}{sampled} | {r['killed']} | {r['survived']} | {r['timeout']} | {r['other']} "
-            f"| {r['not checked']} | {score} |"
-        )
-    print()
-    print("Surviving mutants:")
-    for m, r in report.items():
-        for s in r["survivors"]:
-            print(f"  {s['file']}:{s['line']}  {s['mutation']}   [{s['name']}]")
+    with contextlib.ExitStack() as stack:
+        if a.workdir is None:
+            work = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="mutrun-")))
+        else:
+            work = a.workdir
+            shutil.rmtree(work, ignore_errors=True)
+            work.mkdir(parents=True)
+        scratch_copy(a.rev, work, [f for m in layout for f in layout[m]], TESTS, a.extra_tests)
+        log = stack.enter_context(open(work / "mutmut.log", "a", encoding="utf-8"))
+        t0 = time.monotonic()
+        generate(work, log)
+        print(f"mutants generated and tests traced in {time.monotonic() - t0:.0f} s ({work})", flush=True)
+        report: dict[str, dict] = {}
+        for m in modules:
+            names = sorted(load_results(work, layout[m]))
+            chosen = names
+            if a.sample and a.sample < len(names):
+                chosen = sorted(random.Random(a.seed).sample(names, a.sample))
+            r = measure(work, layout[m], chosen, a.max_minutes, log)
+            report[m] = {"mutants": len(names), "tested": len(chosen), **r}
+            counts = {c: r[c] for c in CATEGORIES}
+            print(f"{m}: {counts} in {r['seconds']} s{'' if r['finished'] else ' (time limit)'}", flush=True)
+    print_report(report)
     if a.json:
         a.json.write_text(json.dumps(report, indent=1))
 

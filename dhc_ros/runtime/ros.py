@@ -62,6 +62,7 @@ def evaluate(  # noqa: PLR0913
     counters: list | None = None,
     seed: int = 0,
     action_selection: str = "",
+    backend: str = "auto",
 ) -> list[EpisodeResult]:
     """One `EpisodeResult` per instance, in order, from a ROS run of the instances.
 
@@ -77,7 +78,9 @@ def evaluate(  # noqa: PLR0913
     if not instances:
         return []
     agent = AgentConfig(
-        msg_timeout=msg_timeout if msg_timeout is not None else action_timeout / 3, action_selection=action_selection
+        msg_timeout=msg_timeout if msg_timeout is not None else action_timeout / 3,
+        action_selection=action_selection,
+        backend=backend,
     )
     results: list[EpisodeResult | None] = [None] * len(instances)
     with tempfile.TemporaryDirectory(prefix="dhc_ros_eval_") as tmp:

@@ -27,6 +27,7 @@ import numpy as np
 
 from dhc_msgs_py.params import UsageExit
 from dhc_ros.policy.action_selection import MODES
+from dhc_ros.policy.loader import AUTO, BACKENDS, describe
 from sim_world.instances import Instance, InstanceError, load_movingai, load_npz, open_npz
 from sim_world.world import STEP_LIMIT
 
@@ -34,14 +35,13 @@ from sim_world.world import STEP_LIMIT
 _worker_policy = None
 
 
-def _init_worker(checkpoint: str, selection: str) -> None:
+def _init_worker(checkpoint: str, selection: str | None, backend: str) -> None:
     global _worker_policy
-    import torch
-
-    torch.set_num_threads(1)  # one core per worker; parallelism comes from processes
     from dhc_ros.policy.loader import load_policy
 
-    _worker_policy = load_policy(checkpoint)
+    _worker_policy = load_policy(checkpoint, backend=backend)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)  # one core per worker; parallelism comes from processes
     _worker_policy.selection = _worker_policy.selection.with_mode(selection)
 
 
@@ -189,6 +189,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="override the checkpoint's action selection (a bare authors' state_dict means greedy)",
     )
     p.add_argument("--seed", type=int, default=0, help="run seed of the action-selection draws (default 0)")
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default=AUTO,
+        help="who computes the network: numpy for the shipped model and .npz files, torch for .pt (auto), "
+        "or one of them for every file; --runtime ros gives the agents the same",
+    )
     p.add_argument("--instances", nargs="+", default=[], metavar="FILE.npz", help="test set(s) in the .npz layout")
     p.add_argument("--map", metavar="FILE.map", help="a MovingAI map (with --scen)")
     p.add_argument("--scen", nargs="+", default=[], metavar="FILE.scen", help="MovingAI scenario(s) of --map: one set")
@@ -224,12 +231,11 @@ def checked_policy(args: argparse.Namespace):
     if args.actions is not None:
         return "", None
     from dhc_ros.policy.contract import CheckpointError
-    from dhc_ros.policy.loader import UNTRAINED, default_checkpoint, load_policy
+    from dhc_ros.policy.loader import UNTRAINED, load_policy
 
     checkpoint = f"{UNTRAINED}:{args.untrained}" if args.untrained is not None else args.checkpoint
-    checkpoint = checkpoint or default_checkpoint()
     try:
-        return checkpoint, load_policy(checkpoint).selection.with_mode(args.action_selection)
+        return checkpoint, load_policy(checkpoint, backend=args.backend).selection.with_mode(args.action_selection)
     except CheckpointError as exc:
         raise UsageExit(f"dhc-eval: {exc}") from None
 
@@ -293,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
                 single_process=args.single_process,
                 seed=args.seed,
                 action_selection=args.action_selection or "",
+                backend=args.backend,
             )
         else:
             results = run_centralized(
@@ -300,14 +307,14 @@ def main(argv: list[str] | None = None) -> int:
                 args.max_steps,
                 args.workers,
                 label,
-                policy=(checkpoint, args.action_selection),
+                policy=(checkpoint, args.action_selection, args.backend),
                 seed=args.seed,
                 recorded=recorded,
             )
-        source = args.actions or checkpoint
+        source = args.actions or describe(checkpoint)
         extra = {"runtime": args.runtime, "policy": source, "wall_s": round(time.perf_counter() - t0, 3)}
         if selection is not None:
-            extra |= {"action_selection": selection.to_dict(), "seed": args.seed}
+            extra |= {"action_selection": selection.to_dict(), "seed": args.seed, "backend": args.backend}
         summaries.append(summarize(path, instances, results, args.max_steps, extra))
         all_results.append(results)
 

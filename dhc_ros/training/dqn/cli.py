@@ -29,7 +29,8 @@ import platform
 import sys
 import time
 
-from dhc_ros.policy.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_file, save_checkpoint
+from dhc_ros.policy.checkpoint import load_checkpoint, read_checkpoint_file, save_checkpoint
+from dhc_ros.policy.contract import CheckpointError
 from dhc_ros.policy.network import DHCNet
 from dhc_ros.training.config_files import ConfigError, read_config_file
 from dhc_ros.training.dqn.config import (
