@@ -13,6 +13,7 @@ PACKAGE = "dhc_ros"
 RUNTIME = [
     "torch==2.13.0",
     "numpy==2.4.6",
+    "threadpoolctl==3.8.0",
     "ros-jazzy-rclpy==7.1.6",
     "ros-jazzy-common-interfaces==5.3.6",
     "ros-jazzy-rmw-fastrtps-cpp==8.4.3",

@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import itertools
 import json
 import os
 import platform
@@ -57,6 +58,7 @@ import torch
 from dhc_msgs_py import params
 from dhc_msgs_py.ros_env import describe_env
 from dhc_ros.agent.core import AgentConfig
+from dhc_ros.policy.action_selection import TeamSelector
 from dhc_ros.tools.launch import Launch
 from sim_world.instances import Instance, load_npz, random_instance
 from sim_world.node.world_core import WorldConfig
@@ -69,7 +71,8 @@ TESTSET = "/work/shared/data/dhc_testsets/40x40_{n}agents_0.3density.npz"
 PHASES = ("world", "sensing", "encode", "round1", "round2", "action")
 MIB = 2**20
 # Memory one agent process needs (torch + the network + rclpy), for the check before a run.
-AGENT_PROCESS_MIB = 200  # PSS measured ~180 MiB (RSS ~290: torch's libraries are shared)
+AGENT_PROCESS_MIB = 200  # torch backend: PSS measured ~180 MiB (RSS ~290: torch's libraries are shared)
+NUMPY_AGENT_PROCESS_MIB = 80  # numpy backend: no torch in the process
 MODES = {"processes": False, "single": True}
 SNAPSHOT_EVERY = 0.1  # s between CPU snapshots (each reads /proc of every process of the run)
 
@@ -101,18 +104,21 @@ def make_case(agents: int, size: int, index: int, seed: int) -> Case:
 
 
 def centralized(policy, inst: Instance, steps: int, warmup: int) -> dict:
-    """The centralized runner's tick (observe + DHCPolicy.step + World.step), wall and CPU, one thread."""
+    """The centralized runner's tick (observe + the policy's step and action selection + World.step),
+    wall and CPU, one thread; its draws keyed as the world's first episode with seed 0."""
     world = World(inst, steps)
     hidden = policy.initial_hidden(world.num_agents)
+    selector = TeamSelector(policy.selection, world.num_agents)
     wall, cpu, actions = [], [], []
     while not world.finished:
         w0, c0 = time.perf_counter(), time.process_time()
         out = policy.step(world.observe(policy.config.fov_radius), world.positions, hidden)
         hidden = out.hidden
-        world.step(out.actions)
+        act = selector.choose(out.q_values, world)
+        world.step(act)
         wall.append(time.perf_counter() - w0)
         cpu.append(time.process_time() - c0)
-        actions.append(out.actions)
+        actions.append(act)
     return {
         "wall_s": wall[warmup:] or wall,
         "cpu_s": cpu[warmup:] or cpu,
@@ -241,7 +247,9 @@ class RunFailed(RuntimeError):
 
 
 # Many parameters on purpose: one launch, measured top to bottom: splitting it would scatter the timing.
-def run_ros(case: Case, single: bool, checkpoint: str, args, registry: list, processes: Processes) -> dict:  # noqa: PLR0913, PLR0915, PLR0917
+def run_ros(  # noqa: PLR0913, PLR0915, PLR0917
+    case: Case, single: bool, checkpoint: str, backend: str, args, registry: list, processes: Processes
+) -> dict:
     """One launch of the world and the agents; measurements of ticks warmup .. warmup+ticks-1."""
     steps = args.warmup + args.ticks
     tmp = tempfile.mkdtemp(prefix="dhc_bench_ros_")
@@ -263,7 +271,13 @@ def run_ros(case: Case, single: bool, checkpoint: str, args, registry: list, pro
     env = dict(os.environ)
     env[STAMPS_ENV] = stamps
     launch = StampedLaunch(
-        world, checkpoint, single, AgentConfig(msg_timeout=args.msg_timeout), os.path.join(tmp, "logs"), False, env=env
+        world,
+        checkpoint,
+        single,
+        AgentConfig(msg_timeout=args.msg_timeout, backend=backend),
+        os.path.join(tmp, "logs"),
+        False,
+        env=env,
     )
     registry.append(launch)
     where = f"{case.agents} agents, {'single process' if single else 'one process each'}"
@@ -557,8 +571,9 @@ def load_text() -> str:
     return "/".join(f"{x:.1f}" for x in os.getloadavg())
 
 
-def memory_needed(n: int, single: bool) -> int:
-    return (1024 + (20 * n if single else AGENT_PROCESS_MIB * n)) * MIB
+def memory_needed(n: int, single: bool, backend: str) -> int:
+    per_process = AGENT_PROCESS_MIB if backend == "torch" else NUMPY_AGENT_PROCESS_MIB
+    return (1024 + (20 * n if single else per_process * n)) * MIB
 
 
 # --------------------------------------------------------------------------- main
@@ -569,6 +584,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents", type=int, nargs="+", default=[4, 16, 64], help="agent counts on 40x40 (default 4 16 64)")
     p.add_argument("--big", action="store_true", help="also 128 agents on a random 80x80 map (if memory allows)")
     p.add_argument("--modes", choices=["both", *MODES], default="both", help="hosting modes to run")
+    p.add_argument(
+        "--backends", nargs="+", choices=["torch", "numpy"], default=["torch", "numpy"], help="agents' backends to run"
+    )
     p.add_argument("--ticks", type=int, default=30, help="measured ticks per run (after --warmup)")
     p.add_argument("--warmup", type=int, default=3, help="ticks run before the measurement starts (>= 1)")
     p.add_argument("--index", type=int, default=0, help="instance of the shared test sets")
@@ -616,12 +634,12 @@ def main(argv: list[str] | None = None) -> int:  # noqa: PLR0915
     torch.set_num_threads(1)
     from dhc_ros.policy.contract import CheckpointError
 
-    try:
-        policy = load_policy(checkpoint)  # the agents' own loader: same weights, same refusals
+    try:  # the agents' own loader: same weights, same refusals
+        policies = {b: load_policy(checkpoint, backend=b) for b in args.backends}
     except CheckpointError as err:
         print(f"bench_ros: {err}", file=sys.stderr)
         return 2
-    params_count = sum(p.numel() for p in policy.net.parameters())
+    params_count = sum(p.numel() for p in load_policy(checkpoint, backend="torch").net.parameters())
     net = f"{describe(checkpoint)}, {params_count:,} parameters"
 
     cases = [make_case(n, 40, args.index, args.seed) for n in args.agents]
@@ -637,31 +655,33 @@ def main(argv: list[str] | None = None) -> int:  # noqa: PLR0915
     load_before = load_text()
     code = 0
     try:
-        for case in cases:
-            floor = centralized(policy, case.instance, args.warmup + args.ticks, args.warmup)
+        for case, backend in itertools.product(cases, args.backends):
+            # The floor computes with the agents' backend, so the traces compare exactly.
+            floor = centralized(policies[backend], case.instance, args.warmup + args.ticks, args.warmup)
             for mode in modes:
                 single = MODES[mode]
-                need = memory_needed(case.agents, single)
+                label = f"{mode}, {backend}"
+                need = memory_needed(case.agents, single, backend)
                 avail = psutil.virtual_memory().available
                 if need > avail and not args.no_memory_check:
                     skipped.append(
-                        f"{case.agents} agents, {mode}: needs about {need / 2**30:.1f} GiB, "
+                        f"{case.agents} agents, {label}: needs about {need / 2**30:.1f} GiB, "
                         f"{avail / 2**30:.1f} GiB available (--no-memory-check runs it anyway)"
                     )
                     continue
                 try:
-                    r = run_ros(case, single, checkpoint, args, registry, processes)
+                    r = run_ros(case, single, checkpoint, backend, args, registry, processes)
                 except RunFailed as err:
-                    skipped.append(f"{case.agents} agents, {mode}: FAILED: {err}")
+                    skipped.append(f"{case.agents} agents, {label}: FAILED: {err}")
                     code = 1
                     continue
                 common = min(len(r["actions"]), len(floor["actions"]))
                 same = bool(np.array_equal(r["actions"][:common], floor["actions"][:common]))
                 agrees = "yes" if same and common == len(r["actions"]) else f"NO ({common} ticks compared)"
-                timing_rows.append(row_timing(case, mode, r, floor))
-                resource_rows.append(row_resources(case, mode, r, floor, agrees))
-                records.append(_record(case, mode, r, floor, agrees))
-                print(f"# done: {case.agents} agents, {mode}; load {load_text()}", file=sys.stderr, flush=True)
+                timing_rows.append(row_timing(case, label, r, floor))
+                resource_rows.append(row_resources(case, label, r, floor, agrees))
+                records.append(_record(case, label, r, floor, agrees))
+                print(f"# done: {case.agents} agents, {label}; load {load_text()}", file=sys.stderr, flush=True)
     except KeyboardInterrupt:
         print("bench_ros: interrupted, stopping every process", file=sys.stderr, flush=True)
         code = 130
@@ -685,7 +705,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: PLR0915
         f"Network: {net}. Executor: {os.environ.get('DHC_EXECUTOR', 'events')}. Relay bundle wait: "
         f"{args.bundle_wait} s. "
         f"{args.ticks} measured ticks after {args.warmup} warm-up per run; "
-        f"ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, a private ROS_DOMAIN_ID per run; torch threads 1 everywhere.\n"
+        f"ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, a private ROS_DOMAIN_ID per run; one torch/BLAS thread everywhere.\n"
     )
     print("Timing (ms, p50 / p99 over the measured ticks):\n")
     print(TIMING_HEADER)

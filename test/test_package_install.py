@@ -124,7 +124,13 @@ def _run(prefix: Path, cwd: Path, *cmd, timeout: float = 180) -> subprocess.Comp
 
 def test_the_wheel_ships_the_model_and_the_parameter_files(installed):
     share = installed / "share" / "dhc_ros"
-    for name in ("package.xml", "config/world.yaml", "config/agent.yaml", "models/dhc_default.pt"):
+    for name in (
+        "package.xml",
+        "config/world.yaml",
+        "config/agent.yaml",
+        "models/dhc_default.pt",
+        "models/dhc_default.npz",
+    ):
         assert (share / name).is_file(), name
     assert (installed / "share/ament_index/resource_index/packages/dhc_ros").is_file()
 
@@ -132,7 +138,7 @@ def test_the_wheel_ships_the_model_and_the_parameter_files(installed):
 def test_the_installed_package_imports_from_the_venv_and_finds_its_model(installed, tmp_path):
     probe = (
         "import json, dhc_ros, sim_world, dhc_msgs_py\n"
-        "from dhc_ros.policy.checkpoint import default_checkpoint\n"
+        "from dhc_ros.policy.loader import default_checkpoint\n"
         "print(json.dumps([dhc_ros.__file__, sim_world.__file__, dhc_msgs_py.__file__, default_checkpoint()]))\n"
     )
     proc = _run(installed, tmp_path, installed / "bin" / "python", "-c", probe)

@@ -103,6 +103,22 @@ def check_state(config: NetConfig, state: dict, label: str) -> dict[str, np.ndar
 # --------------------------------------------------------------------------- the network in numpy
 
 
+def _one_blas_thread() -> None:
+    """Hold this process's BLAS to one thread, as the torch backend holds torch to one: the matrices
+    of one agent's tick are small, and with several agents on few cores extra threads only spin
+    against each other (measured: a 16-agent step 22 ms with one thread, 225 ms with the default on
+    a loaded 2-core machine)."""
+    from threadpoolctl import threadpool_limits
+
+    global _blas_limited
+    if not _blas_limited:
+        threadpool_limits(1, user_api="blas")
+        _blas_limited = True
+
+
+_blas_limited = False
+
+
 def _f32(x) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float32)
 
@@ -164,6 +180,7 @@ class NumpyPolicy:
 
     def __init__(self, config: NetConfig, state: dict[str, np.ndarray], metadata: dict | None = None):
         """`state` must already be checked (`check_state`); use `from_state` or `load_npz`."""
+        _one_blas_thread()
         self.config = config
         self.metadata = dict(metadata or {})
         self.selection = SelectionConfig.from_metadata(self.metadata)
