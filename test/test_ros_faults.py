@@ -4,6 +4,7 @@ bad checkpoints, and Ctrl-C of dhc-launch."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import signal
 import subprocess
@@ -16,11 +17,15 @@ import psutil
 import pytest
 
 from dhc_ros.agent.core import AgentConfig
+from dhc_ros.policy.action_selection import SelectionConfig
 from dhc_ros.policy.inference import DHCPolicy
-from dhc_ros.policy.loader import UNTRAINED
+from dhc_ros.policy.loader import UNTRAINED, load_policy
 from dhc_ros.runtime.centralized import run_episode
 from dhc_ros.tools.launch import Launch
+from sim_world.node.comm_relay import delivery_kept
 from sim_world.node.world_core import WorldConfig, load_instances
+from sim_world.sensing import neighbour_mask
+from sim_world.world import World
 
 pytestmark = pytest.mark.timeout(240)
 PY = sys.executable
@@ -109,19 +114,57 @@ def test_kill_one_agent_mid_episode_then_restart(tmp_path):
     assert res["missing_actions"][1] < 60
 
 
-def test_dropped_messages_complete_and_count(tmp_path):
+def lossy_reference(policy, instance, max_steps: int, p: float, drop_seed: int):
+    """The centralized runner fed the relay's own losses: each round leaves out exactly the messages
+    the relay drops (`delivery_kept`), as an agent leaves out one that misses its timeout. Returns the
+    actions (T, n) and, per agent, how many of its chosen neighbours' messages were lost."""
+    import torch
+
+    net, world = policy.net, World(instance, max_steps)
+    n, hidden, actions = instance.num_agents, torch.zeros(instance.num_agents, policy.config.hidden_dim), []
+    lost = np.zeros(n, dtype=np.int64)
+    with torch.inference_mode():
+        while not world.finished:
+            nbr = neighbour_mask(world.positions, policy.config.max_neighbours, policy.config.fov_radius)
+            rounds = iter(range(1, policy.config.comm_rounds + 1))
+
+            def keep(tick=world.tick, nbr=nbr, rounds=rounds):
+                r = next(rounds)
+                kept = np.stack([delivery_kept(drop_seed, 0, tick, r, s, n, p) for s in range(n)]).T  # [to, from]
+                lost[:] += (nbr & ~kept).sum(1)
+                return torch.from_numpy(kept)
+
+            obs = torch.from_numpy(world.observe(policy.config.fov_radius))
+            comm = torch.from_numpy(nbr | np.eye(n, dtype=bool))
+            e = net.communicate(net.encode(obs, hidden), comm, keep)
+            hidden = e
+            act = net.q_values(e).numpy().argmax(-1)
+            world.step(act)
+            actions.append(act)
+    return np.stack(actions), lost
+
+
+def test_dropped_messages_equal_the_reference_fed_the_same_losses(tmp_path):
     world = WorldConfig(
-        random_seed=5, agents=6, size=8, density=0.1, max_steps=12, drop_probability=0.3, drop_seed=2, progress=False
+        random_seed=4, agents=8, size=8, density=0.1, max_steps=10, drop_probability=0.3, drop_seed=2, progress=False
     )
-    launch = Launch(
-        world, UNTRAINED, single_process=True, agent=AgentConfig(msg_timeout=0.3), log_dir=str(tmp_path), echo=False
-    )
+    world.result_path = str(tmp_path / "result.json")  # with the trace
+    # Torch on both sides, greedy; generous timeouts so only the relay's drops make an agent skip (a
+    # neighbour that timed out is waited for as long as any other: no shorter suspect grace).
+    agent = AgentConfig(msg_timeout=1.5, suspect_grace=1.5, backend="torch", action_selection="greedy")
+    launch = Launch(world, "", single_process=True, agent=agent, log_dir=str(tmp_path), echo=False)
     assert launch.run(timeout=200) == 0
-    (res,) = launch.results
-    assert res["steps"] == 12 or res["success"]
-    assert res["relay"]["dropped"] > 0
-    assert sum(res["msg_timeouts"]) > 0
+    with open(world.result_path) as f:
+        (res,) = json.load(f)["episodes"]
+    policy = load_policy("", backend="torch")
+    policy.selection = SelectionConfig()  # greedy, as the agents were told
+    ref, lost = lossy_reference(policy, load_instances(world)[0], 10, 0.3, 2)
+    np.testing.assert_array_equal(np.array(res["actions"]), ref)
+    assert res["relay"]["dropped"] > 0 and lost.sum() > 0
+    assert res["msg_timeouts"] == lost.tolist()  # every lost neighbour message skipped and counted, no other
     assert sum(res["action_timeouts"]) == 0
+    no_loss = run_episode(policy, load_instances(world)[0], 10)
+    assert not np.array_equal(no_loss.actions, ref), "the losses change nothing here: the test would test nothing"
 
 
 def test_garbage_on_topics_is_dropped_counted_and_harmless(tmp_path, ros_context):

@@ -175,6 +175,13 @@ class CommRelay:
         return InboxBundle(first.episode, first.tick, first.round, [m.sender for m in messages], vectors)
 
     def _keep(self, m: CommMessage) -> np.ndarray:
-        """Per receiver: whether this message's delivery survives, a function of the delivery alone."""
-        rng = np.random.default_rng([self.seed, m.episode, m.tick, m.round, m.sender])
-        return rng.random(len(self._in_range)) >= self.drop_probability
+        return delivery_kept(
+            self.seed, m.episode, m.tick, m.round, m.sender, len(self._in_range), self.drop_probability
+        )
+
+
+# Many parameters on purpose: the key of one delivery, each part of it an argument.
+def delivery_kept(seed: int, episode: int, tick: int, rnd: int, sender: int, n: int, p: float) -> np.ndarray:  # noqa: PLR0913, PLR0917
+    """`(n,)` bool, per receiver: whether the relay delivers sender's round-`rnd` message of that tick.
+    A function of the delivery alone, so a reference run can replay the same losses."""
+    return np.random.default_rng([seed, episode, tick, rnd, sender]).random(n) >= p
