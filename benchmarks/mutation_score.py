@@ -103,6 +103,9 @@ def scratch_copy(rev: str, work: Path, files: list[str], tests: list[str], extra
         "pytest_add_cli_args_test_selection=\n    " + "\n    ".join(tests_present),
         "pytest_add_cli_args=\n    -p\n    no:cacheprovider",
         "use_git_change_detection=false",
+        # A mutant is a timeout past 2 * multiplier * (its tests' time + 1 s) of CPU time; mutmut's default 15
+        # lets a mutant that loops forever in `resolve` run for minutes. CPU time, so a loaded machine is no matter.
+        "timeout_multiplier=4",
         "",
     ]
     with open(work / "setup.cfg", "a", encoding="utf-8") as f:
@@ -214,6 +217,19 @@ def measure(work: Path, files: list[str], chosen: list[str], minutes: float, log
     return {**counts, "finished": finished, "seconds": round(elapsed), "survivors": survivors}
 
 
+def measure_nothing() -> dict:
+    return {**dict.fromkeys(CATEGORIES, 0), "finished": True, "seconds": 0, "survivors": []}
+
+
+def merge(earlier: dict, rechecked: dict) -> dict:
+    """An earlier run's counts with its survivors replaced by how they fared when tested again."""
+    out = {**earlier, **rechecked, "tested": earlier["tested"], "mutants": earlier["mutants"]}
+    for c in ("killed", "timeout", "other", "not checked"):
+        out[c] = earlier[c] + rechecked[c]
+    out["seconds"] = earlier["seconds"] + rechecked["seconds"]
+    return out
+
+
 def print_report(report: dict[str, dict]) -> None:
     print()
     print("| module | mutants | tested | killed | survived | timeout | other | not checked | score |")
@@ -247,6 +263,12 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of --sample")
     p.add_argument("--workdir", type=Path, help="scratch folder outside the checkout (default: a temporary one)")
     p.add_argument("--json", type=Path, help="also write the results here")
+    p.add_argument(
+        "--recheck",
+        type=Path,
+        help="a --json of an earlier run: test only its survivors again (a killed mutant stays killed when tests "
+        "are only added), and report its counts with those updated",
+    )
     a = p.parse_args()
 
     layout = LAYOUTS[a.layout]
@@ -270,13 +292,20 @@ def main() -> None:
         generate(work, log)
         print(f"mutants generated and tests traced in {time.monotonic() - t0:.0f} s ({work})", flush=True)
         report: dict[str, dict] = {}
+        earlier = json.loads(a.recheck.read_text()) if a.recheck else {}
         for m in modules:
             names = sorted(load_results(work, layout[m]))
             chosen = names
             if a.sample and a.sample < len(names):
                 chosen = sorted(random.Random(a.seed).sample(names, a.sample))
-            r = measure(work, layout[m], chosen, a.max_minutes, log)
+            if a.recheck:
+                if m not in earlier:
+                    continue
+                chosen = [s["name"] for s in earlier[m]["survivors"]]
+            r = measure(work, layout[m], chosen, a.max_minutes, log) if chosen else measure_nothing()
             report[m] = {"mutants": len(names), "tested": len(chosen), **r}
+            if a.recheck:
+                report[m] = merge(earlier[m], report[m])
             counts = {c: r[c] for c in CATEGORIES}
             print(f"{m}: {counts} in {r['seconds']} s{'' if r['finished'] else ' (time limit)'}", flush=True)
     print_report(report)

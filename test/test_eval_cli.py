@@ -71,7 +71,9 @@ def test_upstream_state_dict_evaluates_and_trace_replays(tmp_path):
             assert (pos[0] == inst.starts).all()
     dhc_eval("--actions", trace, *common, "--trace", replayed)
     with np.load(trace) as a, np.load(replayed) as b:
-        for key in a.files:
+        assert (a["escapes_0"] == 0).all()  # an authors' state_dict acts greedily, as in the paper
+        assert not any(k.startswith("escapes_") for k in b.files)  # a replay chooses nothing
+        for key in (k for k in a.files if not k.startswith("escapes_")):
             assert (a[key] == b[key]).all(), key
 
 

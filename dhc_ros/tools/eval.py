@@ -170,6 +170,8 @@ def write_trace(path: str, results, offset: int = 0) -> None:
     for i, r in enumerate(results):
         arrays[f"positions_{offset + i}"] = r.positions.astype(np.int32)
         arrays[f"actions_{offset + i}"] = r.actions.astype(np.int8)
+        if r.escapes is not None:
+            arrays[f"escapes_{offset + i}"] = np.asarray(r.escapes, dtype=np.int32)
     np.savez_compressed(path, **arrays)
 
 

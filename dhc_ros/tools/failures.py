@@ -139,12 +139,17 @@ def report(instances_path: str, trace_path: str, window: int = 10) -> dict:
             raise ValueError(f"{trace_path}: no positions_<i> arrays (write it with dhc-eval --trace)")
         if keys[-1] >= len(instances):
             raise ValueError(f"{trace_path}: has instance {keys[-1]}, but {instances_path} holds {len(instances)}")
-        failed = []
+        failed, escape_totals = [], []
         for i in keys:
             inst = instances[i]
             records = classify_agents(inst.grid, inst.goals, trace[f"positions_{i}"], trace[f"actions_{i}"], window)
+            # Escape moves per agent, where the trace has them (dhc-eval writes escapes_<i>).
+            escapes = trace[f"escapes_{i}"].tolist() if f"escapes_{i}" in trace.files else None
             if records:
-                failed.append({"index": i, "agents": records, "cycle": joint_cycle(trace[f"positions_{i}"], window)})
+                cycle = joint_cycle(trace[f"positions_{i}"], window)
+                failed.append({"index": i, "agents": records, "cycle": cycle, "escapes": escapes})
+            if escapes is not None:
+                escape_totals.append(sum(escapes))
     counts = collections.Counter(r["class"] for f in failed for r in f["agents"])
     corridor = sum(r.get("free_beside", 2) <= 1 for f in failed for r in f["agents"] if r["class"] == "head-on")
     return {
@@ -158,6 +163,9 @@ def report(instances_path: str, trace_path: str, window: int = 10) -> dict:
         "head_on_corridor": int(corridor),
         "in_cycle": sum(f["cycle"] is not None for f in failed),
         "frozen": sum(f["cycle"] is not None and f["cycle"]["period"] == 1 for f in failed),
+        # Escape moves over all runs and over the failed ones (None: a trace without them).
+        "escapes": int(sum(escape_totals)) if escape_totals else None,
+        "escapes_failed": int(sum(sum(f["escapes"]) for f in failed)) if escape_totals else None,
         "failures": failed,
     }
 
@@ -173,6 +181,8 @@ def format_report(rep: dict) -> str:
         f"failed runs ending in a cycle of the joint positions: {rep['in_cycle']} of {rep['failed']}"
         f" ({rep['frozen']} frozen, period 1)",
     ]
+    if rep["escapes"] is not None:
+        lines.append(f"escape moves: {rep['escapes']} in all runs, {rep['escapes_failed']} in the failed ones")
     return "\n".join(lines)
 
 
