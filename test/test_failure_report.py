@@ -112,8 +112,10 @@ def test_cli_on_a_real_eval_trace(tmp_path):
     sets = tmp_path / "set.npz"
     save_npz(sets, insts)
     trace = tmp_path / "trace.npz"
-    # An untrained network with a 12-step limit fails these, so every failure path is real.
+    # An untrained network with a 12-step limit fails these, so every failure path is real; its stuck
+    # agents take escape moves, which the report counts.
     cmd = [sys.executable, "-m", "dhc_ros.tools.eval", "--untrained", "0", "--instances", str(sets)]
+    cmd += ["--action-selection", "escape"]
     subprocess.run(
         [*cmd, "--max-steps", "12", "--workers", "1", "--trace", str(trace)],
         check=True,
@@ -128,6 +130,8 @@ def test_cli_on_a_real_eval_trace(tmp_path):
     assert sum(rep["classes"].values()) == rep["off_goal"] == sum(len(f["agents"]) for f in rep["failures"])
     assert rep["in_cycle"] == sum(f["cycle"] is not None for f in rep["failures"])
     assert rep["frozen"] <= rep["in_cycle"] <= rep["failed"]
+    assert rep["escapes"] > 0 and all(len(f["escapes"]) == 4 for f in rep["failures"])
+    assert rep["escapes_failed"] == sum(sum(f["escapes"]) for f in rep["failures"]) <= rep["escapes"]
     with np.load(trace) as t:
         for f in rep["failures"]:
             final = t[f"positions_{f['index']}"][-1]
