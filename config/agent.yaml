@@ -2,6 +2,8 @@
 #   dhc-agent --ros-args --params-file config/agent.yaml -p agent_id:=3
 /**:
   ros__parameters:
-    checkpoint: ""         # '' = untrained network, seed 0
+    checkpoint: ""         # '' = the shipped model; 'untrained' = random weights (tests only)
     msg_timeout: 2.0       # skip a neighbour's message not come within this (counted)
     suspect_grace: 0.05    # wait for a neighbour that timed out before only this long
+    action_selection: ""   # greedy | escape; '' = the checkpoint's own (the shipped model: escape)
+    backend: auto          # auto | torch | numpy (auto: numpy for the shipped model and .npz files)

@@ -21,3 +21,4 @@ dhc_world:
     drop_probability: 0.0  # lossy-link test hook
     drop_seed: 0
     progress: true
+    seed: 0                # run seed, announced with each episode: keys the agents' action-selection draws
