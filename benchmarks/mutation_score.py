@@ -182,17 +182,19 @@ def describe(work: Path, name: str, file: str) -> tuple[int, str]:
     start = function_start(source, func, cls)
     old = [ln[1:] for ln in diff if ln.startswith("-") and not ln.startswith("---")]
     new = [ln[1:] for ln in diff if ln.startswith("+") and not ln.startswith("+++")]
-    hunk = next((ln for ln in diff if ln.startswith("@@")), "@@ -1 @@")
-    offset = int(re.match(r"@@ -(\d+)", hunk).group(1))
+    # The diff is of the function alone (a method dedented): its hunk header and the context lines
+    # before the first change give the line within the function.
+    at = next((i for i, ln in enumerate(diff) if ln.startswith("@@")), None)
     line = start
-    if old:
-        # the removed line's first occurrence at or after where the hunk says it is
+    if at is not None and old:
+        offset = int(re.match(r"@@ -(\d+)", diff[at]).group(1))
+        body = diff[at + 1 :]
+        context = next(i for i, ln in enumerate(body) if ln.startswith("-"))
+        line = start + offset - 1 + context
         lines = source.splitlines()
-        for i in range(max(start - 1, 0), len(lines)):
-            if lines[i] == old[0]:
-                line = i + 1
-                if i + 1 >= start + offset - 1:
-                    break
+        near = [i for i in range(line - 4, line + 3) if 0 <= i < len(lines) and lines[i].strip() == old[0].strip()]
+        if near:
+            line = min(near, key=lambda i: abs(i + 1 - line)) + 1
     text = f"{' / '.join(s.strip() for s in old)}  ->  {' / '.join(s.strip() for s in new)}"
     return line, text
 

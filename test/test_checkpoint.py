@@ -223,7 +223,9 @@ def test_unreadable_files(tmp_path, small_net):
         with contextlib.suppress(CheckpointError):
             load_checkpoint(tmp_path / "cut.pt")
     (tmp_path / "text.pt").write_text("hello, I am not a checkpoint\n")
-    with pytest.raises(CheckpointError, match=r"text\.pt: "):
+    with pytest.raises(
+        CheckpointError, match=r"text\.pt: not a torch checkpoint \(neither a zip archive nor a pickle\)"
+    ):
         load_checkpoint(tmp_path / "text.pt")
 
 

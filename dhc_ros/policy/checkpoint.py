@@ -60,6 +60,10 @@ def read_checkpoint_file(path: str | os.PathLike) -> Any:
         raise CheckpointError(f"{path}: no such checkpoint file")
     with open(path, "rb") as f:
         data = f.read()
+    # torch writes a zip archive (current format) or a pickle stream (the legacy one); anything else,
+    # say a text file, would otherwise fail deep in the unpickler with an opcode or KeyError.
+    if data and not data.startswith((b"PK\x03\x04", b"\x80")):
+        raise CheckpointError(f"{path}: not a torch checkpoint (neither a zip archive nor a pickle)")
     try:
         return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
