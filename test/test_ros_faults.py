@@ -251,7 +251,7 @@ def test_agents_outlive_their_world_take_a_restarted_one_with_another_instance_a
     from dhc_msgs_py import params
 
     world = WorldConfig(random_seed=1, agents=3, size=12, max_steps=30, tick_rate=10.0)
-    launch = Launch(world, UNTRAINED, single_process=False, log_dir=str(tmp_path), echo=False)
+    launch = Launch(world, "", single_process=False, log_dir=str(tmp_path), echo=False)  # the shipped model
     host = world2 = None
     try:
         launch.start()
@@ -285,6 +285,30 @@ def test_agents_outlive_their_world_take_a_restarted_one_with_another_instance_a
     with open(tmp_path / "again.json") as f:
         (ep,) = json.load(f)["episodes"]
     assert load_instances(again)[0].goals.tolist() != load_instances(world)[0].goals.tolist()
-    ref = run_episode(DHCPolicy.untrained(0), load_instances(again)[0], 30)
+    policy = load_policy()
+    ref = run_episode(policy, load_instances(again)[0], 30)
     np.testing.assert_array_equal(np.array(ep["actions"]), ref.actions)
     assert sum(ep["action_timeouts"]) == 0 and ep["absent_at_start"] == []
+    # Precondition: agents that kept the memory of the first world (killed after 2 ticks or a few
+    # more) would have acted otherwise in the second, so the equality above shows a fresh start.
+    for warm_ticks in range(2, 9):
+        assert not np.array_equal(
+            _run_warm(policy, load_instances(world)[0], load_instances(again)[0], warm_ticks), ref.actions
+        )
+
+
+def _run_warm(policy, first, second, warm_ticks: int) -> np.ndarray:
+    """Greedy actions on `second` by agents whose hidden state ran `warm_ticks` of `first` (0: fresh)."""
+    warm = World(first, warm_ticks)
+    hidden = policy.initial_hidden(first.num_agents)
+    while not warm.finished:
+        out = policy.step(warm.observe(), warm.positions, hidden)
+        hidden = out.hidden
+        warm.step(out.actions)
+    world, actions = World(second, 30), []
+    while not world.finished:
+        out = policy.step(world.observe(), world.positions, hidden)
+        hidden = out.hidden
+        world.step(out.actions)
+        actions.append(out.actions)
+    return np.stack(actions)
