@@ -67,7 +67,7 @@ def test_bad_checkpoint_path_and_file_exit_before_joining(tmp_path):
         timeout=120,
     )
     assert out.returncode == 2
-    assert str(garbage) in out.stderr and "not a readable torch file" in out.stderr
+    assert str(garbage) in out.stderr and "not a torch checkpoint" in out.stderr
 
 
 def test_launch_with_bad_checkpoint_stops_before_any_episode(tmp_path):
