@@ -68,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--single-process", action="store_true", help="host all agent nodes in one process")
     p.add_argument("--single-from", type=int, default=16, help="groups this large run single-process anyway")
     p.add_argument("--json", default=None, help="also write the per-group summary here")
+    p.add_argument("--seed", type=int, default=0, help="run seed of the action-selection draws")
     args = p.parse_args(argv)
 
     import torch
@@ -84,7 +85,11 @@ def main(argv: list[str] | None = None) -> int:
     except CheckpointError as err:
         print(f"ros_equivalence: {err}", file=sys.stderr)
         return 2
-    print(f"network: {describe(checkpoint)}; step limit {args.max_steps}", flush=True)
+    print(
+        f"network: {describe(checkpoint)}, {policy.backend} backend; action selection {policy.selection.mode}, "
+        f"seed {args.seed}; step limit {args.max_steps}",
+        flush=True,
+    )
     summary = []
     for agents in args.groups:
         instances, source = group_instances(agents, args.instances)
@@ -93,14 +98,15 @@ def main(argv: list[str] | None = None) -> int:
         counters: list[dict] = []
         try:
             results = ros_runtime.evaluate(
-                checkpoint, instances, args.max_steps, single_process=single, counters=counters
+                checkpoint, instances, args.max_steps, single_process=single, counters=counters, seed=args.seed
             )
         except ros_runtime.RosRuntimeError as err:
             print(f"{agents} agents ({source}): ROS run failed: {err}", flush=True)
             summary.append({"agents": agents, "source": source, "error": str(err)})
             continue
         wall = time.monotonic() - start
-        refs = [run_episode(policy, inst, args.max_steps) for inst in instances]
+        # Episode k of the group's run: the same draws as the world keyed them.
+        refs = [run_episode(policy, inst, args.max_steps, args.seed, k) for k, inst in enumerate(instances)]
         equal = [same(r, ref) for r, ref in zip(results, refs, strict=True)]
         row = {
             "agents": agents,
