@@ -21,6 +21,17 @@ os.environ[DOMAIN_ENV] = str(claim_free_domain())
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Hundreds of single-agent forward passes: thread start-up would dominate on two shared cores."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def ros_domain() -> int:
     """This test run's ROS_DOMAIN_ID (exported to every child process)."""

@@ -96,7 +96,7 @@ def test_config_refuses_what_it_cannot_run():
     for bad in ({"mode": "softmax"}, {"window": 1}, {"max_cells": 8}, {"probability": 1.5}, {"hold": -1}):
         with pytest.raises(ValueError):
             SelectionConfig(**bad)
-    with pytest.raises(ValueError, match="unknown field"):
+    with pytest.raises(ValueError, match="unknown action_selection field"):
         SelectionConfig.from_dict({"mode": GREEDY, "windw": 3})
     assert SelectionConfig.from_metadata({}) == SelectionConfig()  # an authors' state_dict: greedy
     assert SelectionConfig.from_metadata({"action_selection": ALWAYS.to_dict()}) == ALWAYS

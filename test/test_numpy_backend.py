@@ -15,7 +15,6 @@ import textwrap
 
 import numpy as np
 import pytest
-import torch
 from core_helpers import SMALL_CONFIG
 
 from dhc_ros.policy.contract import CheckpointError
@@ -39,13 +38,7 @@ ATOL = 1e-5
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # Hundreds of single-agent forward passes: thread start-up would dominate on two shared cores.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

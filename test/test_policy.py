@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 from core_helpers import SMALL_CONFIG
 
 from dhc_ros.policy.inference import DHCPolicy, greedy
@@ -16,13 +15,7 @@ from sim_world.world import World
 ATOL = 1e-5
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # Hundreds of single-agent forward passes: thread start-up would dominate on two shared cores.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from dhc_ros.policy.contract import check_fields
 from sim_world.grid import ACTION_DELTAS
 from sim_world.sensing import local_sensing
 
@@ -66,12 +67,7 @@ class SelectionConfig:
     @classmethod
     def from_dict(cls, data: Any) -> SelectionConfig:
         """From checkpoint metadata; refuses unknown fields by name."""
-        if not isinstance(data, dict):
-            raise ValueError(f"action_selection must be a dict, got {type(data).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"action_selection: unknown field(s) {unknown}, known {sorted(known)}")
+        check_fields(cls, data, "action_selection")
         return cls(**data)
 
     @classmethod

@@ -50,16 +50,22 @@ class NetConfig:
         """From a checkpoint's (or a numpy policy file's) config dict; refuses unknown or non-integer fields by name."""
         if isinstance(values, NetConfig):
             return values
-        if not isinstance(values, dict):
-            raise ValueError(f"architecture must be a dict, got {type(values).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown architecture field(s) {unknown}; known: {sorted(known)}")
+        check_fields(cls, values, "architecture")
         for name, value in values.items():
             if not isinstance(value, int) or isinstance(value, bool):
                 raise ValueError(f"architecture field {name!r} must be an integer, got {value!r}")
         return cls(**values)
+
+
+def check_fields(cls, data, what: str) -> None:
+    """Refuse `data` unless it is a dict whose keys are fields of the dataclass `cls`, naming the
+    unknown ones (a checkpoint's config or metadata section)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{what} must be a dict, got {type(data).__name__}")
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"unknown {what} field(s) {unknown}; known: {sorted(known)}")
 
 
 class CheckpointError(ValueError):
