@@ -39,7 +39,8 @@ if TYPE_CHECKING:  # either backend: torch's DHCPolicy or numpy_net's NumpyPolic
 
 @dataclasses.dataclass
 class AgentConfig:
-    """Timing of one agent node (the checkpoint and id are node parameters of their own)."""
+    """How one agent node runs: its timeouts, action selection and backend (the checkpoint and id are
+    node parameters of their own)."""
 
     msg_timeout: float = dataclasses.field(
         default=2.0, metadata={"help": "seconds to wait for a neighbour's message of a round before skipping it"}
@@ -329,7 +330,7 @@ class AgentCore:
 def _same_episode(a: EpisodeInfo | None, b: EpisodeInfo) -> bool:
     return (
         a is not None
-        and (a.episode, a.max_steps, a.map_crc32) == (b.episode, b.max_steps, b.map_crc32)
+        and (a.episode, a.max_steps, a.map_crc32, a.seed) == (b.episode, b.max_steps, b.map_crc32, b.seed)
         and tuple(a.map_shape) == tuple(b.map_shape)
         and np.array_equal(a.goals, b.goals)
     )
