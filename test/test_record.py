@@ -277,7 +277,10 @@ def test_launch_view_drew_every_tick(recorded_run):
     for t, pos in enumerate(trace):
         frame = render_frame(inst.grid, inst.goals, pos)
         assert frame in stdout, f"no frame of tick {t}:\n{frame}\n--- output:\n{stdout[-2000:]}"
-    assert "\x1b[" not in stdout  # no escape codes into a pipe
+    # No escape codes from the view into a pipe (Fast DDS's own coloured warnings, which a busy host's
+    # shared-memory ports can provoke, are the middleware's, not the view's).
+    own = "\n".join(line for line in stdout.splitlines() if "RTPS_" not in line)
+    assert "\x1b[" not in own
     assert f"episode 0 tick {len(trace) - 1}/{STEPS}" in stdout
     assert os.path.basename("run.mcap") in stdout  # the launcher says where the recording is
 
