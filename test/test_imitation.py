@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from dhc_ros.policy.action_selection import SelectionConfig
 from dhc_ros.policy.checkpoint import load_checkpoint, save_checkpoint
 from dhc_ros.training.config_files import ConfigError
 from dhc_ros.training.imitation.cli import parse_args
@@ -141,25 +140,6 @@ def test_dagger_marks_the_agents_that_pushed_into_another():
     assert not demo.blocked[:2].any()
     assert demo.blocked[2:].all()
     assert not expert_demo(inst, np.random.default_rng(0)).blocked_mask().any()
-
-
-def test_dagger_rollouts_with_the_escape_rule_leave_the_head_on_lock():
-    """An escape-acting rollout visits states the greedy one never reaches; its `chosen` stays the argmax."""
-    inst = corridor_head_on()
-    greedy_demo, greedy_solved, _ = dagger_demo(
-        HeuristicPusher(), inst, np.random.default_rng(0), DaggerSettings(max_steps=12)
-    )
-    escape = SelectionConfig(mode="escape", window=3, max_cells=1, probability=1.0, hold=1)
-    demo, _, _ = dagger_demo(
-        HeuristicPusher(), inst, np.random.default_rng(0), DaggerSettings(max_steps=12, selection=escape)
-    )
-    assert not greedy_solved
-    seen_greedy = {o.tobytes() for o in greedy_demo.obs}
-    assert any(o.tobytes() not in seen_greedy for o in demo.obs)  # it got out of the lock
-    pusher = HeuristicPusher()
-    for t in range(len(demo.obs)):  # chosen is what the network would do, not the escape move
-        q, _ = pusher(torch.from_numpy(demo.obs[t].astype(np.float32)), None, None)
-        assert (demo.chosen[t] == q.numpy().argmax(-1)).all()
 
 
 class Scripted:

@@ -27,7 +27,6 @@ import numpy as np
 
 from dhc_ros.policy.contract import check_fields
 from sim_world.grid import ACTION_DELTAS
-from sim_world.sensing import local_sensing
 
 GREEDY = "greedy"
 ESCAPE = "escape"
@@ -163,7 +162,7 @@ class AgentSelector:
 
 
 class TeamSelector:
-    """Every agent's selector, for runtimes that step all agents at once (centralized runner, training)."""
+    """Every agent's selector, for runtimes that step all agents at once (the centralized runner)."""
 
     def __init__(self, config: SelectionConfig, num_agents: int, seed: int = 0, episode: int = 0):
         self.agents = [AgentSelector(config, i) for i in range(num_agents)]
@@ -172,18 +171,12 @@ class TeamSelector:
 
     def choose(self, q: np.ndarray, world) -> np.ndarray:
         """Actions of every agent of `world` (a `sim_world.world.World` at the tick being chosen)."""
-        return self.choose_at(q, world.grid, world.positions, world.goals, world.tick)
-
-    # Many parameters on purpose: the world's state at one tick, as a trainer's rollout holds it.
-    def choose_at(self, q: np.ndarray, grid, positions, goals, tick: int) -> np.ndarray:
-        """Actions of every agent at `tick`, from the map, the positions and the goals."""
         if self.agents and self.agents[0].config.mode == GREEDY:
             return greedy(q).astype(np.int64)  # the paper's policy: nothing to sense
-        windows = local_sensing(grid, positions)
-        on_goal = (np.asarray(positions) == np.asarray(goals)).all(axis=1)
+        windows, on_goal = world.sensing(), world.on_goal()
         return np.array(
             [
-                s.choose(q[i], positions[i], bool(on_goal[i]), tick, windows[i], grid.shape)
+                s.choose(q[i], world.positions[i], bool(on_goal[i]), world.tick, windows[i], world.grid.shape)
                 for i, s in enumerate(self.agents)
             ],
             dtype=np.int64,

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 
-from dhc_ros.policy.action_selection import MODES, SelectionConfig
 from dhc_ros.policy.network import NetConfig
 from dhc_ros.training.config_files import ConfigError
 from dhc_ros.training.imitation.demos import RETURN_WINDOW, DaggerSettings, InstanceSampler
@@ -87,11 +86,6 @@ class ImitationConfig:
         "with dagger_resolve_blocks 2: for this many ticks after a head-on block, relabelling plans keep "
         "its order (the agent that gave way keeps giving way after it stepped aside); 0: only while blocked",
     )
-    dagger_action_selection: str = _f(
-        "greedy",
-        "how DAgger rollouts act: greedy (the paper's argmax) or escape (dhc_ros.policy.action_selection, "
-        "so the data holds the states after an escape, which greedy rollouts never reach)",
-    )
     planner_restarts: int = _f(10, "priority orders the planner tries")
     planner_expansions: int = _f(20000, "A* expansions per agent before the planner gives up on an order")
     device: str = _f("cpu", "where the optimizer runs: cpu, cuda, or auto (cuda when torch sees one)")
@@ -136,8 +130,6 @@ class ImitationConfig:
             raise ConfigError(f"dagger_resolve_blocks must be 0 or 2, got {self.dagger_resolve_blocks!r}")
         if self.dagger_rule_memory < 0:
             raise ConfigError(f"dagger_rule_memory must be 0 or more ticks, got {self.dagger_rule_memory!r}")
-        if self.dagger_action_selection not in MODES:
-            raise ConfigError(f"dagger_action_selection must be one of {MODES}, got {self.dagger_action_selection!r}")
         if self.step_per_batch not in (0, 1):
             raise ConfigError(f"step_per_batch must be 0 or 1, got {self.step_per_batch!r}")
         if self.bf16_autocast not in (0, 1):
@@ -163,7 +155,6 @@ class ImitationConfig:
             stall_ticks=self.dagger_stall_ticks,
             head_on_rule=self.dagger_resolve_blocks == 2,
             rule_memory=self.dagger_rule_memory,
-            selection=SelectionConfig(mode=self.dagger_action_selection),
         )
 
     def instance_sampler(self) -> InstanceSampler:

@@ -18,7 +18,7 @@ import dataclasses
 import numpy as np
 import torch
 
-from dhc_ros.policy.action_selection import GREEDY, SelectionConfig, TeamSelector, greedy
+from dhc_ros.policy.action_selection import greedy
 from dhc_ros.policy.network import DHCNet
 from dhc_ros.training.imitation.planner import (
     Plan,
@@ -169,9 +169,6 @@ class DaggerSettings:
     stall_ticks: int = 0  # end the rollout after this many ticks without any agent moving; 0: never
     head_on_rule: bool = False  # relabel after a head-on block with the rule both agents can see
     rule_memory: int = 0  # ticks after a head-on block that relabelling plans keep its order
-    # How the rollout acts: greedy (as the paper), or with the escape rule, so the data holds the
-    # states after an escape that greedy rollouts never reach; labels and `chosen` are unchanged.
-    selection: SelectionConfig = dataclasses.field(default_factory=SelectionConfig)
 
 
 @torch.no_grad()
@@ -206,9 +203,6 @@ def dagger_demo(  # noqa: PLR0915 - one rollout loop: plan, observe, act, mark, 
     n = instance.num_agents
     positions = instance.starts.copy()
     hidden = net.initial_hidden(n)
-    # A draw seed only when the rule can fire, so greedy rollouts use the generator as before.
-    seed = int(rng.integers(2**32)) if settings.selection.mode != GREEDY else 0
-    selector = TeamSelector(settings.selection, n, seed)
     obs_l, comm_l, labels_l, blocked_l, returned_l, chosen_l = [], [], [], [], [], []
     history = collections.deque([positions], maxlen=RETURN_WINDOW)  # the latest last
     current: Plan | None = None
@@ -245,8 +239,8 @@ def dagger_demo(  # noqa: PLR0915 - one rollout loop: plan, observe, act, mark, 
         obs = observe(grid, positions, heur)
         comm = comm_mask(positions)
         q, hidden = net(torch.from_numpy(obs), hidden, torch.from_numpy(comm))
-        chosen_l.append(greedy(q.numpy()))
-        act = selector.choose_at(q.numpy(), grid, positions, goals, t)
+        act = greedy(q.numpy())
+        chosen_l.append(act)
         obs_l.append(obs.astype(np.uint8))
         comm_l.append(comm)
         labels_l.append(label if label is not None else np.full(n, NO_LABEL, dtype=np.int64))
