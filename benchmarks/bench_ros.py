@@ -61,6 +61,7 @@ from dhc_ros.agent.core import AgentConfig
 from dhc_ros.policy.action_selection import TeamSelector
 from dhc_ros.tools.launch import Launch
 from sim_world.instances import Instance, load_npz, random_instance
+from sim_world.node.results import read_results
 from sim_world.node.world_core import WorldConfig
 from sim_world.world import World
 
@@ -256,7 +257,7 @@ def run_ros(  # noqa: PLR0913, PLR0915, PLR0917
     stamps = os.path.join(tmp, "stamps")
     os.makedirs(stamps)
     os.makedirs(os.path.join(tmp, "logs"))
-    result_path = os.path.join(tmp, "result.json")
+    result_path = os.path.join(tmp, "result.jsonl")
     world = WorldConfig(
         **case.config,
         count=1,
@@ -315,8 +316,7 @@ def run_ros(  # noqa: PLR0913, PLR0915, PLR0917
         code = launch.wait(timeout=60)
         if code != 0 or not os.path.exists(result_path):
             raise RunFailed(f"the world ended with code {code}{_tail(launch, None)}")
-        with open(result_path) as f:
-            result = json.load(f)["episodes"][0]
+        result = read_results(result_path)["episodes"][0]
         agents_rows = []
         for name in os.listdir(stamps):
             if name.startswith("agent_"):

@@ -14,8 +14,9 @@ dhc_world:
     max_steps: 256
     action_timeout: 10.0   # a missing action after this is `stay`, counted; the agent is then "lost"
     join_timeout: 120.0    # wait this long for every agent to be ready before an episode
+    no_agent_timeout: 20.0 # with no live agent this long, the episode ends as failed
     tick_rate: 0.0         # 0: as fast as the agents answer
-    result_path: ""
+    result_path: ""        # JSON Lines: each finished episode appended as it ends
     trace: true
     comm_range: 4          # Chebyshev radio range of the relay (neighbours are always within 4)
     drop_probability: 0.0  # lossy-link test hook

@@ -22,6 +22,12 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+# Seconds a world or an agent listens on a latched topic before it takes its place (a world
+# announces, an agent says it is ready): another world's announcement, or another process's
+# readiness under the same agent id, reaches a newcomer within this after discovery (on one
+# host, well under a second; across hosts discovery takes about as long).
+CLAIM_S = 1.5
+
 LATCHED = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=1,

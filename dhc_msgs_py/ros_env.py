@@ -12,6 +12,10 @@ same one.
 
 A claim is an exclusive `flock` on /tmp/dhc_ros_domains/<id>.lock held for the life of
 the process (children inherit the variable, not the lock; the parent outlives them).
+
+`StopSignals` is how every node process ends on a signal: rclpy's own handlers shut the
+context down and leave the cause unknown, so a tool could not exit 130 on SIGINT and 143
+on SIGTERM as shells and supervisors expect.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from __future__ import annotations
 import fcntl
 import os
 import random
+import signal
 
 DOMAIN_ENV = "ROS_DOMAIN_ID"
 RANGE_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
@@ -97,3 +102,28 @@ def make_executor(context=None, message_info: bool = False):
     from rclpy.experimental import EventsExecutor
 
     return EventsExecutor(context=context)
+
+
+class StopSignals:
+    """SIGINT and SIGTERM ask the spin loop to stop (`requested`); `code` is 128 + the first one's
+    number. Install it with `rclpy.init(..., signal_handler_options=SignalHandlerOptions.NO)`:
+    the loop, spinning with a timeout, then ends on its own, callbacks never see the context go."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        for sig in self.SIGNALS:
+            signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum: int, _frame) -> None:
+        if self.signum is None:
+            self.signum = signum
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def code(self) -> int:
+        return 128 + self.signum if self.signum is not None else 0

@@ -7,6 +7,7 @@ The world's and the agent's pure cores speak these, so they run and are tested w
 from __future__ import annotations
 
 import dataclasses
+import os
 import zlib
 from collections.abc import Sequence
 
@@ -107,6 +108,7 @@ class EpisodeInfo:
     map_shape: tuple[int, int]
     goals: np.ndarray  # (n, 2) int64
     seed: int = 0  # run seed: keys the agents' action-selection draws with (episode, agent, tick)
+    run: int = 0  # the announcing world run's id (new_run_id): tells two runs' announcements apart
 
     @property
     def num_agents(self) -> int:
@@ -118,11 +120,19 @@ def map_crc32(grid: np.ndarray) -> int:
     return zlib.crc32(np.ascontiguousarray(np.asarray(grid, dtype=np.uint8)).tobytes())
 
 
+def new_run_id() -> int:
+    """A world run's id: random, 1..2^31-1 (it travels in an unsigned 32-bit header field)."""
+    return int.from_bytes(os.urandom(4), "little") % (2**31 - 1) + 1
+
+
 def episode_key(info: EpisodeInfo) -> int:
-    """31-bit checksum of a whole announcement, echoed in `Ready`: a world counts readiness only
-    for what it announced itself, not a stale one for another instance under the same id (a
-    restarted world numbers its episodes from 0 again)."""
-    head = np.array([info.episode, info.max_steps, info.map_crc32, *info.map_shape, info.seed], dtype=np.int64)
+    """31-bit checksum of a whole announcement, run id included, echoed in `Ready`: a world counts
+    readiness only for what it announced itself, never for another run's announcement under the
+    same episode number (a restarted world numbers its episodes from 0 again, maybe with the same
+    instance)."""
+    head = np.array(
+        [info.episode, info.max_steps, info.map_crc32, *info.map_shape, info.seed, info.run], dtype=np.int64
+    )
     body = np.ascontiguousarray(np.asarray(info.goals, dtype=np.int64))
     return zlib.crc32(body.tobytes(), zlib.crc32(head.tobytes())) & 0x7FFFFFFF
 

@@ -33,6 +33,7 @@ import pytest
 from dhc_msgs_py.ros_env import claim_free_domain
 from dhc_ros.policy.loader import load_policy
 from dhc_ros.runtime.centralized import run_episode
+from sim_world.node.results import read_results
 from sim_world.node.world_core import WorldConfig, load_instances
 
 pytestmark = [pytest.mark.netns, pytest.mark.timeout(240)]
@@ -220,7 +221,7 @@ class Run:
         self.tmp = tmp
         self.static_peers = static_peers
         self.domain = claim_free_domain()  # held by this pytest process until it exits
-        self.result_path = tmp / "result.json"
+        self.result_path = tmp / "result.jsonl"
         self.world_params = {"instances": INSTANCES, "index": 0, "result_path": str(self.result_path), **world}
         self.agent_params = agent
         self.procs: dict[str, subprocess.Popen] = {}
@@ -282,7 +283,7 @@ class Run:
 
     def result(self) -> dict:
         assert self.result_path.exists(), f"no result file\n{self.tails()}"
-        data = json.loads(self.result_path.read_text())
+        data = read_results(str(self.result_path))
         (episode,) = data["episodes"]
         return episode
 

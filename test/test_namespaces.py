@@ -9,7 +9,6 @@ malformed message and no timeout, while the graph shows both namespaces and noth
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -18,6 +17,7 @@ import time
 import pytest
 
 from dhc_msgs_py import topics
+from sim_world.node.results import read_results
 
 
 def test_topic_names_are_relative_and_resolve_under_a_namespace():
@@ -43,7 +43,7 @@ def test_two_simulations_share_a_domain_without_seeing_each_other(tmp_path, ros_
     import rclpy
 
     runs = {"a": (1, 3), "b": (2, 4)}
-    procs = {ns: _launch(ns, seed, n, tmp_path / f"{ns}.json") for ns, (seed, n) in runs.items()}
+    procs = {ns: _launch(ns, seed, n, tmp_path / f"{ns}.jsonl") for ns, (seed, n) in runs.items()}
     node = rclpy.create_node("namespace_probe", context=ros_context)
     seen: set[str] = set()
     try:
@@ -74,7 +74,7 @@ def test_two_simulations_share_a_domain_without_seeing_each_other(tmp_path, ros_
     assert not any(name.startswith("/dhc/") for name in seen), sorted(n for n in seen if n.startswith("/dhc/"))
     assert "/a/dhc/agent_3/sensing" not in seen, "simulation a has 3 agents: b's agent 3 must not show up there"
     for ns, (_, n) in runs.items():
-        data = json.loads((tmp_path / f"{ns}.json").read_text())
+        data = read_results(str(tmp_path / f"{ns}.jsonl"))
         (episode,) = data["episodes"]
         assert len(episode["positions"][0]) == n
         totals = data["totals"]

@@ -26,6 +26,7 @@ from dhc_ros.tools.render import RenderError, load_recording
 from dhc_ros.tools.render import main as render_main
 from dhc_ros.tools.terminal_view import render_frame
 from sim_world.instances import make_instance
+from sim_world.node.results import read_results
 from sim_world.node.visualization import links, marker_array, pose_array
 from sim_world.node.world_core import WorldConfig, load_instances
 from sim_world.node.world_node import RESULT_PREFIX
@@ -155,7 +156,7 @@ def test_cli_refuses_bad_arguments(tmp_path, capsys):
 def recorded_run(tmp_path_factory):
     """`dhc-launch --record --view` on a seeded 10x10 run with 3 agents in one process."""
     tmp = tmp_path_factory.mktemp("recorded")
-    mcap, result = str(tmp / "run.mcap"), str(tmp / "result.json")
+    mcap, result = str(tmp / "run.mcap"), str(tmp / "result.jsonl")
     cmd = [
         sys.executable,
         "-m",
@@ -171,8 +172,7 @@ def recorded_run(tmp_path_factory):
     cmd += ["--result-path", result, "--log-dir", str(tmp / "logs")]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=180, check=False)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    with open(result) as f:
-        episode = json.load(f)["episodes"][0]
+    episode = read_results(result)["episodes"][0]
     (inst,) = load_instances(WorldConfig(random_seed=SEED, agents=AGENTS, size=SIZE))
     return mcap, out.stdout, inst, np.asarray(episode["positions"], dtype=np.int64), tmp
 

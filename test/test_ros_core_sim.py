@@ -304,17 +304,23 @@ def test_agent_heuristic_window_equals_the_cores_windows(policy):
             assert got.dtype == expected.dtype and np.array_equal(got, expected), (row, col)
 
 
-def test_agents_start_over_with_a_world_that_restarted_the_same_episode(policy):
+@pytest.mark.parametrize("same_run", [False, True])
+def test_agents_start_over_with_a_world_that_restarted_the_same_episode(policy, same_run):
+    """A restarted world is another run: its announcement of the same instance under the same episode
+    number has another run id and key, so the agents begin a new episode. Should one announcement
+    come again from tick 0 (same run id), the tick going back starts it over just as fresh."""
     instances = _instances(10, count=1, size=9, seed=5, density=0.2)
     agents = [AgentCore(i, policy) for i in range(10)]
     first = WorldCore(instances, WorldConfig(random_seed=0, max_steps=12))
     MemoryBus(first, agents).run()  # the agents end at tick 11, hidden state warm
     warm = np.stack([a.hidden for a in agents])
-    again = WorldCore(instances, WorldConfig(random_seed=0, max_steps=12))  # the same announcement, from tick 0
+    again = WorldCore(instances, WorldConfig(random_seed=0, max_steps=12), run_id=first.run_id if same_run else None)
+    assert (again.run_id == first.run_id) == same_run
     MemoryBus(again, agents).run()
     ref = run_episode(policy, instances[0], 12)
     np.testing.assert_array_equal(np.array(again.results[0]["actions"]), ref.actions)
-    assert all(a.counters["restarts"] == 1 and a.counters["episodes"] == 1 for a in agents)
+    counts = (1, 1) if same_run else (0, 2)  # (restarts, episodes)
+    assert all((a.counters["restarts"], a.counters["episodes"]) == counts for a in agents)
     # Precondition: had they kept their warm memory, they would have acted otherwise.
     world, hidden, kept = World(instances[0], 12), warm, []
     while not world.finished:

@@ -55,7 +55,7 @@ def test_ros_runtime_equals_centralized_with_escape(tmp_path, single_process, ag
     did = exercised(refs, instances)
     assert did["actions"] >= 4 and did["collisions"] > 0 and did["capped"] > 0 and did["escapes"] > 0, did
     assert did["solved"] >= 1, did
-    counters = ros_runtime.episode_counters(str(tmp_path / "logs" / "group0" / "result.json"))
+    counters = ros_runtime.episode_counters(str(tmp_path / "logs" / "group0" / "result.jsonl"))
     for c in counters:
         assert sum(c["action_timeouts"]) == 0 and sum(c["msg_timeouts"]) == 0
         assert c["malformed"] == {} and sum(c["agent_malformed"]) == 0

@@ -4,7 +4,6 @@ bad checkpoints, and Ctrl-C of dhc-launch."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import signal
 import subprocess
@@ -23,6 +22,7 @@ from dhc_ros.policy.loader import UNTRAINED, load_policy
 from dhc_ros.runtime.centralized import run_episode
 from dhc_ros.tools.launch import Launch
 from sim_world.node.comm_relay import delivery_kept
+from sim_world.node.results import read_results
 from sim_world.node.world_core import WorldConfig, load_instances
 from sim_world.sensing import neighbour_mask
 from sim_world.world import World
@@ -87,7 +87,7 @@ def test_kill_one_agent_mid_episode_then_restart(tmp_path):
         max_steps=60,
         tick_rate=4.0,
         action_timeout=3.0,
-        result_path=str(tmp_path / "r.json"),
+        result_path=str(tmp_path / "r.jsonl"),
     )
     launch = Launch(
         world, UNTRAINED, single_process=False, agent=AgentConfig(msg_timeout=1.0), log_dir=str(tmp_path), echo=False
@@ -148,14 +148,13 @@ def test_dropped_messages_equal_the_reference_fed_the_same_losses(tmp_path):
     world = WorldConfig(
         random_seed=4, agents=8, size=8, density=0.1, max_steps=10, drop_probability=0.3, drop_seed=2, progress=False
     )
-    world.result_path = str(tmp_path / "result.json")  # with the trace
+    world.result_path = str(tmp_path / "result.jsonl")  # with the trace
     # Torch on both sides, greedy; generous timeouts so only the relay's drops make an agent skip (a
     # neighbour that timed out is waited for as long as any other: no shorter suspect grace).
     agent = AgentConfig(msg_timeout=1.5, suspect_grace=1.5, backend="torch", action_selection="greedy")
     launch = Launch(world, "", single_process=True, agent=agent, log_dir=str(tmp_path), echo=False)
     assert launch.run(timeout=200) == 0
-    with open(world.result_path) as f:
-        (res,) = json.load(f)["episodes"]
+    (res,) = read_results(world.result_path)["episodes"]
     policy = load_policy("", backend="torch")
     policy.selection = SelectionConfig()  # greedy, as the agents were told
     ref, lost = lossy_reference(policy, load_instances(world)[0], 10, 0.3, 2)
@@ -178,7 +177,7 @@ def test_garbage_on_topics_is_dropped_counted_and_harmless(tmp_path, ros_context
     from dhc_msgs_py import qos, topics
 
     world = WorldConfig(random_seed=7, agents=4, size=12, max_steps=16, tick_rate=5.0, progress=True)
-    world.result_path = str(tmp_path / "r.json")
+    world.result_path = str(tmp_path / "r.jsonl")
     node = rclpy.create_node("garbage", context=ros_context)
     pubs = {
         "comm": node.create_publisher(Float32MultiArray, topics.comm(1), qos.TICK),
@@ -211,10 +210,7 @@ def test_garbage_on_topics_is_dropped_counted_and_harmless(tmp_path, ros_context
     assert res["malformed"].get(topics.comm(1), 0) > 0
     assert res["malformed"].get(topics.action(0), 0) > 0
     assert res["agent_malformed"][2] > 0
-    import json
-
-    with open(world.result_path) as f:
-        ep = json.load(f)["episodes"][0]
+    ep = read_results(world.result_path)["episodes"][0]
     ref = run_episode(DHCPolicy.untrained(0), load_instances(world)[0], 16)
     np.testing.assert_array_equal(np.array(ep["actions"]), ref.actions)
     np.testing.assert_array_equal(np.array(ep["positions"]), ref.positions)
@@ -270,7 +266,7 @@ def test_agents_outlive_their_world_take_a_restarted_one_with_another_instance_a
         assert all(p.poll() is None for p in agents), "agents must outlive their world (it may come back)"
         assert host.wait(timeout=30) == 2
         assert "the world has 3 agents (ids 0-2)" in (tmp_path / "host.log").read_text()
-        again = dataclasses.replace(world, random_seed=2, result_path=str(tmp_path / "again.json"))
+        again = dataclasses.replace(world, random_seed=2, result_path=str(tmp_path / "again.jsonl"))
         world2 = launch._spawn(
             [PY, "-m", "sim_world.node.world_node", "--ros-args", *params.to_ros_args(again)], "world2"
         )
@@ -284,10 +280,7 @@ def test_agents_outlive_their_world_take_a_restarted_one_with_another_instance_a
         for p in (host, world2):
             if p is not None and p.poll() is None:
                 p.kill()
-    import json
-
-    with open(tmp_path / "again.json") as f:
-        (ep,) = json.load(f)["episodes"]
+    (ep,) = read_results(str(tmp_path / "again.jsonl"))["episodes"]
     assert load_instances(again)[0].goals.tolist() != load_instances(world)[0].goals.tolist()
     policy = load_policy()
     ref = run_episode(policy, load_instances(again)[0], 30)

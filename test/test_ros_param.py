@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
@@ -14,6 +13,7 @@ from dhc_ros.policy.loader import UNTRAINED, load_policy
 from dhc_ros.policy.network import DHCNet
 from dhc_ros.runtime.centralized import run_episode
 from dhc_ros.tools.launch import Launch
+from sim_world.node.results import read_results
 from sim_world.node.world_core import WorldConfig, load_instances
 
 pytestmark = pytest.mark.timeout(240)
@@ -36,7 +36,7 @@ def test_checkpoint_parameter_swap(tmp_path, ros_context):
     truncated.write_bytes(good.read_bytes()[:1000])
     n = 3
     world = WorldConfig(
-        random_seed=4, agents=n, size=12, count=2, max_steps=20, tick_rate=4.0, result_path=str(tmp_path / "r.json")
+        random_seed=4, agents=n, size=12, count=2, max_steps=20, tick_rate=4.0, result_path=str(tmp_path / "r.jsonl")
     )
     node = rclpy.create_node("swapper", context=ros_context)
     executor = SingleThreadedExecutor(context=ros_context)
@@ -76,8 +76,7 @@ def test_checkpoint_parameter_swap(tmp_path, ros_context):
     finally:
         launch.stop()
         node.destroy_node()
-    with open(world.result_path) as f:
-        episodes = json.load(f)["episodes"]
+    episodes = read_results(world.result_path)["episodes"]
     instances = load_instances(world)
     old, new = DHCPolicy.untrained(0), load_policy(str(good))
     for ep, inst, policy in ((episodes[0], instances[0], old), (episodes[1], instances[1], new)):

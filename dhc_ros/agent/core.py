@@ -330,7 +330,7 @@ class AgentCore:
 def _same_episode(a: EpisodeInfo | None, b: EpisodeInfo) -> bool:
     return (
         a is not None
-        and (a.episode, a.max_steps, a.map_crc32, a.seed) == (b.episode, b.max_steps, b.map_crc32, b.seed)
+        and (a.episode, a.max_steps, a.map_crc32, a.seed, a.run) == (b.episode, b.max_steps, b.map_crc32, b.seed, b.run)
         and tuple(a.map_shape) == tuple(b.map_shape)
         and np.array_equal(a.goals, b.goals)
     )

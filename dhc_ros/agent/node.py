@@ -12,6 +12,11 @@ Setting the `checkpoint` parameter of a running node loads and validates the new
 (same architecture required, so its neighbours still understand it): a bad one is refused
 with the reason and the old network keeps running; a good one takes effect at the next
 episode.
+
+One process per agent id: for `qos.CLAIM_S` after it starts, a node only listens (no
+readiness, no action); another process's readiness under its id (the Ready messages carry
+the pid) makes it refuse, exit 2, instead of acting twice for one robot. A newcomer of its id
+seen later is logged as an error and left to refuse. Exits 130 on SIGINT, 143 on SIGTERM.
 """
 
 from __future__ import annotations
@@ -28,10 +33,11 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float32MultiArray, Int32MultiArray
 
 from dhc_msgs_py import cdr, codecs, params, qos, topics, values
-from dhc_msgs_py.ros_env import make_executor, setup_ros_env
+from dhc_msgs_py.ros_env import StopSignals, make_executor, setup_ros_env
 from dhc_msgs_py.values import MessageError
 from dhc_ros.agent.core import AgentConfig, AgentCore
 from dhc_ros.policy.contract import CheckpointError
@@ -84,6 +90,13 @@ class AgentNode(Node):
         self.pub_comm = self.create_publisher(Float32MultiArray, topics.comm(i), qos.TICK, event_callbacks=QUIET_PUB)
         self.pub_action = self.create_publisher(Int32MultiArray, topics.action(i), qos.TICK, event_callbacks=QUIET_PUB)
         self.pub_ready = self.create_publisher(Int32MultiArray, topics.READY, qos.LATCHED)
+        # Everyone's readiness, for another process claiming this id (latched: one already running answers).
+        self.sub_ready = self.create_subscription(
+            Int32MultiArray, topics.READY, self._on_other_ready, qos.LATCHED_MANY_WRITERS
+        )
+        self._claim_until = time.monotonic() + qos.CLAIM_S
+        self._acted = False  # has published an action: a process of this id that comes later must refuse
+        self._twins: set[int] = set()
         self.sub_map = self.create_subscription(OccupancyGrid, topics.MAP, self._on_map, qos.LATCHED)
         self.sub_episode = self.create_subscription(Int32MultiArray, topics.EPISODE, self._on_episode, qos.LATCHED)
         self.sub_sensing = self.create_subscription(
@@ -135,6 +148,27 @@ class AgentNode(Node):
             self._warned.add(key)
             self.get_logger().warning(f"dropped malformed message on {topic}: {err} (further ones counted silently)")
 
+    def _claiming(self) -> bool:
+        """Still listening whether another process holds this id (then nothing is published)."""
+        return time.monotonic() < self._claim_until
+
+    def _on_other_ready(self, msg) -> None:
+        try:
+            r = codecs.decode_ready(msg)
+        except MessageError as err:
+            self._malformed(topics.READY, msg, err)
+            return
+        if r.agent != self.agent_id or r.pid == os.getpid():
+            return
+        if not self._acted:
+            self.wrong_id = (
+                f"agent {self.agent_id}: another process (pid {r.pid}) already runs agent {self.agent_id} in this "
+                "domain and namespace; two agents must not share an id: start this one with another id"
+            )
+        elif r.pid not in self._twins:
+            self._twins.add(r.pid)
+            self.get_logger().error(f"another process (pid {r.pid}) claims agent id {self.agent_id}; it must refuse")
+
     def _on_map(self, msg) -> None:
         try:
             grid = codecs.decode_map(msg)
@@ -173,6 +207,8 @@ class AgentNode(Node):
         self._publish_ready()
 
     def _on_sensing(self, msg) -> None:
+        if self._claiming() or self.wrong_id:
+            return
         info = self.core.episode
         try:
             if self.raw:
@@ -191,6 +227,8 @@ class AgentNode(Node):
         self._publish(self.core.on_sensing(s, time.monotonic()))
 
     def _on_inbox(self, msg) -> None:
+        if self._claiming() or self.wrong_id:
+            return
         info = self.core.episode
         cfg = self.core.policy.config
         try:
@@ -243,6 +281,8 @@ class AgentNode(Node):
         )
 
     def _publish_ready(self) -> None:
+        if self._claiming() or self.wrong_id:
+            return
         state = (self.core.ready_episode, self._linked(), self.core.ready_key)
         if state != self._ready_sent:
             self._ready_sent = state
@@ -255,6 +295,7 @@ class AgentNode(Node):
                 self.pub_comm.publish(codecs.encode_comm_raw(m) if self.raw else codecs.encode_comm(m))
             else:
                 self.pub_action.publish(codecs.encode_action_raw(m) if self.raw else codecs.encode_action(m))
+                self._acted = True
         self._arm_wait_timer()
 
     def _arm_wait_timer(self) -> None:
@@ -329,7 +370,8 @@ def main(args=None) -> int:
         return _exit(2, args)
     parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])  # exits on --help or an unknown argument
     setup_ros_env()
-    rclpy.init(args=argv)  # installs rclpy's SIGINT/SIGTERM handlers: they shut the context down
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    stop = StopSignals()
     nodes: list[AgentNode] = []
     code = 0
     try:
@@ -346,22 +388,16 @@ def main(args=None) -> int:
                 executor.add_node(node)
             # spin_once with a timeout, never spin(): EventsExecutor.spin() (rclpy 7.1) runs no callback,
             # busy-loops and ignores SIGTERM; a bounded wait also ends promptly once a signal shut rclpy down.
-            while rclpy.ok() and not any(node.wrong_id for node in nodes):
+            while not stop.requested and not any(node.wrong_id for node in nodes):
                 executor.spin_once(timeout_sec=0.5)
             wrong = [node.wrong_id for node in nodes if node.wrong_id]
             if wrong:
                 print(f"dhc-agent: {wrong[0]}", file=sys.stderr)
                 code = 2
-            else:
-                code = 1  # shut down from outside (a signal): as ExternalShutdownException says
-    except KeyboardInterrupt:
-        code = 130
+        if stop.requested:
+            code = stop.code
     except ExternalShutdownException:
         code = 1
-    except Exception:
-        if rclpy.ok():
-            raise
-        code = 1  # a signal arrived while the nodes were being built
     finally:
         for node in nodes:
             node.destroy_node()

@@ -9,7 +9,6 @@ launches, in order.
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 from collections.abc import Sequence
@@ -20,6 +19,7 @@ from dhc_ros.agent.core import AgentConfig
 from dhc_ros.runtime.centralized import EpisodeResult
 from dhc_ros.tools.launch import Launch
 from sim_world.instances import Instance, save_npz
+from sim_world.node.results import read_results
 from sim_world.node.world_core import WorldConfig
 
 
@@ -70,7 +70,7 @@ def evaluate(  # noqa: PLR0913
     limits, not pacing: generous defaults, so that a busy machine never turns a slow
     tick into a skipped message (which would change the trace). `progress` is a tqdm-like
     object (`update(1)`) or a callable `(index, result)`, called per finished instance.
-    `log_dir` keeps the children's logs and each group's result JSON (`group<g>/result.json`);
+    `log_dir` keeps the children's logs and each group's results file (`group<g>/result.jsonl`);
     `counters`, a list, receives each instance's counters (timeouts, malformed, relay, timing).
     `seed` and `action_selection` set the world's run seed and override the agents' selection;
     episodes are numbered from 0 within each group, as `dhc-eval` numbers the instances of a set.
@@ -90,7 +90,7 @@ def evaluate(  # noqa: PLR0913
             group_log = os.path.join(log_dir, f"group{g}") if log_dir else None
             if group_log:
                 os.makedirs(group_log, exist_ok=True)
-            result_path = os.path.join(group_log, "result.json") if group_log else os.path.join(tmp, f"group{g}.json")
+            result_path = os.path.join(group_log, "result.jsonl") if group_log else os.path.join(tmp, f"group{g}.jsonl")
             config = WorldConfig(
                 instances=path,
                 index=0,
@@ -123,8 +123,7 @@ def evaluate(  # noqa: PLR0913
             code = launch.run(timeout)
             if code != 0 or not os.path.exists(result_path):
                 raise RosRuntimeError(f"ROS run of group {g} ended with code {code}; logs in {launch.log_dir}")
-            with open(result_path) as f:
-                data = json.load(f)
+            data = read_results(result_path)
             if counters is not None:
                 counters.extend(
                     {k: v for k, v in ep.items() if k not in ("positions", "actions")} for ep in data["episodes"]
@@ -146,6 +145,7 @@ def evaluate(  # noqa: PLR0913
 
 def episode_counters(result_path: str) -> list[dict]:
     """The per-episode counters of a world result file (everything but the trace)."""
-    with open(result_path) as f:
-        data = json.load(f)
-    return [{k: v for k, v in ep.items() if k not in ("positions", "actions")} for ep in data["episodes"]]
+    return [
+        {k: v for k, v in ep.items() if k not in ("positions", "actions")}
+        for ep in read_results(result_path)["episodes"]
+    ]

@@ -13,7 +13,13 @@ PR_SET_PDEATHSIG), and every exit path (the world done, a failure, Ctrl-C, SIGTE
 dead world) ends with every group signalled and reaped, so no process is left behind.
 An agent that exits with an error before the run gets going (a bad checkpoint) stops
 the launch; an agent that dies mid-run is reported and the world carries on without it
-(that is the fault tolerance under test). Progress lines come from the world.
+(that is the fault tolerance under test); once every agent is gone the launch stops.
+Progress lines come from the world, which appends each finished episode to --result-path.
+
+Exit codes: 0 every episode ran (solved or not); 1 every agent exited, or the world failed;
+2 a mistake on the command line or an agent refusing its configuration; 124 --timeout;
+130 SIGINT, 143 SIGTERM (a second one skips the grace period); 128 + N the world was killed
+by signal N (named).
 
 The domain is ROS_DOMAIN_ID, else 42, as for every tool (dhc_msgs_py.ros_env); the first line
 printed says the exact dhc-echo command that reaches this run from a second shell. The logs
@@ -104,6 +110,7 @@ class Launch:
         self.view = view
         # Observers: started before the world so they see tick 0, stopped after it so they see the end.
         self.observers: dict[str, subprocess.Popen] = {}
+        self.hurry = False  # set by a second Ctrl-C: stop() skips its grace periods
 
     # ------------------------------------------------------------------ processes
 
@@ -234,7 +241,8 @@ class Launch:
                     print(line, flush=True)
 
     def wait(self, timeout: float | None = None) -> int:
-        """Until the world exits (its code), an agent fails at start-up (2), or `timeout` (124)."""
+        """Until the world exits (its code; 128 + N for signal N), an agent fails at start-up (2), every
+        agent has exited (1), or `timeout` (124)."""
         assert self.world is not None
         end = None if timeout is None else time.monotonic() + timeout
         while True:
@@ -242,7 +250,7 @@ class Launch:
             if code is not None:
                 if self._reader:
                     self._reader.join(timeout=5)
-                return code
+                return self._world_exit(code)
             for name, proc in self.agents.items():
                 rc = proc.poll()
                 if rc is not None and (name, rc) not in self.dead_agents:
@@ -250,9 +258,24 @@ class Launch:
                     self._say(f"dhc-launch: {name} exited with code {rc}{self._log_tail(name)}")
                     if rc == 2 and not self.results:  # refused its configuration: the run cannot be right
                         return 2
+            if self.agents and all(p.poll() is not None for p in self.agents.values()):
+                self._say(
+                    f"dhc-launch: every agent has exited; stopping the world after {len(self.results)} episode(s)"
+                )
+                return 1
             if end is not None and time.monotonic() > end:
+                self._say(f"dhc-launch: --timeout {timeout:g} s reached; stopping")
                 return 124
             time.sleep(0.1)
+
+    def _world_exit(self, code: int) -> int:
+        """The world's exit as the launch's: named unless 0, a signal as 128 + its number."""
+        if code < 0:
+            self._say(f"dhc-launch: the world was killed by {signal.Signals(-code).name}{self._log_tail('world')}")
+            return 128 - code
+        if code != 0:
+            self._say(f"dhc-launch: the world exited with code {code}{self._log_tail('world')}")
+        return code
 
     def _log_tail(self, name: str, lines: int = 5) -> str:
         try:
@@ -274,10 +297,7 @@ class Launch:
         procs = ([self.world] if self.world else []) + list(self.agents.values())
         for p in procs:
             self._signal_group(p, signal.SIGTERM)
-        end = time.monotonic() + grace
-        for p in procs:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(timeout=max(0.0, end - time.monotonic()))
+        self._wait_all(procs, grace)
         for p in procs:
             self._signal_group(p, signal.SIGKILL)  # also anything the child left in its group
             try:
@@ -289,22 +309,22 @@ class Launch:
     def _stop_observers(self, grace: float) -> None:
         """The recorder and the view end by themselves once the world says all done; else SIGTERM
         (the recorder then closes its file properly), SIGKILL after `grace`."""
-        end = time.monotonic() + 3.0
-        for p in self.observers.values():
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(timeout=max(0.0, end - time.monotonic()))
+        self._wait_all(self.observers.values(), 3.0)
         for p in self.observers.values():
             self._signal_group(p, signal.SIGTERM)
-        end = time.monotonic() + grace
-        for p in self.observers.values():
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(timeout=max(0.0, end - time.monotonic()))
+        self._wait_all(self.observers.values(), grace)
         for name, p in self.observers.items():
             self._signal_group(p, signal.SIGKILL)
             with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(timeout=5)
             if p.returncode not in (0, None, -signal.SIGTERM):
                 self._say(f"dhc-launch: {name} exited with code {p.returncode}{self._log_tail(name)}")
+
+    def _wait_all(self, procs, seconds: float) -> None:
+        """Until every process exited, `seconds` passed, or a second Ctrl-C asks to hurry."""
+        end = time.monotonic() + seconds
+        while not self.hurry and time.monotonic() < end and any(p.poll() is None for p in procs):
+            time.sleep(0.05)
 
     @staticmethod
     def _signal_group(p: subprocess.Popen, sig: int) -> None:
@@ -324,8 +344,35 @@ class Launch:
             self.cleanup(code)
 
 
-def _on_signal(signum, _frame) -> None:
-    raise KeyboardInterrupt(signum)
+class _Interrupted(BaseException):  # as KeyboardInterrupt: no `except Exception` swallows it
+    """The first SIGINT or SIGTERM: the run stops, every process is signalled and reaped."""
+
+
+class _Signals:
+    """SIGINT and SIGTERM: the first one raises `_Interrupted` while the run goes on (`armed`); any
+    later one, or one that comes while stopping, only makes the stop skip its grace periods."""
+
+    def __init__(self, launch: Launch):
+        self.launch = launch
+        self.signum: int | None = None
+        self.armed = True
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self)
+
+    def __call__(self, signum, _frame) -> None:
+        first = self.signum is None
+        if first:
+            self.signum = signum
+        if first and self.armed:
+            self.armed = False
+            raise _Interrupted
+        if not self.launch.hurry:
+            self.launch.hurry = True
+            print("dhc-launch: stopping at once", file=sys.stderr, flush=True)
+
+    @property
+    def code(self) -> int:
+        return 128 + self.signum if self.signum is not None else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -416,8 +463,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     # SIGINT too, as `ros2 launch` does: a launcher started from a script (`dhc-launch &`) inherits an
     # ignored SIGINT, and `kill -INT` would otherwise do nothing while the whole run goes on.
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
+    signals = _Signals(launch)
     logs = launch.log_dir + (" (removed after a good run; --keep-logs keeps it)" if launch.temp_logs else "")
     print(
         f"dhc-launch: world + {launch.num_agents} agents "
@@ -433,10 +479,12 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as err:  # an observer (recorder) that could not start
         print(f"dhc-launch: {err}", file=sys.stderr, flush=True)
         code = 2
-    except KeyboardInterrupt:
-        print("dhc-launch: interrupted, stopping every process", file=sys.stderr, flush=True)
-        code = 130
+    except _Interrupted:
+        name = signal.Signals(signals.signum).name
+        print(f"dhc-launch: {name}, stopping every process (again: at once)", file=sys.stderr, flush=True)
+        code = signals.code
     finally:
+        signals.armed = False
         launch.stop()
     solved = sum(r["success"] for r in launch.results)
     if launch.record and os.path.exists(launch.record):

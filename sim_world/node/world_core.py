@@ -12,8 +12,15 @@ test can run it against in-memory agents. Per episode:
    world stops waiting for it until it speaks again (a late action, or a restarted agent
    answering a later sensing), so one dead agent costs one timeout, not one per tick;
    resolve with the core's collision rules (`World.step`), repeat until solved or the
-   step limit;
-4. report: success, steps, every counter, and the trace (positions and actions).
+   step limit; with no live agent left for `no_agent_timeout` (all lost, or none ready at
+   the join timeout) the episode ends there, failed, instead of ticking on with a full
+   action timeout per tick;
+4. report: success, steps, why it ended, every counter, and the trace (positions and actions).
+
+An instance solved at its start ends at the announcement with 0 steps, as the centralized
+runner counts it. Each world run draws a run id, announced with every episode and part of
+its `episode_key`, so readiness for another run's announcement never counts, even for the
+same instance under the same episode number.
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ from dhc_msgs_py.values import (
     Status,
     episode_key,
     map_crc32,
+    new_run_id,
 )
 from sim_world.instances import Instance, InstanceError, load_movingai, load_npz, random_instance
 from sim_world.node.comm_relay import CommRelay
@@ -64,8 +72,16 @@ class WorldConfig:
     join_timeout: float = dataclasses.field(
         default=120.0, metadata={"help": "seconds to wait for every agent to be ready before an episode"}
     )
+    no_agent_timeout: float = dataclasses.field(
+        default=20.0,
+        metadata={
+            "help": "seconds an episode goes on with no live agent (every one lost or absent) before it ends, failed"
+        },
+    )
     tick_rate: float = dataclasses.field(default=0.0, metadata={"help": "most ticks per second (0: no cap)"})
-    result_path: str = dataclasses.field(default="", metadata={"help": "write the results as JSON here"})
+    result_path: str = dataclasses.field(
+        default="", metadata={"help": "append each finished episode here as a JSON line (sim_world.node.results)"}
+    )
     trace: bool = dataclasses.field(default=True, metadata={"help": "include positions and actions in the JSON"})
     comm_range: int = dataclasses.field(
         default=FOV_RADIUS, metadata={"help": "radio range (Chebyshev cells) of the comm relay"}
@@ -96,7 +112,7 @@ class WorldConfig:
         for name in ("max_steps",):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("action_timeout", "join_timeout"):
+        for name in ("action_timeout", "join_timeout", "no_agent_timeout"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0 <= self.seed < 2**32:
@@ -143,6 +159,12 @@ def sensings(world: World, episode: int) -> list[Sensing]:
     ]
 
 
+# Why an episode ended (the summary's "end").
+END_SOLVED = "solved"
+END_STEP_LIMIT = "step_limit"
+END_NO_AGENT = "no_agent"  # no live agent for no_agent_timeout (or none ready at the join timeout)
+
+
 class EpisodeStats:
     """Every counter of one episode; `summary()` is its JSON."""
 
@@ -170,16 +192,24 @@ class WorldCore:
     ("sensing", agent, Sensing), ("inbox", receiver, InboxBundle), ("status", Status),
     ("result", summary dict), ("log", text)."""
 
-    def __init__(self, instances: list[Instance], config: WorldConfig, linked: Callable[[int], bool] | None = None):
+    def __init__(
+        self,
+        instances: list[Instance],
+        config: WorldConfig,
+        linked: Callable[[int], bool] | None = None,
+        run_id: int | None = None,
+    ):
         if not instances:
             raise ValueError("no instances to run")
         self.instances = instances
         self.config = config
+        self.run_id = new_run_id() if run_id is None else run_id
         self.num_agents = instances[0].num_agents
         self.linked = linked or (lambda _i: True)
         self.relay = CommRelay(config.comm_range, config.drop_probability, config.drop_seed, config.bundle_wait)
         self.ready: dict[int, Ready] = {}
         self.lost = [False] * self.num_agents
+        self._all_lost_since: float | None = None  # when the last live agent was lost (None: one is live)
         self.results: list[dict] = []
         self.episode = -1
         self.key = 0  # episode_key of the current announcement
@@ -202,7 +232,7 @@ class WorldCore:
     def on_ready(self, r: Ready, now: float) -> list:
         if r.agent < self.num_agents:
             self.ready[r.agent] = r
-        return self.poll(now)
+        return self.poll(now) if self.world is not None else []  # before start(): kept for the first episode
 
     def on_malformed(self, topic: str) -> None:
         self._stats.malformed[topic] = self._stats.malformed.get(topic, 0) + 1
@@ -237,7 +267,7 @@ class WorldCore:
 
     def poll(self, now: float) -> list:
         """Timer: readiness, action deadlines, the tick-rate cap."""
-        if self.done:
+        if self.done or self.world is None:
             return []
         if self.state == STATE_JOINING:
             waiting = [i for i in range(self.num_agents) if not self.lost[i] and not self._is_ready(i)]
@@ -245,12 +275,22 @@ class WorldCore:
                 return self._begin_tick(now)
             if now - self._phase_start >= self.config.join_timeout:
                 for i in waiting:
-                    self.lost[i] = True
+                    self._mark_lost(i, now)
                 self._stats.absent_at_start = waiting
+                if all(self.lost):
+                    note = (
+                        "log",
+                        f"episode {self.episode}: no agent ready after {self.config.join_timeout:g} s, failed",
+                    )
+                    return [note, *self._finish(now, END_NO_AGENT)]
                 note = ("log", f"episode {self.episode}: agents {waiting} not ready, starting without them")
                 return [note, *self._begin_tick(now)]
             return []
         if self.state == STATE_RUNNING:
+            since = self._all_lost_since
+            if since is not None and now - since >= self.config.no_agent_timeout:
+                note = f"episode {self.episode}: no live agent for {now - since:.1f} s, ending it as failed"
+                return [("log", note), *self._finish(now, END_NO_AGENT)]
             if self._next_tick_at is not None:
                 if now >= self._next_tick_at:
                     return self._begin_tick(now)
@@ -274,6 +314,12 @@ class WorldCore:
         if self.lost[i]:
             self.lost[i] = False
             self._stats.rejoins[i] += 1
+        self._all_lost_since = None
+
+    def _mark_lost(self, i: int, now: float) -> None:
+        self.lost[i] = True
+        if all(self.lost) and self._all_lost_since is None:
+            self._all_lost_since = now
 
     def _announce(self, episode: int, now: float) -> list:
         self.episode = episode
@@ -288,10 +334,13 @@ class WorldCore:
         self._trace_positions = [self.world.positions.copy()]
         self._trace_actions = []
         info = EpisodeInfo(
-            episode, self.config.max_steps, map_crc32(inst.grid), inst.shape, inst.goals, self.config.seed
+            episode, self.config.max_steps, map_crc32(inst.grid), inst.shape, inst.goals, self.config.seed, self.run_id
         )
         self.key = episode_key(info)
-        return [("map", inst.grid), ("episode", info), ("status", self._status()), *self.poll(now)]
+        out = [("map", inst.grid), ("episode", info), ("status", self._status())]
+        if self.world.solved:  # nothing to tick: 0 steps, as the centralized runner counts it
+            return out + self._finish(now, END_SOLVED)
+        return out + self.poll(now)
 
     def _status(self) -> Status:
         assert self.world is not None
@@ -329,14 +378,14 @@ class WorldCore:
                 self._stats.missing_actions[i] += 1
                 if not self.lost[i]:
                     self._stats.action_timeouts[i] += 1
-                    self.lost[i] = True
+                    self._mark_lost(i, now)
         self.relay.close_tick()
         self.world.step(actions)
         self._stats.tick_times.append(now - self._phase_start)
         self._trace_actions.append(actions)
         self._trace_positions.append(self.world.positions.copy())
         if self.world.finished:
-            return self._finish(now)
+            return self._finish(now, END_SOLVED if self.world.solved else END_STEP_LIMIT)
         if self.config.tick_rate > 0 and self._last_tick_start is not None:
             at = self._last_tick_start + 1.0 / self.config.tick_rate
             if now < at:
@@ -344,10 +393,11 @@ class WorldCore:
                 return [("status", self._status())]
         return self._begin_tick(now)
 
-    def _finish(self, now: float) -> list:
+    def _finish(self, now: float, end: str) -> list:
         assert self.world is not None
         self.state = STATE_EPISODE_DONE
-        summary = self._summary(now)
+        self.relay.close_tick()
+        summary = self._summary(now, end)
         self.results.append(summary)
         out: list = [("status", self._status()), ("result", summary)]
         if self.episode + 1 < len(self.instances):
@@ -357,7 +407,7 @@ class WorldCore:
         out.append(("status", self._status()))
         return out
 
-    def _summary(self, now: float) -> dict:
+    def _summary(self, now: float, end: str) -> dict:
         assert self.world is not None
         st = self._stats
         wall = now - st.start
@@ -372,6 +422,7 @@ class WorldCore:
             "instance": self.instances[self.episode].name,
             "agents": self.num_agents,
             "success": bool(self.world.solved),
+            "end": end,
             "steps": int(ticks),
             "max_steps": self.config.max_steps,
             "wall_s": round(wall, 4),
@@ -388,6 +439,7 @@ class WorldCore:
             "msg_timeouts": st.msg_timeouts,
             "agent_malformed": st.agent_malformed,
             "seed": self.config.seed,
+            "run": self.run_id,
             "escapes": st.escapes,
             "malformed": dict(sorted(st.malformed.items())),
             "relay": relay,

@@ -8,14 +8,20 @@ The episode logic is `sim_world.node.world_core.WorldCore`; this node adapts it 
 counts as ready only once this node also sees it on its four per-agent topics. The relay
 runs on the same executor because it needs each tick's positions, which only the world
 has. Each status also goes out on the standard visualisation topics (PoseArray, MarkerArray
-in `map`, see `sim_world.node.visualization`) for RViz2 and Foxglove. Exits 0 when every episode
-ran (solved or not), 2 on a bad configuration.
+in `map`, see `sim_world.node.visualization`) for RViz2 and Foxglove.
+
+One world per domain and namespace: before its first announcement the node listens on the
+(latched) episode topic for `qos.CLAIM_S`; another world's announcement there (another run
+id) makes it refuse to start, exit 2, instead of taking the agents over. One that comes
+later is logged as an error and answered with this world's announcement again; a live world
+never yields to a message. Each finished episode is appended to `result_path` at once
+(`sim_world.node.results`). Exits 0 when every episode ran (solved or not), 2 on a bad
+configuration or another world in its place, 130 on SIGINT, 143 on SIGTERM.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -29,14 +35,16 @@ from nav_msgs.msg import OccupancyGrid
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float32MultiArray, Int32MultiArray, String
 
 from dhc_msgs_py import cdr, codecs, params, qos, topics, values
-from dhc_msgs_py.ros_env import make_executor, setup_ros_env
+from dhc_msgs_py.ros_env import DOMAIN_ENV, StopSignals, make_executor, setup_ros_env
 from dhc_msgs_py.values import MessageError
 from sim_world.instances import InstanceError, count_scenario_agents
+from sim_world.node.results import ResultsWriter
 from sim_world.node.visualization import VizPublisher
-from sim_world.node.world_core import WorldConfig, WorldCore, load_instances, totals
+from sim_world.node.world_core import WorldConfig, WorldCore, load_instances
 
 # The per-agent tick topics carry most of the traffic: they travel serialized (codecs' CDR fast
 # path, when this middleware's CDR is the one it writes) and without the default QoS event
@@ -63,6 +71,10 @@ class WorldNode(Node):
         self.config = config.validate()
         instances = load_instances(self.config)
         self.core = WorldCore(instances, self.config, linked=self._linked)
+        # Opened (and truncated) now: a path that cannot be written fails before any episode runs.
+        self.results = (
+            ResultsWriter(self.config.result_path, self.config, self.core.run_id) if self.config.result_path else None
+        )
         n = self.core.num_agents
         self.pub_map = self.create_publisher(OccupancyGrid, topics.MAP, qos.LATCHED)
         self.pub_episode = self.create_publisher(Int32MultiArray, topics.EPISODE, qos.LATCHED)
@@ -103,6 +115,13 @@ class WorldNode(Node):
         self.sub_ready = self.create_subscription(
             Int32MultiArray, topics.READY, self._on_ready, qos.LATCHED_MANY_WRITERS
         )
+        # Other worlds' announcements: latched, so a world already running answers at discovery.
+        self.sub_episode = self.create_subscription(Int32MultiArray, topics.EPISODE, self._on_episode, qos.LATCHED)
+        self.refused = ""  # set when another world holds this domain and namespace: main() exits 2
+        self._rivals: set[int] = set()
+        self._reannounced = 0.0  # at most once a second: two live worlds would answer each other forever
+        self._announced: dict[str, object] = {}  # the current map and announcement, to send again
+        self._claim_until = time.monotonic() + qos.CLAIM_S
         self._warned: set[tuple[str, int | None]] = set()
         self._last_progress = 0.0
         self.finished = False
@@ -114,9 +133,10 @@ class WorldNode(Node):
         self.recorder = params.declare_one(self, RECORDER)
         self._observers_until = time.monotonic() + min(30.0, self.config.join_timeout / 2)
         self.get_logger().info(
-            f"{len(instances)} instance(s), {n} agents, step limit {self.config.max_steps}; waiting for agents"
+            f"{len(instances)} instance(s), {n} agents, step limit {self.config.max_steps}, run {self.core.run_id}; "
+            "waiting for agents"
         )
-        self._emit(self.core.start(time.monotonic()))
+        self.started = False  # the first announcement goes out once the claim window passed
         self.timer = self.create_timer(0.02, self._on_timer)
 
     # ------------------------------------------------------------------ callbacks
@@ -191,7 +211,39 @@ class WorldNode(Node):
             return
         self._emit(self.core.on_comm(m, time.monotonic()))
 
+    def _on_episode(self, msg) -> None:
+        try:
+            info = codecs.decode_episode(msg)
+        except MessageError as err:
+            self._malformed(topics.EPISODE, msg, err)
+            return
+        if info.run == self.core.run_id:
+            return
+        where = f"{self.get_namespace()} in {DOMAIN_ENV}={os.environ.get(DOMAIN_ENV)}"
+        if not self.started:
+            self.refused = (
+                f"another world (run {info.run}, episode {info.episode}, {info.num_agents} agents) already runs "
+                f"under {where}; stop it, or give this one another namespace (-r __ns:=/NAME) or ROS_DOMAIN_ID"
+            )
+            return
+        if info.run not in self._rivals:  # a world that started with this one, or a forged announcement
+            self._rivals.add(info.run)
+            self.get_logger().error(
+                f"another world announced episode {info.episode} as run {info.run} under {where}; "
+                f"this world (run {self.core.run_id}) goes on and announces its episode again"
+            )
+        if self._announced and time.monotonic() - self._reannounced >= 1.0:
+            self._reannounced = time.monotonic()
+            self.pub_map.publish(self._announced["map"])
+            self.pub_episode.publish(self._announced["episode"])
+
     def _on_timer(self) -> None:
+        if not self.started:
+            if self.refused or time.monotonic() < self._claim_until:
+                return
+            self.started = True
+            self._emit(self.core.start(time.monotonic()))
+            return
         self._emit(self.core.poll(time.monotonic()))
 
     # ------------------------------------------------------------------ outputs
@@ -210,9 +262,11 @@ class WorldNode(Node):
                 self._publish_viz(out[1])
                 self._progress(out[1])
             elif kind == "map":
-                self.pub_map.publish(codecs.encode_map(out[1], self.get_clock().now().to_msg()))
+                self._announced["map"] = codecs.encode_map(out[1], self.get_clock().now().to_msg())
+                self.pub_map.publish(self._announced["map"])
             elif kind == "episode":
-                self.pub_episode.publish(codecs.encode_episode(out[1]))
+                self._announced["episode"] = codecs.encode_episode(out[1])
+                self.pub_episode.publish(self._announced["episode"])
             elif kind == "result":
                 self._report(out[1])
             elif kind == "log":
@@ -248,21 +302,14 @@ class WorldNode(Node):
             f"relay drops {summary['relay']['dropped']}",
             flush=True,
         )
+        if self.results is not None:
+            self.results.append(summary)
         print(RESULT_PREFIX + json.dumps(brief, sort_keys=True), flush=True)
 
-    def write_results(self) -> None:
-        if not self.config.result_path:
-            return
-        data = {
-            "config": dataclasses.asdict(self.config),
-            "episodes": self.core.results,
-            "totals": totals(self.core.results),
-        }
-        tmp = self.config.result_path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(data, f)
-        os.replace(tmp, self.config.result_path)
-        print(f"results written to {self.config.result_path}", flush=True)
+    def close_results(self) -> None:
+        if self.results is not None:
+            self.results.close()
+            print(f"results of {len(self.core.results)} episode(s) in {self.results.path}", flush=True)
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -281,7 +328,8 @@ def main(args=None) -> int:
         return 2
     parse_args(argv)  # exits on --help or an unknown argument
     setup_ros_env()
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = StopSignals()
     node = None
     code = 0
     try:
@@ -292,24 +340,20 @@ def main(args=None) -> int:
             return 2
         executor = make_executor()
         executor.add_node(node)
-        while rclpy.ok() and not node.finished:
+        while not (stop.requested or node.finished or node.refused):
             executor.spin_once(timeout_sec=0.1)
-        if not node.finished:
-            code = 1  # stopped by a signal: what ran is still written
-        node.write_results()
+        if node.refused:
+            print(f"dhc-world: {node.refused}", file=sys.stderr, flush=True)
+            return 2
+        code = stop.code  # 0 when every episode ran; what finished is in the results file either way
         t_end = time.monotonic() + 0.5  # let the latched result and last status reach subscribers
-        while rclpy.ok() and time.monotonic() < t_end:
+        while not stop.requested and time.monotonic() < t_end:
             executor.spin_once(timeout_sec=0.05)
-    except KeyboardInterrupt:
-        code = 130
     except ExternalShutdownException:
         code = 1
-    except Exception:
-        if rclpy.ok():
-            raise
-        code = 1  # a signal shut rclpy down inside a callback (its publish found the context gone)
     finally:
         if node is not None:
+            node.close_results()
             node.destroy_node()
         rclpy.try_shutdown()
     return code
