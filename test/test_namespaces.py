@@ -46,11 +46,13 @@ def test_two_simulations_share_a_domain_without_seeing_each_other(tmp_path, ros_
     procs = {ns: _launch(ns, seed, n, tmp_path / f"{ns}.jsonl") for ns, (seed, n) in runs.items()}
     node = rclpy.create_node("namespace_probe", context=ros_context)
     seen: set[str] = set()
+    # Endpoints show up one by one (a busy host saw /a/dhc/status before a's sensing topics): watch until all are.
+    expected = {"/a/dhc/status", "/b/dhc/status", "/a/dhc/agent_2/sensing", "/b/dhc/agent_3/sensing"}
     try:
         end = time.monotonic() + 120
         while time.monotonic() < end and any(p.poll() is None for p in procs.values()):
             seen |= {name for name, _ in node.get_topic_names_and_types()}
-            if {"/a/dhc/status", "/b/dhc/status"} <= seen:
+            if expected <= seen:
                 break
             time.sleep(0.2)
         # A second launch of a simulation that runs is refused at once, naming what to change.
@@ -70,7 +72,7 @@ def test_two_simulations_share_a_domain_without_seeing_each_other(tmp_path, ros_
     for ns, p in procs.items():
         assert p.returncode == 0, f"{ns}:\n{outputs[ns]}"
         assert f"ROS_DOMAIN_ID={ros_domain} dhc-echo --namespace /{ns} /{ns}/dhc/status" in outputs[ns]
-    assert {"/a/dhc/status", "/b/dhc/status", "/a/dhc/agent_2/sensing", "/b/dhc/agent_3/sensing"} <= seen, seen
+    assert expected <= seen, seen
     assert not any(name.startswith("/dhc/") for name in seen), sorted(n for n in seen if n.startswith("/dhc/"))
     assert "/a/dhc/agent_3/sensing" not in seen, "simulation a has 3 agents: b's agent 3 must not show up there"
     for ns, (_, n) in runs.items():

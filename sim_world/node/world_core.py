@@ -82,7 +82,7 @@ class WorldConfig:
     result_path: str = dataclasses.field(
         default="", metadata={"help": "append each finished episode here as a JSON line (sim_world.node.results)"}
     )
-    trace: bool = dataclasses.field(default=True, metadata={"help": "include positions and actions in the JSON"})
+    trace: bool = dataclasses.field(default=True, metadata={"help": "include positions and actions in the results file"})
     comm_range: int = dataclasses.field(
         default=FOV_RADIUS, metadata={"help": "radio range (Chebyshev cells) of the comm relay"}
     )
