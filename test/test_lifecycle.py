@@ -78,12 +78,16 @@ def test_an_agent_that_speaks_again_keeps_the_episode_going():
     assert res["end"] == END_STEP_LIMIT and res["steps"] == 4 and res["rejoins"] == [1, 0]
 
 
-def test_no_agent_ready_at_the_join_timeout_fails_the_episode_at_once():
-    world = WorldCore(_instances(2), WorldConfig(random_seed=0, join_timeout=5.0))
+def test_no_agent_ready_at_the_join_timeout_counts_as_no_live_agent():
+    config = WorldConfig(random_seed=0, join_timeout=5.0, action_timeout=1.0, no_agent_timeout=2.5)
+    world = WorldCore(_instances(2), config)
     world.start(0.0)
-    out = world.poll(5.0)
+    assert any(o[0] == "sensing" for o in world.poll(5.0))  # ticks without them: one may still come
+    world.poll(6.0)
+    world.poll(7.0)
+    out = world.poll(7.5)
     (res,) = world.results
-    assert (res["end"], res["steps"], res["absent_at_start"]) == (END_NO_AGENT, 0, [0, 1])
+    assert (res["end"], res["steps"], res["absent_at_start"]) == (END_NO_AGENT, 2, [0, 1])
     assert not any(o[0] == "sensing" for o in out)
 
 

@@ -12,9 +12,9 @@ test can run it against in-memory agents. Per episode:
    world stops waiting for it until it speaks again (a late action, or a restarted agent
    answering a later sensing), so one dead agent costs one timeout, not one per tick;
    resolve with the core's collision rules (`World.step`), repeat until solved or the
-   step limit; with no live agent left for `no_agent_timeout` (all lost, or none ready at
-   the join timeout) the episode ends there, failed, instead of ticking on with a full
-   action timeout per tick;
+   step limit; with no live agent (every one lost, or absent at the join timeout) for
+   `no_agent_timeout`, the episode ends there, failed, instead of ticking on to the step
+   limit with a full action timeout per tick;
 4. report: success, steps, why it ended, every counter, and the trace (positions and actions).
 
 An instance solved at its start ends at the announcement with 0 steps, as the centralized
@@ -82,7 +82,9 @@ class WorldConfig:
     result_path: str = dataclasses.field(
         default="", metadata={"help": "append each finished episode here as a JSON line (sim_world.node.results)"}
     )
-    trace: bool = dataclasses.field(default=True, metadata={"help": "include positions and actions in the results file"})
+    trace: bool = dataclasses.field(
+        default=True, metadata={"help": "include positions and actions in the results file"}
+    )
     comm_range: int = dataclasses.field(
         default=FOV_RADIUS, metadata={"help": "radio range (Chebyshev cells) of the comm relay"}
     )
@@ -162,7 +164,7 @@ def sensings(world: World, episode: int) -> list[Sensing]:
 # Why an episode ended (the summary's "end").
 END_SOLVED = "solved"
 END_STEP_LIMIT = "step_limit"
-END_NO_AGENT = "no_agent"  # no live agent for no_agent_timeout (or none ready at the join timeout)
+END_NO_AGENT = "no_agent"  # no live agent for no_agent_timeout
 
 
 class EpisodeStats:
@@ -277,12 +279,6 @@ class WorldCore:
                 for i in waiting:
                     self._mark_lost(i, now)
                 self._stats.absent_at_start = waiting
-                if all(self.lost):
-                    note = (
-                        "log",
-                        f"episode {self.episode}: no agent ready after {self.config.join_timeout:g} s, failed",
-                    )
-                    return [note, *self._finish(now, END_NO_AGENT)]
                 note = ("log", f"episode {self.episode}: agents {waiting} not ready, starting without them")
                 return [note, *self._begin_tick(now)]
             return []
