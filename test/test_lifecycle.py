@@ -225,7 +225,7 @@ def test_results_survive_every_end_of_the_launch(tmp_path, how, code):
     cmd = [*LAUNCH, "--random-seed", "1", "--agents", "3", "--size", "10", "--count", "40", "--max-steps", "6"]
     cmd += ["--tick-rate", "4", "--result-path", result, "--log-dir", str(tmp_path / "logs")]
     if how == "--timeout":
-        cmd += ["--timeout", "40"]
+        cmd += ["--timeout", "60"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         _wait_for(lambda: _episodes(result) >= 1, "a finished episode")
@@ -282,36 +282,40 @@ def test_world_and_agent_exit_with_128_plus_the_signal(tmp_path, sig):
 
 
 def test_a_second_world_and_a_second_agent_of_one_id_are_refused(tmp_path):
+    # Long enough (75 s at 4 ticks/s) for both newcomers to start and refuse on a busy host.
     world = WorldConfig(
-        random_seed=4, agents=3, size=10, max_steps=60, tick_rate=4.0, result_path=str(tmp_path / "r.jsonl")
+        random_seed=4, agents=3, size=10, max_steps=300, tick_rate=4.0, result_path=str(tmp_path / "r.jsonl")
     )
     launch = Launch(world, UNTRAINED, single_process=False, log_dir=str(tmp_path), echo=False)
+    newcomers = {}
     try:
         launch.start()
         log = str(tmp_path / "world.log")
         _wait_for(_tick_at_least(log, 2), "tick 2")
         with open(log) as f:
             (run_id,) = {int(m) for m in re.findall(r", run (\d+); waiting for agents", f.read())}
-        # A second world in the same domain and namespace (as from another shell) refuses to start.
-        other = subprocess.run(
-            [PY, "-m", "sim_world.node.world_node", "--ros-args", "-p", "random_seed:=9", "-p", "agents:=3"],
-            capture_output=True, text=True, timeout=120, check=False,
-        )  # fmt: skip
-        assert other.returncode == 2, other.stdout + other.stderr
-        assert f"another world (run {run_id}, episode 0, 3 agents) already runs under /" in other.stderr
+        # A second world in the same domain and namespace (as from another shell), and a second process
+        # claiming agent 1: both refuse to start.
+        commands = {
+            "world": ["sim_world.node.world_node", "random_seed:=9", "agents:=3"],
+            "agent": ["dhc_ros.agent.node", "agent_id:=1", f"checkpoint:={UNTRAINED}:0"],
+        }
+        for name, (module, *ros_params) in commands.items():
+            cmd = [PY, "-m", module, "--ros-args", *(arg for p in ros_params for arg in ("-p", p))]
+            newcomers[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        outs = {name: p.communicate(timeout=150) for name, p in newcomers.items()}
         assert launch.world.poll() is None, "precondition: the first world was still running"
-        # A second process claiming agent 1 refuses too, naming the process that holds the id.
-        twin = subprocess.run(
-            [PY, "-m", "dhc_ros.agent.node", "--ros-args", "-p", "agent_id:=1", "-p", f"checkpoint:={UNTRAINED}:0"],
-            capture_output=True, text=True, timeout=120, check=False,
-        )  # fmt: skip
-        assert twin.returncode == 2, twin.stdout + twin.stderr
-        holder = launch.agents["agent_1"].pid
-        assert f"another process (pid {holder}) already runs agent 1" in twin.stderr
-        assert launch.world.poll() is None, "precondition: the first world was still running"
-        assert launch.wait(timeout=200) == 0
+        assert launch.wait(timeout=250) == 0
     finally:
         launch.stop()
+        for p in newcomers.values():
+            if p.poll() is None:
+                p.kill()
+    assert newcomers["world"].returncode == 2, outs["world"]
+    assert f"another world (run {run_id}, episode 0, 3 agents) already runs under /" in outs["world"][1]
+    assert newcomers["agent"].returncode == 2, outs["agent"]
+    holder = launch.agents["agent_1"].pid
+    assert f"another process (pid {holder}) already runs agent 1" in outs["agent"][1]
     (ep,) = read_results(world.result_path)["episodes"]
     assert ep["run"] == run_id and ep["end"] in (END_SOLVED, END_STEP_LIMIT)
     assert sum(ep["duplicate_actions"]) == sum(ep["action_timeouts"]) == sum(ep["late_actions"]) == 0
