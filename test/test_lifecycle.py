@@ -297,7 +297,7 @@ def test_a_second_world_and_a_second_agent_of_one_id_are_refused(tmp_path):
         # A second world in the same domain and namespace (as from another shell), and a second process
         # claiming agent 1: both refuse to start.
         commands = {
-            "world": ["sim_world.node.world_node", "random_seed:=9", "agents:=3"],
+            "world": ["sim_world.node.world_node", "random_seed:=9", "agents:=3", f"result_path:={world.result_path}"],
             "agent": ["dhc_ros.agent.node", "agent_id:=1", f"checkpoint:={UNTRAINED}:0"],
         }
         for name, (module, *ros_params) in commands.items():
@@ -316,7 +316,7 @@ def test_a_second_world_and_a_second_agent_of_one_id_are_refused(tmp_path):
     assert newcomers["agent"].returncode == 2, outs["agent"]
     holder = launch.agents["agent_1"].pid
     assert f"another process (pid {holder}) already runs agent 1" in outs["agent"][1]
-    (ep,) = read_results(world.result_path)["episodes"]
+    (ep,) = read_results(world.result_path)["episodes"]  # the refused world left the file it was given alone
     assert ep["run"] == run_id and ep["end"] in (END_SOLVED, END_STEP_LIMIT)
     assert sum(ep["duplicate_actions"]) == sum(ep["action_timeouts"]) == sum(ep["late_actions"]) == 0
     assert ep["absent_at_start"] == [] and sum(ep["rejoins"]) == 0
@@ -334,3 +334,13 @@ def test_an_instance_solved_at_start_counts_zero_steps_under_ros_and_dhc_eval(tm
     central = [run_episode(DHCPolicy.untrained(0), inst, 20) for inst in instances]  # what dhc-eval runs
     assert [r.steps for r in ros] == [r.steps for r in central] and ros[0].steps == 0 and ros[0].success
     assert ros[1].steps > 0, "precondition: the other instance needs ticks"
+
+
+def test_a_results_path_that_cannot_be_written_is_refused_before_the_run(tmp_path):
+    missing = tmp_path / "nope" / "r.jsonl"
+    out = subprocess.run(
+        [PY, "-m", "sim_world.node.world_node", "--ros-args", "-p", "random_seed:=1", "-p", f"result_path:={missing}"],
+        capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert f"dhc-world: result_path {missing}: no folder {missing.parent}" in out.stderr

@@ -21,8 +21,21 @@ import os
 from sim_world.node.world_core import WorldConfig, totals
 
 
+def check_writable(path: str) -> None:
+    """ValueError naming `path` unless a results file can be written there (nothing is created)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ValueError(f"result_path {path}: no folder {folder}")
+    if os.path.isdir(path):
+        raise ValueError(f"result_path {path}: is a folder")
+    target = path if os.path.exists(path) else folder
+    if not os.access(target, os.W_OK):
+        raise ValueError(f"result_path {path}: not writable")
+
+
 class ResultsWriter:
-    """Truncates `path` and writes the header line at once, so a bad path fails before any episode."""
+    """Truncates `path` and writes the header line at once; `check_writable` first, before a node
+    knows it may run (a world that refuses to start must not empty a running world's file)."""
 
     def __init__(self, path: str, config: WorldConfig, run_id: int):
         self.path = path

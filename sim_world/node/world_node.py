@@ -42,7 +42,7 @@ from dhc_msgs_py import cdr, codecs, params, qos, topics, values
 from dhc_msgs_py.ros_env import DOMAIN_ENV, StopSignals, make_executor, setup_ros_env
 from dhc_msgs_py.values import MessageError
 from sim_world.instances import InstanceError, count_scenario_agents
-from sim_world.node.results import ResultsWriter
+from sim_world.node.results import ResultsWriter, check_writable
 from sim_world.node.visualization import VizPublisher
 from sim_world.node.world_core import WorldConfig, WorldCore, load_instances
 
@@ -71,10 +71,10 @@ class WorldNode(Node):
         self.config = config.validate()
         instances = load_instances(self.config)
         self.core = WorldCore(instances, self.config, linked=self._linked)
-        # Opened (and truncated) now: a path that cannot be written fails before any episode runs.
-        self.results = (
-            ResultsWriter(self.config.result_path, self.config, self.core.run_id) if self.config.result_path else None
-        )
+        # Checked now, opened (and truncated) at the start: a world that refuses to start leaves it alone.
+        if self.config.result_path:
+            check_writable(self.config.result_path)
+        self.results: ResultsWriter | None = None
         n = self.core.num_agents
         self.pub_map = self.create_publisher(OccupancyGrid, topics.MAP, qos.LATCHED)
         self.pub_episode = self.create_publisher(Int32MultiArray, topics.EPISODE, qos.LATCHED)
@@ -117,7 +117,7 @@ class WorldNode(Node):
         )
         # Other worlds' announcements: latched, so a world already running answers at discovery.
         self.sub_episode = self.create_subscription(Int32MultiArray, topics.EPISODE, self._on_episode, qos.LATCHED)
-        self.refused = ""  # set when another world holds this domain and namespace: main() exits 2
+        self.refused = ""  # why this world must not run (another holds its place, ...): main() exits 2
         self._rivals: set[int] = set()
         self._reannounced = 0.0  # at most once a second: two live worlds would answer each other forever
         self._announced: dict[str, object] = {}  # the current map and announcement, to send again
@@ -242,6 +242,12 @@ class WorldNode(Node):
             if self.refused or time.monotonic() < self._claim_until:
                 return
             self.started = True
+            if self.config.result_path:
+                try:
+                    self.results = ResultsWriter(self.config.result_path, self.config, self.core.run_id)
+                except OSError as err:
+                    self.refused = f"result_path {self.config.result_path}: {err.strerror}"
+                    return
             self._emit(self.core.start(time.monotonic()))
             return
         self._emit(self.core.poll(time.monotonic()))
