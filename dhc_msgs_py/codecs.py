@@ -18,15 +18,20 @@ Layouts (type: layout.dim header ; body dims -> data):
   messages received, malformed messages received (this tick), escaped (1: an escape draw, not the argmax).
 - episode: Int32MultiArray: episode, max_steps, map_crc32, map_rows, map_cols, seed ; goals n, field 2
   -> n rows (goal row, goal col). The seed keys the agents' action-selection draws.
-- ready: Int32MultiArray: agent ; fields 3 -> episode ready for (-1: none), linked (0/1: it sees a
-  peer on each of its topics), pid.
+- ready: Int32MultiArray: agent ; fields 7 -> episode ready for (-1: none), linked (0/1: it sees a
+  peer on each of its topics), pid, key (episode_key of that announcement), the network's fingerprint,
+  message length and rounds (the world refuses an agent whose messages the others cannot read).
 - status: Int32MultiArray: episode, tick, max_steps, on_goal, state ; agents n, field 2 -> n rows (row, col).
 - map: nav_msgs/OccupancyGrid, frame `map`, 1 m cells, cell (row, col) at x = col, y = row; 0 free, 100 obstacle.
 - result: std_msgs/String, a JSON summary of an episode.
 
 Every tick message carries episode and tick (and round), so a late message is never
-used for the wrong step. Decoders raise `MessageError` naming the field; the nodes
-count those and drop the message.
+used for the wrong step. Decoders check shape, size, range and finiteness (bounds in
+`values`: a message value beyond `MESSAGE_LIMIT`, an agent's counter beyond what one tick
+allows) and raise `MessageError` naming the field; the nodes count those per topic and
+sender and drop the message. With a shared key (`dhc_msgs_py.auth`) every multi-array ends
+with one more header entry, `hmac:<64 hex digits>` (size 0), which is checked and removed
+before the decoder sees the message; encoders add it through their `sign` argument.
 
 Fast path: the tick traffic (comm, inbox, sensing, action) can also travel serialized.
 `encode_*_raw` write the CDR bytes of the same message directly, `cdr.parse_multiarray` reads
@@ -41,7 +46,7 @@ from __future__ import annotations
 
 import functools
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from nav_msgs.msg import OccupancyGrid
@@ -55,6 +60,10 @@ from dhc_msgs_py.cdr import (
     serialize_multiarray,
 )
 from dhc_msgs_py.values import (
+    MAX_MAP_SIDE,
+    MAX_MESSAGE_DIM,
+    MAX_REPORTED_MALFORMED,
+    MESSAGE_LIMIT,
     STATE_NAMES,
     ActionMessage,
     CommMessage,
@@ -69,7 +78,13 @@ from dhc_msgs_py.values import (
 MAP_FRAME = "map"
 OCCUPIED = 100
 
-# Status states.
+# An encoder's optional last step: `(triples, data) -> triple` appends one more header entry (the
+# message authentication tag, `dhc_msgs_py.auth`) computed over everything before it.
+Signer = Callable[[list[Triple], np.ndarray], Triple]
+
+
+def _signed(triples: list[Triple], data: np.ndarray, sign: Signer | None) -> list[Triple]:
+    return [*triples, sign(triples, data)] if sign is not None else triples
 
 
 # --------------------------------------------------------------------------- layout helpers
@@ -109,6 +124,17 @@ def _check_expected(kind: str, field: str, value: int, expected: int | None, sen
         raise MessageError(kind, field, f"is {value}, expected {expected}", sender)
 
 
+def _check_messages(kind: str, data: np.ndarray, sender: int | None = None) -> None:
+    """Finite, and within the range a GRU state can take (`MESSAGE_LIMIT`)."""
+    if not data.size:
+        return
+    if not np.isfinite(data).all():
+        raise MessageError(kind, "data", "holds non-finite values", sender)
+    peak = float(np.abs(data).max())
+    if peak > MESSAGE_LIMIT:
+        raise MessageError(kind, "data", f"holds a value of magnitude {peak:.3g}, beyond {MESSAGE_LIMIT}", sender)
+
+
 # --------------------------------------------------------------------------- comm (agent messages)
 
 
@@ -118,17 +144,18 @@ def _comm_layout(m: CommMessage) -> tuple[list[Triple], np.ndarray]:
     return header + body_triples([("message", vec.size)]), vec
 
 
-def encode_comm(m: CommMessage) -> Float32MultiArray:
+def encode_comm(m: CommMessage, sign: Signer | None = None) -> Float32MultiArray:
     triples, vec = _comm_layout(m)
     msg = Float32MultiArray()
-    msg.layout.dim = _dims(triples)
+    msg.layout.dim = _dims(_signed(triples, vec, sign))
     msg.data = vec  # rclpy accepts a float32 array without a Python list in between
     return msg
 
 
-def encode_comm_raw(m: CommMessage) -> bytes:
+def encode_comm_raw(m: CommMessage, sign: Signer | None = None) -> bytes:
     """`encode_comm` as serialized bytes (for a publisher: `publish(bytes)`)."""
-    return serialize_multiarray(*_comm_layout(m), np.float32)
+    triples, vec = _comm_layout(m)
+    return serialize_multiarray(_signed(triples, vec, sign), vec, np.float32)
 
 
 def decode_comm(
@@ -148,11 +175,12 @@ def decode_comm(
         raise MessageError(kind, "round", f"{rnd} outside 1..{rounds}", who_ok)
     if dim is not None and size != dim:
         raise MessageError(kind, "message", f"declares length {size}, expected {dim}", who_ok)
+    if not 1 <= size <= MAX_MESSAGE_DIM:
+        raise MessageError(kind, "message", f"declares length {size}, outside 1..{MAX_MESSAGE_DIM}", who_ok)
     vec = np.asarray(msg.data, dtype=np.float32)
     if vec.size != size:
         raise MessageError(kind, "data", f"has {vec.size} values, layout says {size}", who_ok)
-    if not np.isfinite(vec).all():
-        raise MessageError(kind, "data", "holds non-finite values", who_ok)
+    _check_messages(kind, vec, who_ok)
     return CommMessage(episode, tick, rnd, who, vec)
 
 
@@ -164,8 +192,9 @@ def peek_sender(msg) -> int | None:
             msg = parse_multiarray(msg, np.uint8)
         except MessageError:
             return None
-    for d in msg.layout.dim:
-        if d.label in ("sender", "agent"):
+    layout = getattr(msg, "layout", None)  # an OccupancyGrid or a String has none
+    for d in getattr(layout, "dim", ()):
+        if getattr(d, "label", None) in ("sender", "agent"):
             return int(d.size)
     return None
 
@@ -184,17 +213,18 @@ def _inbox_layout(b: InboxBundle) -> tuple[list[Triple], np.ndarray]:
     return header + body_triples([("messages", m), ("message", vectors.shape[1])]), vectors.reshape(-1)
 
 
-def encode_inbox(b: InboxBundle) -> Float32MultiArray:
+def encode_inbox(b: InboxBundle, sign: Signer | None = None) -> Float32MultiArray:
     triples, data = _inbox_layout(b)
     msg = Float32MultiArray()
-    msg.layout.dim = _dims(triples)
+    msg.layout.dim = _dims(_signed(triples, data, sign))
     msg.data = data
     return msg
 
 
-def encode_inbox_raw(b: InboxBundle) -> bytes:
+def encode_inbox_raw(b: InboxBundle, sign: Signer | None = None) -> bytes:
     """`encode_inbox` as serialized bytes."""
-    return serialize_multiarray(*_inbox_layout(b), np.float32)
+    triples, data = _inbox_layout(b)
+    return serialize_multiarray(_signed(triples, data, sign), data, np.float32)
 
 
 def decode_inbox(
@@ -229,11 +259,12 @@ def decode_inbox(
             raise MessageError(kind, "round", f"{rnd} outside 1..{rounds}")
         if dim is not None and size != dim:
             raise MessageError(kind, "message", f"declares length {size}, expected {dim}")
+        if not 1 <= size <= MAX_MESSAGE_DIM:
+            raise MessageError(kind, "message", f"declares length {size}, outside 1..{MAX_MESSAGE_DIM}")
         data = np.asarray(msg.data, dtype=np.float32)
         if data.size != m * size:
             raise MessageError(kind, "data", f"has {data.size} values, layout says {m} x {size}")
-        if not np.isfinite(data).all():
-            raise MessageError(kind, "data", "holds non-finite values")
+        _check_messages(kind, data)
         vectors = data.reshape(m, size)
         out = [CommMessage(episode, tick, rnd, who, vectors[k]) for k, who in enumerate(ids)]
     if receiver is not None and any(c.sender == receiver for c in out):
@@ -263,17 +294,18 @@ def _sensing_layout(s: Sensing) -> tuple[list[Triple], np.ndarray]:
     return triples, np.concatenate([window.reshape(-1), others.reshape(-1)]).astype(np.int32)
 
 
-def encode_sensing(s: Sensing) -> Int32MultiArray:
+def encode_sensing(s: Sensing, sign: Signer | None = None) -> Int32MultiArray:
     triples, data = _sensing_layout(s)
     msg = Int32MultiArray()
-    msg.layout.dim = _dims(triples)
+    msg.layout.dim = _dims(_signed(triples, data, sign))
     msg.data = data
     return msg
 
 
-def encode_sensing_raw(s: Sensing) -> bytes:
+def encode_sensing_raw(s: Sensing, sign: Signer | None = None) -> bytes:
     """`encode_sensing` as serialized bytes."""
-    return serialize_multiarray(*_sensing_layout(s), np.int32)
+    triples, data = _sensing_layout(s)
+    return serialize_multiarray(_signed(triples, data, sign), data, np.int32)
 
 
 # Many parameters on purpose: each bound the receiver knows is one optional check.
@@ -336,21 +368,30 @@ def _action_layout(a: ActionMessage) -> tuple[list[Triple], list[int]]:
     return triples, [int(a.action), int(a.skipped), int(a.received), int(a.malformed), int(a.escaped)]
 
 
-def encode_action(a: ActionMessage) -> Int32MultiArray:
+def encode_action(a: ActionMessage, sign: Signer | None = None) -> Int32MultiArray:
     triples, data = _action_layout(a)
     msg = Int32MultiArray()
-    msg.layout.dim = _dims(triples)
+    msg.layout.dim = _dims(_signed(triples, np.asarray(data, dtype=np.int32), sign))
     msg.data = data
     return msg
 
 
-def encode_action_raw(a: ActionMessage) -> bytes:
+def encode_action_raw(a: ActionMessage, sign: Signer | None = None) -> bytes:
     """`encode_action` as serialized bytes."""
     triples, data = _action_layout(a)
-    return serialize_multiarray(triples, np.asarray(data, dtype=np.int32), np.int32)
+    values = np.asarray(data, dtype=np.int32)
+    return serialize_multiarray(_signed(triples, values, sign), values, np.int32)
 
 
-def decode_action(msg: Int32MultiArray, agent: int | None = None, num_actions: int = 5) -> ActionMessage:
+def decode_action(
+    msg: Int32MultiArray,
+    agent: int | None = None,
+    num_actions: int = 5,
+    num_agents: int | None = None,
+    rounds: int | None = None,
+) -> ActionMessage:
+    """Validate and decode. With `num_agents` and `rounds` the agent's counters are range-checked too: in one
+    tick it can skip at most each other agent once per round, and receive those messages plus its sensing."""
     kind = "action"
     (episode, tick, who), (size,) = _read_layout(kind, msg, ("episode", "tick", "agent"), ("report",))
     _check_expected(kind, "agent", who, agent, agent)
@@ -362,6 +403,14 @@ def decode_action(msg: Int32MultiArray, agent: int | None = None, num_actions: i
         raise MessageError(kind, "action", f"{act} outside 0..{num_actions - 1}", agent)
     if min(skipped, received, malformed) < 0:
         raise MessageError(kind, "report", f"negative counter in {data[1:4]}", agent)
+    if num_agents is not None and rounds is not None:
+        most = rounds * (num_agents - 1)
+        if skipped > most or received > most + 1:
+            raise MessageError(
+                kind, "report", f"skipped {skipped}, received {received}: beyond {most} / {most + 1} a tick", agent
+            )
+    if malformed > MAX_REPORTED_MALFORMED:
+        raise MessageError(kind, "report", f"malformed {malformed} beyond {MAX_REPORTED_MALFORMED}", agent)
     if escaped not in (0, 1):
         raise MessageError(kind, "report", f"escaped must be 0 or 1, got {escaped}", agent)
     return ActionMessage(episode, tick, who, act, skipped, received, malformed, escaped)
@@ -370,10 +419,9 @@ def decode_action(msg: Int32MultiArray, agent: int | None = None, num_actions: i
 # --------------------------------------------------------------------------- episode announcement
 
 
-def encode_episode(info: EpisodeInfo) -> Int32MultiArray:
+def encode_episode(info: EpisodeInfo, sign: Signer | None = None) -> Int32MultiArray:
     goals = np.asarray(info.goals, dtype=np.int32).reshape(-1, 2)
-    msg = Int32MultiArray()
-    msg.layout.dim = _header_dims(
+    triples = header_triples(
         [
             ("episode", info.episode),
             ("max_steps", info.max_steps),
@@ -382,7 +430,9 @@ def encode_episode(info: EpisodeInfo) -> Int32MultiArray:
             ("map_cols", info.map_shape[1]),
             ("seed", info.seed),
         ]
-    ) + _body_dims([("goals", len(goals)), ("field", 2)])
+    ) + body_triples([("goals", len(goals)), ("field", 2)])
+    msg = Int32MultiArray()
+    msg.layout.dim = _dims(_signed(triples, goals.reshape(-1), sign))
     msg.data = goals.reshape(-1)
     return msg
 
@@ -394,22 +444,35 @@ def decode_episode(msg: Int32MultiArray) -> EpisodeInfo:
     )
     if f != 2 or n < 1:
         raise MessageError(kind, "goals", f"shape ({n}, {f}), expected (n >= 1, 2)")
+    if not (1 <= rows <= MAX_MAP_SIDE and 1 <= cols <= MAX_MAP_SIDE):
+        raise MessageError(kind, "map_rows/map_cols", f"{rows}x{cols}, sides must be in 1..{MAX_MAP_SIDE}")
+    if max_steps < 1:
+        raise MessageError(kind, "max_steps", f"{max_steps}, expected >= 1")
     data = np.asarray(msg.data, dtype=np.int64)
     if data.size != 2 * n:
         raise MessageError(kind, "data", f"has {data.size} values, expected {2 * n}")
     goals = data.reshape(n, 2)
     if (goals < 0).any() or (goals[:, 0] >= rows).any() or (goals[:, 1] >= cols).any():
         raise MessageError(kind, "goals", f"a goal is off the {rows}x{cols} map")
+    if len(np.unique(goals[:, 0] * cols + goals[:, 1])) != n:
+        raise MessageError(kind, "goals", "two agents share a goal")
     return EpisodeInfo(episode, max_steps, crc, (rows, cols), goals, seed)
 
 
 # --------------------------------------------------------------------------- readiness
 
 
-def encode_ready(r: Ready) -> Int32MultiArray:
+READY_FIELDS = ("episode", "linked", "pid", "key", "fingerprint", "message_dim", "rounds")
+
+
+def encode_ready(r: Ready, sign: Signer | None = None) -> Int32MultiArray:
+    triples = header_triples([("agent", r.agent)]) + body_triples([("fields", len(READY_FIELDS))])
+    data = np.array(
+        [r.episode, int(bool(r.linked)), r.pid, r.key, r.fingerprint, r.message_dim, r.rounds], dtype=np.int32
+    )
     msg = Int32MultiArray()
-    msg.layout.dim = _header_dims([("agent", r.agent)]) + _body_dims([("fields", 4)])
-    msg.data = [int(r.episode), int(bool(r.linked)), int(r.pid), int(r.key)]
+    msg.layout.dim = _dims(_signed(triples, data, sign))
+    msg.data = data.tolist()
     return msg
 
 
@@ -417,12 +480,16 @@ def decode_ready(msg: Int32MultiArray, num_agents: int | None = None) -> Ready:
     kind = "ready"
     (agent,), (size,) = _read_layout(kind, msg, ("agent",), ("fields",))
     _check_id(kind, "agent", agent, num_agents)
-    data = list(msg.data)
-    if size != 4 or len(data) != 4:
-        raise MessageError(kind, "fields", f"expected 4 values (episode, linked, pid, key), got {len(data)}", agent)
-    if data[1] not in (0, 1) or data[0] < -1 or data[3] < 0:
-        raise MessageError(kind, "fields", f"bad values {data}", agent)
-    return Ready(agent, int(data[0]), bool(data[1]), int(data[2]), int(data[3]))
+    data = [int(v) for v in msg.data]
+    n = len(READY_FIELDS)
+    if size != n or len(data) != n:
+        raise MessageError(kind, "fields", f"expected {n} values {READY_FIELDS}, got {len(data)}", agent)
+    episode, linked, pid, key, fingerprint, message_dim, rounds = data
+    if linked not in (0, 1) or episode < -1 or min(pid, key, fingerprint) < 0:
+        raise MessageError(kind, "fields", f"bad values {dict(zip(READY_FIELDS, data, strict=True))}", agent)
+    if not (1 <= message_dim <= MAX_MESSAGE_DIM and rounds >= 1):
+        raise MessageError(kind, "message_dim/rounds", f"{message_dim} / {rounds}: not a network's", agent)
+    return Ready(agent, episode, bool(linked), pid, key, fingerprint, message_dim, rounds)
 
 
 # --------------------------------------------------------------------------- status
@@ -454,6 +521,8 @@ def decode_status(msg: Int32MultiArray) -> Status:
         raise MessageError(kind, "data", f"has {data.size} values, expected {n} x 2")
     if state >= len(STATE_NAMES):
         raise MessageError(kind, "state", f"{state} unknown")
+    if on_goal > n or (data < 0).any():
+        raise MessageError(kind, "data", f"{on_goal} of {n} agents on goal, or a negative position")
     return Status(episode, tick, max_steps, on_goal, state, data.reshape(n, 2))
 
 
@@ -478,8 +547,10 @@ def decode_map(msg: OccupancyGrid) -> np.ndarray:
     """`(H, W)` uint8, 1 = obstacle. Unknown cells (-1) are refused: the world knows its map."""
     kind = "map"
     h, w = int(msg.info.height), int(msg.info.width)
+    if not (1 <= h <= MAX_MAP_SIDE and 1 <= w <= MAX_MAP_SIDE):
+        raise MessageError(kind, "info", f"{h}x{w} cells, sides must be in 1..{MAX_MAP_SIDE}")
     data = np.asarray(msg.data, dtype=np.int64)
-    if h < 1 or w < 1 or data.size != h * w:
+    if data.size != h * w:
         raise MessageError(kind, "data", f"has {data.size} cells, info says {h}x{w}")
     if not np.isin(data, (0, OCCUPIED)).all():
         raise MessageError(kind, "data", f"cells must be 0 (free) or {OCCUPIED} (obstacle)")

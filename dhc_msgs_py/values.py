@@ -22,6 +22,17 @@ STATE_ALL_DONE = 3
 
 STATE_NAMES = ("joining", "running", "episode done", "all done")
 
+# Bounds every decoder checks, so that nothing out of them reaches a core.
+# A message is a GRU hidden state (e, e'): each value lies in [-1, 1]. The slack covers float
+# rounding; a finite but huge value (3e38) would turn a receiver's attention, and from then on its
+# hidden state and Q-values, into NaN.
+MESSAGE_LIMIT = 1.0 + 1e-3
+MAX_MESSAGE_DIM = 4096  # values in one message (the paper's network: 256)
+MAX_MAP_SIDE = 4096  # rows or columns of a map (the heuristic of a bigger one would take an agent minutes)
+# Malformed messages an agent may report having dropped between two of its actions: a count beyond
+# any queue's drain rate is not a report but a lie (a flood counts within it).
+MAX_REPORTED_MALFORMED = 1_000_000
+
 
 class MessageError(ValueError):
     """A message that cannot be used; `field` names what is wrong, `sender` is known or None."""
@@ -134,6 +145,10 @@ class Ready:
     linked: bool  # it sees a peer on each of its topics (discovery done on its side)
     pid: int = 0
     key: int = 0  # episode_key of the announcement it is ready for (0 for none)
+    # Its network, so the world refuses at the join an agent whose messages the others cannot read:
+    fingerprint: int = 0  # 31-bit hash of the whole architecture (NetConfig.fingerprint)
+    message_dim: int = 0  # values per message (the hidden size)
+    rounds: int = 0  # communication rounds per tick
 
 
 @dataclasses.dataclass

@@ -79,7 +79,8 @@ def test_episode_round_trip():
 
 
 def test_ready_round_trip():
-    for r in (values.Ready(3, -1, False, 1234), values.Ready(0, 12, True, 1, key=0x7FFFFFFF)):
+    net = {"fingerprint": 0x7FFFFFFF, "message_dim": 256, "rounds": 2}
+    for r in (values.Ready(3, -1, False, 1234, **net), values.Ready(0, 12, True, 1, key=0x7FFFFFFF, **net)):
         assert codecs.decode_ready(codecs.encode_ready(r), num_agents=4) == r
 
 
@@ -194,13 +195,15 @@ def test_episode_ready_status_map_result_errors():
     off = codecs.encode_episode(info)
     off.data = [4, 0]
     assert _err(codecs.decode_episode, off).field == "goals"
-    ready = codecs.encode_ready(values.Ready(1, 0, True))
-    ready.data = [0, 2, 0, 0]
+    ready = codecs.encode_ready(values.Ready(1, 0, True, message_dim=256, rounds=2))
+    ready.data = [0, 2, 0, 0, 0, 256, 2]
     assert _err(codecs.decode_ready, ready).field == "fields"
-    ready.data = [0, 1, 0, -5]  # a key is a 31-bit checksum
+    ready.data = [0, 1, 0, -5, 0, 256, 2]  # a key is a 31-bit checksum
     assert _err(codecs.decode_ready, ready).field == "fields"
-    ready.data = [0, 1, 0]  # the 3-field readiness of before episode keys
-    assert "expected 4 values" in str(_err(codecs.decode_ready, ready))
+    ready.data = [0, 1, 0, 5, 0, 0, 2]  # no network sends empty messages
+    assert _err(codecs.decode_ready, ready).field == "message_dim/rounds"
+    ready.data = [0, 1, 0, 0]  # the 4-field readiness of before network fingerprints
+    assert "expected 7 values" in str(_err(codecs.decode_ready, ready))
     assert _err(codecs.decode_ready, codecs.encode_ready(values.Ready(9, 0, True)), num_agents=4).field == "agent"
     status = codecs.encode_status(values.Status(0, 0, 1, 0, 9, np.zeros((1, 2))))
     assert _err(codecs.decode_status, status).field == "state"
@@ -238,7 +241,7 @@ def test_echo_formats_messages_readably():
 
 
 def _bundle(senders=(1, 4), dim=8) -> values.InboxBundle:
-    vectors = np.arange(len(senders) * dim, dtype=np.float32).reshape(len(senders), dim) / 3
+    vectors = np.arange(len(senders) * dim, dtype=np.float32).reshape(len(senders), dim) / (3 * len(senders) * dim)
     return values.InboxBundle(3, 17, 2, list(senders), vectors)
 
 

@@ -58,7 +58,7 @@ class MemoryBus:
         self.emit_world(self.world.start(self.now))
         self.now += join_delay
         for a in self.agents:
-            self.world.on_ready(values.Ready(a.agent_id, -1, True), self.now)
+            self.world.on_ready(ready_of(a, episode=-1), self.now)
         for _ in range(max_events):
             if self.world.done:
                 return
@@ -254,9 +254,15 @@ def test_a_gone_world_ends_the_episode_and_a_new_announcement_wins(policy):
     assert agent.tick is None and agent.counters["episodes"] == 3
 
 
-def ready_of(agent: AgentCore) -> values.Ready:
-    """What the agent node publishes for this core."""
-    return values.Ready(agent.agent_id, agent.ready_episode, True, key=agent.ready_key)
+def ready_of(agent: AgentCore, episode: int | None = None) -> values.Ready:
+    """What the agent node publishes for this core (`episode` -1: ready for none yet)."""
+    net = agent.policy.config
+    if episode == -1:
+        ready = values.Ready(agent.agent_id, -1, True)
+    else:
+        ready = values.Ready(agent.agent_id, agent.ready_episode, True, key=agent.ready_key)
+    ready.fingerprint, ready.message_dim, ready.rounds = net.fingerprint(), net.hidden_dim, net.comm_rounds
+    return ready
 
 
 def test_readiness_for_another_announcement_under_the_same_id_does_not_start_it(policy):

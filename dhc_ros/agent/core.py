@@ -227,7 +227,10 @@ class AgentCore:
                 # a restarted world may send its first ticks before this agent has their sensing.
                 self.counters["stale"] += 1
         slot = self._buffer.setdefault((m.episode, m.tick, m.round), {})
-        slot.setdefault(m.sender, m.vector)  # first copy wins
+        if m.sender in slot:
+            self.counters["stale"] += 1  # a copy (replayed or duplicated): the first one counts, and is counted
+            return
+        slot[m.sender] = m.vector
         self.suspects.discard(m.sender)
         if m.tick == self.tick:
             self._tick_counts["received"] += 1

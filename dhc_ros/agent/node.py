@@ -30,9 +30,10 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float32MultiArray, Int32MultiArray
 
-from dhc_msgs_py import cdr, codecs, params, qos, topics, values
+from dhc_msgs_py import auth, cdr, codecs, params, qos, topics, values
+from dhc_msgs_py.auth import AuthError
+from dhc_msgs_py.intake import Intake
 from dhc_msgs_py.ros_env import make_executor, setup_ros_env
-from dhc_msgs_py.values import MessageError
 from dhc_ros.agent.core import AgentConfig, AgentCore
 from dhc_ros.policy.contract import CheckpointError
 from dhc_ros.policy.loader import UNTRAINED, describe, load_policy
@@ -73,6 +74,7 @@ class AgentNode(Node):
             raise ValueError(f"parameter agent_id must be an integer >= 0, got {self.agent_id!r}")
         self.checkpoint = params.declare_one(self, CHECKPOINT)
         config = params.declare(self, AgentConfig)
+        self.auth = auth.from_file(params.declare_one(self, auth.KEY_FILE))  # a bad key file: exit 2, named
         # Before any topic exists: a bad checkpoint must never take part in an episode.
         policy = cached_policy(self.checkpoint, config.backend)
         self.core = AgentCore(self.agent_id, policy, config)
@@ -84,19 +86,35 @@ class AgentNode(Node):
         self.pub_comm = self.create_publisher(Float32MultiArray, topics.comm(i), qos.TICK, event_callbacks=QUIET_PUB)
         self.pub_action = self.create_publisher(Int32MultiArray, topics.action(i), qos.TICK, event_callbacks=QUIET_PUB)
         self.pub_ready = self.create_publisher(Int32MultiArray, topics.READY, qos.LATCHED)
-        self.sub_map = self.create_subscription(OccupancyGrid, topics.MAP, self._on_map, qos.LATCHED)
-        self.sub_episode = self.create_subscription(Int32MultiArray, topics.EPISODE, self._on_episode, qos.LATCHED)
+        # Every callback guarded: a message it cannot use is counted (reported with the next action) and dropped.
+        self.intake = Intake(self, lambda _topic, _sender, _err: self.core.count_malformed())
+        guard = self.intake.guard
+        self.sub_map = self.create_subscription(OccupancyGrid, topics.MAP, guard(topics.MAP, self._on_map), qos.LATCHED)
+        self.sub_episode = self.create_subscription(
+            Int32MultiArray, topics.EPISODE, guard(topics.EPISODE, self._on_episode), qos.LATCHED
+        )
         self.sub_sensing = self.create_subscription(
-            Int32MultiArray, topics.sensing(i), self._on_sensing, qos.TICK, event_callbacks=QUIET_SUB, raw=self.raw
+            Int32MultiArray,
+            topics.sensing(i),
+            guard(topics.sensing(i), self._on_sensing),
+            qos.TICK,
+            event_callbacks=QUIET_SUB,
+            raw=self.raw,
         )
         self.sub_inbox = self.create_subscription(
-            Float32MultiArray, topics.inbox(i), self._on_inbox, qos.INBOX, event_callbacks=QUIET_SUB, raw=self.raw
+            Float32MultiArray,
+            topics.inbox(i),
+            guard(topics.inbox(i), self._on_inbox),
+            qos.INBOX,
+            event_callbacks=QUIET_SUB,
+            raw=self.raw,
         )
-        self._maps: dict[int, object] = {}  # crc32 -> grid, the last few
-        self._info: values.EpisodeInfo | None = None
+        self._maps: dict[bytes, tuple[int, np.ndarray]] = {}  # map_context -> (crc32, grid), the last few
+        self._announcement: tuple | None = None  # (message, EpisodeInfo, tag) not yet matched with its map
+        self._accepted: tuple[values.EpisodeInfo, np.ndarray] | None = None  # the announcement followed
+        self._contexts: list[bytes] = []  # key mode: the tick contexts of the last two announcements followed
         self._was_linked = False
         self._ready_sent: tuple | None = None
-        self._warned: set[tuple[str, int | None]] = set()
         self.wrong_id = ""  # set when the world has no agent of this id
         # One-shot, armed for the moment a round would give up on a missing neighbour: in a normal
         # tick every message comes first and it never fires (64 polling timers would cost a core).
@@ -128,84 +146,97 @@ class AgentNode(Node):
 
     # ------------------------------------------------------------------ callbacks
 
-    def _malformed(self, topic: str, msg, err: MessageError) -> None:
-        self.core.count_malformed()
-        key = (topic, codecs.peek_sender(msg))
-        if key not in self._warned:
-            self._warned.add(key)
-            self.get_logger().warning(f"dropped malformed message on {topic}: {err} (further ones counted silently)")
-
     def _on_map(self, msg) -> None:
-        try:
-            grid = codecs.decode_map(msg)
-        except MessageError as err:
-            self._malformed(topics.MAP, msg, err)
-            return
-        self._maps[values.map_crc32(grid)] = grid
-        while len(self._maps) > 4:
+        grid = codecs.decode_map(msg)
+        # Kept by content, not by CRC: a forged map with the announced CRC cannot push the real one out.
+        context = auth.map_context(grid)
+        self._maps.pop(context, None)
+        self._maps[context] = (values.map_crc32(grid), grid)
+        while len(self._maps) > 8:
             self._maps.pop(next(iter(self._maps)))
         self._try_episode()
 
     def _on_episode(self, msg) -> None:
-        try:
-            info = codecs.decode_episode(msg)
-        except MessageError as err:
-            self._malformed(topics.EPISODE, msg, err)
+        tag = None
+        if self.auth is not None:
+            msg, tag = self.auth.split("episode", msg)
+        self._announcement = (msg, codecs.decode_episode(msg), tag)
+        self._try_episode()
+
+    def _try_episode(self) -> None:
+        if self._announcement is not None and not self._judge_announcement():
             return
+        if self._accepted is None:
+            return
+        self._publish(self.core.set_episode(*self._accepted, time.monotonic()))
+        self._publish_ready()
+
+    def _judge_announcement(self) -> bool:
+        """Match the last announcement with its map and (key mode) verify it over that map: True once
+        it is followed, False while its map is on its way or when it is refused."""
+        msg, info, tag = self._announcement
+        grids = {
+            context: grid
+            for context, (crc, grid) in self._maps.items()
+            if crc == info.map_crc32 and grid.shape == tuple(info.map_shape)
+        }
+        if not grids:
+            return False
+        self._announcement = None
+        if tag is None:
+            grid = list(grids.values())[-1]
+        else:
+            try:
+                grid = grids[self.auth.check("episode", self.sub_episode.topic_name, msg, tag, list(grids))]
+            except AuthError as err:
+                self.intake.drop(topics.EPISODE, msg, err)
+                return False
         if info.num_agents <= self.agent_id:
             # A world's agent count is fixed for its run: this agent would idle forever. main() exits.
             self.wrong_id = (
                 f"agent {self.agent_id}: the world has {info.num_agents} agents (ids 0-{info.num_agents - 1}); "
                 "start this agent with an id below that"
             )
-            return
-        self._info = info
-        self._try_episode()
+            return False
+        self._accepted = (info, grid)
+        context = auth.episode_context(values.episode_key(info))
+        if context not in self._contexts:
+            self._contexts = [context, *self._contexts][:2]
+        return True
 
-    def _try_episode(self) -> None:
-        info = self._info
-        if info is None or info.map_crc32 not in self._maps:
-            return
-        grid = self._maps[info.map_crc32]
-        if grid.shape != tuple(info.map_shape):
-            return
-        self._publish(self.core.set_episode(info, grid, time.monotonic()))
-        self._publish_ready()
+    def _verified(self, kind: str, sub, msg):
+        """Key mode: `msg` without its tag once it verifies in an announcement this agent follows."""
+        return msg if self.auth is None else self.auth.verify(kind, sub.topic_name, msg, self._contexts)
+
+    def _sign(self, pub, context: bytes = b""):
+        return None if self.auth is None else self.auth.signer(pub.topic_name, context)
 
     def _on_sensing(self, msg) -> None:
         info = self.core.episode
-        try:
-            if self.raw:
-                msg = cdr.parse_multiarray(msg, np.int32, "sensing")
-            s = codecs.decode_sensing(
-                msg,
-                agent=self.agent_id,
-                num_agents=info.num_agents if info else None,
-                window=self.core.policy.config.window,
-                radius=SENSING_RADIUS,
-                map_shape=info.map_shape if info else None,
-            )
-        except MessageError as err:
-            self._malformed(topics.sensing(self.agent_id), msg, err)
-            return
+        if self.raw:
+            msg = cdr.parse_multiarray(msg, np.int32, "sensing")
+        s = codecs.decode_sensing(
+            self._verified("sensing", self.sub_sensing, msg),
+            agent=self.agent_id,
+            num_agents=info.num_agents if info else None,
+            window=self.core.policy.config.window,
+            radius=SENSING_RADIUS,
+            map_shape=info.map_shape if info else None,
+        )
         self._publish(self.core.on_sensing(s, time.monotonic()))
 
     def _on_inbox(self, msg) -> None:
         info = self.core.episode
         cfg = self.core.policy.config
-        try:
-            if self.raw:
-                msg = cdr.parse_multiarray(msg, np.float32, "inbox")
-            messages = codecs.decode_inbox(
-                msg,
-                dim=cfg.hidden_dim,
-                num_agents=info.num_agents if info else None,
-                rounds=cfg.comm_rounds,
-                receiver=self.agent_id,
-            )
-        except MessageError as err:
-            self._malformed(topics.inbox(self.agent_id), msg, err)
-            return
+        if self.raw:
+            msg = cdr.parse_multiarray(msg, np.float32, "inbox")
+        messages = codecs.decode_inbox(
+            self._verified("inbox", self.sub_inbox, msg),
+            dim=cfg.hidden_dim,
+            num_agents=info.num_agents if info else None,
+            rounds=cfg.comm_rounds,
+            receiver=self.agent_id,
+        )
         self._publish(self.core.on_comms(messages, time.monotonic()))
 
     def _on_wait_timer(self) -> None:
@@ -246,15 +277,19 @@ class AgentNode(Node):
         state = (self.core.ready_episode, self._linked(), self.core.ready_key)
         if state != self._ready_sent:
             self._ready_sent = state
+            net = self.core.policy.config
             ready = values.Ready(self.agent_id, state[0], state[1], os.getpid(), state[2])
-            self.pub_ready.publish(codecs.encode_ready(ready))
+            ready.fingerprint, ready.message_dim, ready.rounds = net.fingerprint(), net.hidden_dim, net.comm_rounds
+            self.pub_ready.publish(codecs.encode_ready(ready, sign=self._sign(self.pub_ready)))
 
     def _publish(self, outputs) -> None:
+        context = auth.episode_context(self.core.ready_key) if self.auth is not None and outputs else b""
         for m in outputs:
             if isinstance(m, values.CommMessage):
-                self.pub_comm.publish(codecs.encode_comm_raw(m) if self.raw else codecs.encode_comm(m))
+                encode, pub = (codecs.encode_comm_raw if self.raw else codecs.encode_comm), self.pub_comm
             else:
-                self.pub_action.publish(codecs.encode_action_raw(m) if self.raw else codecs.encode_action(m))
+                encode, pub = (codecs.encode_action_raw if self.raw else codecs.encode_action), self.pub_action
+            pub.publish(encode(m, sign=self._sign(pub, context)))
         self._arm_wait_timer()
 
     def _arm_wait_timer(self) -> None:
@@ -316,14 +351,15 @@ def parse_ids(text: str) -> list[int]:
 
 def main(args=None) -> int:
     argv = sys.argv if args is None else args
-    parser = params.node_parser("dhc-agent", __doc__, AGENT_ID, CHECKPOINT, AgentConfig, options=" [--ids IDS]")
+    sources = (AGENT_ID, CHECKPOINT, auth.KEY_FILE, AgentConfig)
+    parser = params.node_parser("dhc-agent", __doc__, *sources, options=" [--ids IDS]")
     parser.add_argument("--ids", help="host several agents in this process, e.g. 0-7 (default: -p agent_id)")
     try:
         # Before rclpy sees them: it would crash on a missing --params-file and ignore a misspelt parameter.
         ids_text = _ids_from_args(argv)
         ids = parse_ids(ids_text) if ids_text else [None]
         names = [f"dhc_agent_{i if i is not None else _agent_id_from_args(argv)}" for i in ids]
-        params.check_ros_args(argv, names, params.known_names(AGENT_ID, CHECKPOINT, AgentConfig))
+        params.check_ros_args(argv, names, params.known_names(*sources))
     except ValueError as err:
         print(f"dhc-agent: {err}", file=sys.stderr)
         return _exit(2, args)

@@ -8,6 +8,8 @@ node) needs these and must never import torch.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 
 import numpy as np
 
@@ -44,6 +46,12 @@ class NetConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def fingerprint(self) -> int:
+        """31-bit hash of the whole architecture: agents announce it when they join, and the world
+        refuses one whose network differs from the others' (its messages would mean nothing to them)."""
+        text = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return int.from_bytes(hashlib.sha256(text).digest()[:4], "little") & 0x7FFFFFFF
 
     @classmethod
     def from_dict(cls, values) -> NetConfig:

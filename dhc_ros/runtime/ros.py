@@ -63,6 +63,7 @@ def evaluate(  # noqa: PLR0913
     seed: int = 0,
     action_selection: str = "",
     backend: str = "auto",
+    key_file: str = "",
 ) -> list[EpisodeResult]:
     """One `EpisodeResult` per instance, in order, from a ROS run of the instances.
 
@@ -74,6 +75,7 @@ def evaluate(  # noqa: PLR0913
     `counters`, a list, receives each instance's counters (timeouts, malformed, relay, timing).
     `seed` and `action_selection` set the world's run seed and override the agents' selection;
     episodes are numbered from 0 within each group, as `dhc-eval` numbers the instances of a set.
+    `key_file`: sign every message with this shared key (`dhc_msgs_py.auth`).
     """
     if not instances:
         return []
@@ -119,6 +121,7 @@ def evaluate(  # noqa: PLR0913
                 log_dir=group_log,
                 echo=False,
                 on_result=on_result,
+                key_file=key_file,
             )
             code = launch.run(timeout)
             if code != 0 or not os.path.exists(result_path):

@@ -224,6 +224,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--single-process", action="store_true", help="with --runtime ros: host all agent nodes in one process"
     )
+    p.add_argument(
+        "--key-file", default="", metavar="KEY", help="with --runtime ros: sign every message with this shared key"
+    )
     return p
 
 
@@ -256,10 +259,18 @@ def check_args(args: argparse.Namespace) -> None:
         (args.agents is not None and args.agents < 1, f"--agents must be >= 1, got {args.agents}"),
         (bool(args.actions) and len(args.instances) > 1, "--actions replays one set at a time"),
         (args.runtime == "ros" and bool(args.actions), "--actions replays through the world alone; use centralized"),
+        (bool(args.key_file) and args.runtime != "ros", "--key-file signs ROS messages; it goes with --runtime ros"),
     ]
     for bad, message in checks:
         if bad:
             raise UsageExit(f"dhc-eval: {message}")
+    if args.key_file:
+        from dhc_msgs_py.auth import load_key
+
+        try:
+            load_key(args.key_file)
+        except ValueError as exc:
+            raise UsageExit(f"dhc-eval: --key-file: {exc}") from None
 
 
 def load_sets(args: argparse.Namespace) -> list[tuple[str, list[Instance]]]:
@@ -302,6 +313,7 @@ def main(argv: list[str] | None = None) -> int:
                 seed=args.seed,
                 action_selection=args.action_selection or "",
                 backend=args.backend,
+                key_file=args.key_file,
             )
         else:
             results = run_centralized(

@@ -38,7 +38,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from dhc_msgs_py import params, topics
+from dhc_msgs_py import auth, params, topics
 from dhc_msgs_py.ros_env import DOMAIN_ENV, claim_simulation, describe_env, setup_ros_env
 from dhc_ros.agent.core import AgentConfig
 from dhc_ros.policy.loader import UNTRAINED, describe
@@ -74,8 +74,13 @@ class Launch:
         view: bool = False,
         namespace: str = "/",
         keep_logs: bool = False,
+        key_file: str = "",
     ):
         self.world_config = world
+        # Refused here, before any process starts, as the nodes would refuse it (exit 2).
+        self.key_file = os.path.abspath(key_file) if key_file else ""
+        if self.key_file:
+            auth.load_key(self.key_file)
         self.num_agents = load_instances(world)[0].num_agents  # refuses a bad source before any process starts
         self.checkpoint = checkpoint
         self.single_process = single_process
@@ -125,6 +130,9 @@ class Launch:
     def _ns_ros_args(self) -> list[str]:
         """The remap that moves a node (and its relative topics) into this run's namespace."""
         return ["-r", f"__ns:={self.namespace}"] if self.namespace != "/" else []
+
+    def _key_ros_args(self) -> list[str]:
+        return ["-p", f"key_file:={self._quote(self.key_file)}"] if self.key_file else []
 
     def _ns_flag(self) -> list[str]:
         return ["--namespace", self.namespace] if self.namespace != "/" else []
@@ -189,6 +197,7 @@ class Launch:
             "-p",
             f"checkpoint:={self._quote(self.checkpoint)}",
             *params.to_ros_args(self.agent_config),
+            *self._key_ros_args(),
         ]
         if self.single_process:
             ids = f"0-{self.num_agents - 1}"
@@ -205,7 +214,7 @@ class Launch:
             # view listen to the world on every topic, the recording has every tick from 0.
             self._wait_for_line("record", LINKED_LINE, 60.0, required=False)
         world_cmd = [py, "-m", "sim_world.node.world_node", "--ros-args", *self._ns_ros_args()]
-        world_cmd += params.to_ros_args(self.world_config)
+        world_cmd += params.to_ros_args(self.world_config) + self._key_ros_args()
         if self.observers:
             world_cmd += ["-p", f"observers:={len(self.observers)}"]
         if self.record:
@@ -354,6 +363,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
     parser.add_argument("--record", default="", metavar="OUT.mcap", help="record every project topic to this MCAP file")
     parser.add_argument("--view", action="store_true", help="draw the grid live in this terminal")
+    parser.add_argument(
+        "--key-file",
+        default="",
+        metavar="KEY",
+        help="sign every message with this shared key (HMAC-SHA256) and drop unsigned ones (README: threat model)",
+    )
     params.add_arguments(parser, WorldConfig)
     params.add_arguments(parser, AgentConfig)
     # No fixed default: a MovingAI scenario says how many agents it has, random instances get WorldConfig's.
@@ -404,6 +419,7 @@ def _launch_from_args(ns: argparse.Namespace) -> Launch:
         view=ns.view,
         namespace=namespace,
         keep_logs=ns.keep_logs,
+        key_file=ns.key_file,
     )
 
 

@@ -18,6 +18,7 @@ test can run it against in-memory agents. Per episode:
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import time
 from collections.abc import Callable
@@ -157,9 +158,13 @@ class EpisodeStats:
         self.received = [0] * n  # messages the agent received (sensing + inbox), summed over ticks
         self.reports = [0] * n  # actions received in time (ticks the agent reported)
         self.escapes = [0] * n  # actions that were escape draws (the agent reports them)
+        # readiness for an announcement this world never made (a spoof followed, or a second world)
+        self.foreign_ready = [0] * n
         self.first_tick: float | None = None  # when tick 0 began (every agent ready, or the join timeout)
         self.absent_at_start: list[int] = []
         self.malformed: dict[str, int] = {}  # topic -> malformed messages the world dropped
+        self.malformed_senders: dict[str, dict[str, int]] = {}  # topic -> claimed sender ('?': none) -> count
+        self.auth_rejected: dict[str, int] = {}  # topic -> messages without a valid tag (key mode)
         self.relay_start = {}
         self.tick_times: list[float] = []
         self.start = time.monotonic()
@@ -180,6 +185,11 @@ class WorldCore:
         self.relay = CommRelay(config.comm_range, config.drop_probability, config.drop_seed, config.bundle_wait)
         self.ready: dict[int, Ready] = {}
         self.lost = [False] * self.num_agents
+        # The network every agent must run, (fingerprint, message length, rounds): the most common one among
+        # the agents ready for the first episode. An agent with another is refused until it runs this one.
+        self.network: tuple[int, int, int] | None = None
+        self.refused: dict[int, tuple[int, int, int]] = {}
+        self._announced: set[int] = set()  # episode keys of this world's announcements
         self.results: list[dict] = []
         self.episode = -1
         self.key = 0  # episode_key of the current announcement
@@ -200,19 +210,51 @@ class WorldCore:
         return self._announce(0, now)
 
     def on_ready(self, r: Ready, now: float) -> list:
+        out: list = []
         if r.agent < self.num_agents:
             self.ready[r.agent] = r
-        return self.poll(now)
+            # While ticking (at the join, a restarted world still sees readiness for its predecessor's).
+            if self.state == STATE_RUNNING and r.key and r.key not in self._announced:
+                self._stats.foreign_ready[r.agent] += 1
+                out.append(
+                    (
+                        "log",
+                        f"agent {r.agent} is ready for an announcement this world never made (a spoofed "
+                        "/dhc/episode or a second world in this domain and namespace)",
+                    )
+                )
+            if self.network is None and self.state != STATE_JOINING:
+                self.network = _network(r)  # nobody was ready for the first tick: the first to come sets it
+            out += self._check_network(r.agent)
+        return out + self.poll(now)
 
-    def on_malformed(self, topic: str) -> None:
-        self._stats.malformed[topic] = self._stats.malformed.get(topic, 0) + 1
+    def on_malformed(self, topic: str, sender: int | None = None, auth: bool = False) -> None:
+        """A message the world dropped: `auth` for one without a valid tag."""
+        counts = self._stats.auth_rejected if auth else self._stats.malformed
+        counts[topic] = counts.get(topic, 0) + 1
+        if not auth:
+            who = self._stats.malformed_senders.setdefault(topic, {})
+            key = "?" if sender is None else str(sender)
+            who[key] = who.get(key, 0) + 1
+
+    @property
+    def message_dim(self) -> int | None:
+        """Values per message of the accepted network (None until one is)."""
+        return self.network[1] if self.network else None
+
+    @property
+    def rounds(self) -> int | None:
+        return self.network[2] if self.network else None
 
     def on_comm(self, m: CommMessage, now: float) -> list:
         """Relay one agent's round message to the inboxes of the agents in range (bundled, see CommRelay)."""
+        if m.sender in self.refused or self.message_dim is None or m.vector.size != self.message_dim:
+            self.relay.counters.stale += 1  # nobody could read it (the decoder refuses a wrong length once known)
+            return []
         return [("inbox", j, b) for j, b in self.relay.route(m, now)]
 
     def on_action(self, a: ActionMessage, now: float) -> list:
-        if self.world is None or a.episode != self.episode or a.agent >= self.num_agents:
+        if self.world is None or a.episode != self.episode or a.agent >= self.num_agents or a.agent in self.refused:
             return []
         i = a.agent
         if self.state != STATE_RUNNING or a.tick < self.world.tick:
@@ -242,13 +284,13 @@ class WorldCore:
         if self.state == STATE_JOINING:
             waiting = [i for i in range(self.num_agents) if not self.lost[i] and not self._is_ready(i)]
             if not waiting:
-                return self._begin_tick(now)
+                return self._settle_network() + self._begin_tick(now)
             if now - self._phase_start >= self.config.join_timeout:
                 for i in waiting:
                     self.lost[i] = True
                 self._stats.absent_at_start = waiting
                 note = ("log", f"episode {self.episode}: agents {waiting} not ready, starting without them")
-                return [note, *self._begin_tick(now)]
+                return [note, *self._settle_network(), *self._begin_tick(now)]
             return []
         if self.state == STATE_RUNNING:
             if self._next_tick_at is not None:
@@ -269,6 +311,35 @@ class WorldCore:
     def _is_ready(self, i: int) -> bool:
         r = self.ready.get(i)
         return r is not None and r.episode == self.episode and r.key == self.key and r.linked and self.linked(i)
+
+    def _settle_network(self) -> list:
+        """Before the first tick: the most common network among the ready agents (a tie: the one of the
+        lowest id) becomes the run's; agents with another are refused."""
+        if self.network is None:
+            ready = [_network(self.ready[i]) for i in range(self.num_agents) if self._is_ready(i)]
+            if not ready:
+                return []
+            self.network = collections.Counter(ready).most_common(1)[0][0]
+        return [line for i in sorted(self.ready) for line in self._check_network(i)]
+
+    def _check_network(self, i: int) -> list:
+        if self.network is None:
+            return []
+        net = _network(self.ready[i])
+        if net == self.network:
+            self.refused.pop(i, None)  # restarted with the run's network: it may rejoin
+            return []
+        if self.refused.get(i) == net:
+            return []  # said already
+        self.refused[i] = net
+        self.lost[i] = True  # nobody waits for it; it gets no sensing, its actions and messages are dropped
+        return [
+            (
+                "log",
+                f"REFUSED agent {i}: its network ({_describe_network(net)}) cannot talk to the others' "
+                f"({_describe_network(self.network)}); it stays in place until restarted with their checkpoint",
+            )
+        ]
 
     def _mark_alive(self, i: int) -> None:
         if self.lost[i]:
@@ -291,6 +362,7 @@ class WorldCore:
             episode, self.config.max_steps, map_crc32(inst.grid), inst.shape, inst.goals, self.config.seed
         )
         self.key = episode_key(info)
+        self._announced.add(self.key)
         return [("map", inst.grid), ("episode", info), ("status", self._status()), *self.poll(now)]
 
     def _status(self) -> Status:
@@ -315,7 +387,7 @@ class WorldCore:
             self._stats.first_tick = now
         expected = np.array([not lost for lost in self.lost])
         self.relay.set_tick(self.episode, self.world.tick, self.world.positions, expected)
-        out: list = [("sensing", s.agent, s) for s in sensings(self.world, self.episode)]
+        out: list = [("sensing", s.agent, s) for s in sensings(self.world, self.episode) if s.agent not in self.refused]
         out.append(("status", self._status()))
         return out
 
@@ -390,6 +462,10 @@ class WorldCore:
             "seed": self.config.seed,
             "escapes": st.escapes,
             "malformed": dict(sorted(st.malformed.items())),
+            "malformed_senders": dict(sorted(st.malformed_senders.items())),
+            "auth_rejected": dict(sorted(st.auth_rejected.items())),
+            "foreign_ready": st.foreign_ready,
+            "refused": sorted(self.refused),
             "relay": relay,
             "messages_received_per_agent_tick": round(sum(st.received) / reports, 3) if reports else None,
             "messages_received_max_agent_tick": (
@@ -414,12 +490,23 @@ def totals(results: list[dict]) -> dict:
         "msg_timeouts",
         "agent_malformed",
         "escapes",
+        "foreign_ready",
     ):
         out[key] = int(sum(sum(r[key]) for r in results))
-    malformed: dict[str, int] = {}
-    for r in results:
-        for topic, c in r["malformed"].items():
-            malformed[topic] = malformed.get(topic, 0) + c
-    out["malformed"] = malformed
+    for key in ("malformed", "auth_rejected"):
+        per_topic: dict[str, int] = {}
+        for r in results:
+            for topic, c in r[key].items():
+                per_topic[topic] = per_topic.get(topic, 0) + c
+        out[key] = per_topic
     out["relay"] = {k: sum(r["relay"][k] for r in results) for k in results[0]["relay"]} if results else {}
     return out
+
+
+def _network(r: Ready) -> tuple[int, int, int]:
+    return (r.fingerprint, r.message_dim, r.rounds)
+
+
+def _describe_network(net: tuple[int, int, int]) -> str:
+    fingerprint, dim, rounds = net
+    return f"fingerprint {fingerprint:08x}, {dim}-value messages, {rounds} rounds"

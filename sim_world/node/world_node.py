@@ -31,9 +31,10 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, Int32MultiArray, String
 
-from dhc_msgs_py import cdr, codecs, params, qos, topics, values
+from dhc_msgs_py import auth, cdr, codecs, params, qos, topics, values
+from dhc_msgs_py.auth import AuthError
+from dhc_msgs_py.intake import Intake
 from dhc_msgs_py.ros_env import make_executor, setup_ros_env
-from dhc_msgs_py.values import MessageError
 from sim_world.instances import InstanceError, count_scenario_agents
 from sim_world.node.visualization import VizPublisher
 from sim_world.node.world_core import WorldConfig, WorldCore, load_instances, totals
@@ -61,6 +62,8 @@ class WorldNode(Node):
             if config.map and config.scen and "agents" not in self._parameter_overrides:
                 config.agents = count_scenario_agents(config.scen)
         self.config = config.validate()
+        self.auth = auth.from_file(params.declare_one(self, auth.KEY_FILE))
+        self._contexts: list[bytes] = []  # key mode: the tick contexts of this world's last two announcements
         instances = load_instances(self.config)
         self.core = WorldCore(instances, self.config, linked=self._linked)
         n = self.core.num_agents
@@ -78,11 +81,13 @@ class WorldNode(Node):
             self.create_publisher(Float32MultiArray, topics.inbox(i), qos.INBOX, event_callbacks=QUIET_PUB)
             for i in range(n)
         ]
+        # Every callback guarded: a message it cannot use is counted per topic and sender, and dropped.
+        self.intake = Intake(self, self._on_drop)
         self.sub_action = [
             self.create_subscription(
                 Int32MultiArray,
                 topics.action(i),
-                partial(self._on_action, i),
+                self.intake.guard(topics.action(i), partial(self._on_action, i)),
                 qos.TICK,
                 event_callbacks=QUIET_SUB,
                 raw=self.raw,
@@ -93,7 +98,7 @@ class WorldNode(Node):
             self.create_subscription(
                 Float32MultiArray,
                 topics.comm(i),
-                partial(self._on_comm, i),
+                self.intake.guard(topics.comm(i), partial(self._on_comm, i)),
                 qos.TICK,
                 event_callbacks=QUIET_SUB,
                 raw=self.raw,
@@ -101,9 +106,8 @@ class WorldNode(Node):
             for i in range(n)
         ]
         self.sub_ready = self.create_subscription(
-            Int32MultiArray, topics.READY, self._on_ready, qos.LATCHED_MANY_WRITERS
+            Int32MultiArray, topics.READY, self.intake.guard(topics.READY, self._on_ready), qos.LATCHED_MANY_WRITERS
         )
-        self._warned: set[tuple[str, int | None]] = set()
         self._last_progress = 0.0
         self.finished = False
         # Observers (dhc-launch --record / --view) must see tick 0, but only the agents may stop a run:
@@ -156,39 +160,41 @@ class WorldNode(Node):
             and self.sub_comm[i].get_publisher_count() > 0
         )
 
-    def _malformed(self, topic: str, msg, err: MessageError) -> None:
-        self.core.on_malformed(topic)
-        key = (topic, codecs.peek_sender(msg))
-        if key not in self._warned:  # once per topic and sender: a flood must not flood the log
-            self._warned.add(key)
-            self.get_logger().warning(f"dropped malformed message on {topic}: {err} (further ones counted silently)")
+    def _on_drop(self, topic: str, sender: int | None, err: Exception) -> None:
+        self.core.on_malformed(topic, sender, auth=isinstance(err, AuthError))
+
+    def _verified(self, kind: str, sub, msg, contexts):
+        """Key mode: `msg` without its tag once it verifies in one of `contexts`."""
+        return msg if self.auth is None else self.auth.verify(kind, sub.topic_name, msg, contexts)
+
+    def _sign(self, pub, context: bytes):
+        return None if self.auth is None else self.auth.signer(pub.topic_name, context)
 
     def _on_ready(self, msg) -> None:
-        try:
-            r = codecs.decode_ready(msg, self.core.num_agents)
-        except MessageError as err:
-            self._malformed(topics.READY, msg, err)
-            return
+        r = codecs.decode_ready(self._verified("ready", self.sub_ready, msg, (b"",)), self.core.num_agents)
         self._emit(self.core.on_ready(r, time.monotonic()))
 
     def _on_action(self, i: int, msg) -> None:
-        try:
-            if self.raw:
-                msg = cdr.parse_multiarray(msg, np.int32, "action")
-            a = codecs.decode_action(msg, agent=i)
-        except MessageError as err:
-            self._malformed(topics.action(i), msg, err)
-            return
+        if self.raw:
+            msg = cdr.parse_multiarray(msg, np.int32, "action")
+        a = codecs.decode_action(
+            self._verified("action", self.sub_action[i], msg, self._contexts),
+            agent=i,
+            num_agents=self.core.num_agents,
+            rounds=self.core.rounds,
+        )
         self._emit(self.core.on_action(a, time.monotonic()))
 
     def _on_comm(self, i: int, msg) -> None:
-        try:
-            if self.raw:
-                msg = cdr.parse_multiarray(msg, np.float32, "comm")
-            m = codecs.decode_comm(msg, num_agents=self.core.num_agents, sender=i)
-        except MessageError as err:
-            self._malformed(topics.comm(i), msg, err)
-            return
+        if self.raw:
+            msg = cdr.parse_multiarray(msg, np.float32, "comm")
+        m = codecs.decode_comm(
+            self._verified("comm", self.sub_comm[i], msg, self._contexts),
+            dim=self.core.message_dim,
+            num_agents=self.core.num_agents,
+            rounds=self.core.rounds,
+            sender=i,
+        )
         self._emit(self.core.on_comm(m, time.monotonic()))
 
     def _on_timer(self) -> None:
@@ -199,12 +205,10 @@ class WorldNode(Node):
     def _emit(self, outputs) -> None:
         for out in outputs:
             kind = out[0]
-            if kind == "inbox":
-                encode = codecs.encode_inbox_raw if self.raw else codecs.encode_inbox
-                self.pub_inbox[out[1]].publish(encode(out[2]))
-            elif kind == "sensing":
-                encode = codecs.encode_sensing_raw if self.raw else codecs.encode_sensing
-                self.pub_sensing[out[1]].publish(encode(out[2]))
+            if kind in ("inbox", "sensing"):
+                pub = (self.pub_inbox if kind == "inbox" else self.pub_sensing)[out[1]]
+                encode = getattr(codecs, f"encode_{kind}_raw" if self.raw else f"encode_{kind}")
+                pub.publish(encode(out[2], sign=self._sign(pub, self._contexts[0]) if self.auth else None))
             elif kind == "status":
                 self.pub_status.publish(codecs.encode_status(out[1]))
                 self._publish_viz(out[1])
@@ -212,7 +216,11 @@ class WorldNode(Node):
             elif kind == "map":
                 self.pub_map.publish(codecs.encode_map(out[1], self.get_clock().now().to_msg()))
             elif kind == "episode":
-                self.pub_episode.publish(codecs.encode_episode(out[1]))
+                info = out[1]
+                self._contexts = [auth.episode_context(values.episode_key(info)), *self._contexts][:2]
+                grid = self.core.instances[info.episode].grid
+                sign = self._sign(self.pub_episode, auth.map_context(grid)) if self.auth else None
+                self.pub_episode.publish(codecs.encode_episode(info, sign=sign))
             elif kind == "result":
                 self._report(out[1])
             elif kind == "log":
@@ -245,7 +253,9 @@ class WorldNode(Node):
             f"episode {summary['episode']} ({summary['instance']}): {outcome}, {summary['ticks_per_s']} ticks/s; "
             f"action timeouts {sum(summary['action_timeouts'])}, message timeouts {sum(summary['msg_timeouts'])}, "
             f"malformed {sum(summary['malformed'].values()) + sum(summary['agent_malformed'])}, "
-            f"relay drops {summary['relay']['dropped']}",
+            f"relay drops {summary['relay']['dropped']}"
+            + (f", unsigned or forged {sum(summary['auth_rejected'].values())}" if self.auth else "")
+            + (f", REFUSED agents {summary['refused']}" if summary["refused"] else ""),
             flush=True,
         )
         print(RESULT_PREFIX + json.dumps(brief, sort_keys=True), flush=True)
@@ -267,7 +277,7 @@ class WorldNode(Node):
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     """The command line outside `--ros-args`: only `--help`, which lists the ROS parameters."""
-    parser = params.node_parser("dhc-world", __doc__, WorldConfig, OBSERVERS, RECORDER)
+    parser = params.node_parser("dhc-world", __doc__, WorldConfig, OBSERVERS, RECORDER, auth.KEY_FILE)
     return parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
 
 
@@ -275,7 +285,7 @@ def main(args=None) -> int:
     argv = sys.argv if args is None else args
     try:
         # Before rclpy sees them: it would crash on a missing --params-file and ignore a misspelt parameter.
-        params.check_ros_args(argv, ["dhc_world"], params.known_names(WorldConfig, OBSERVERS, RECORDER))
+        params.check_ros_args(argv, ["dhc_world"], params.known_names(WorldConfig, OBSERVERS, RECORDER, auth.KEY_FILE))
     except ValueError as err:
         print(f"dhc-world: {err}", file=sys.stderr)
         return 2

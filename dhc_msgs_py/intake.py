@@ -1,0 +1,56 @@
+"""Guarded subscription callbacks: a message a node cannot use is counted and dropped, never raised.
+
+An exception out of an rclpy callback ends the executor's spin and with it the node: one bad
+message on a latched topic would kill every node that subscribes, now and when it starts later.
+`Intake.guard` wraps a node's handler so that any error handling a message (a `MessageError`
+of a decoder, an `AuthError`, or anything unforeseen) is counted per (topic, sender), reported
+to the node (`on_drop`) and logged once per topic and sender, with the traceback when the error
+was not a `MessageError`. Only the shutdown of the node's context passes through.
+"""
+
+from __future__ import annotations
+
+import traceback
+from collections.abc import Callable
+
+from dhc_msgs_py import codecs
+from dhc_msgs_py.values import MessageError
+
+
+class Intake:
+    def __init__(self, node, on_drop: Callable[[str, int | None, Exception], None]):
+        self.node = node
+        self.on_drop = on_drop
+        self.dropped: dict[tuple[str, int | None], int] = {}  # (topic, claimed sender) -> messages dropped
+
+    def guard(self, topic: str, handler: Callable[[object], None]) -> Callable[[object], None]:
+        def callback(msg) -> None:
+            try:
+                handler(msg)
+            except Exception as err:
+                if not self.node.context.ok():
+                    raise  # shutting down: the spin loop ends as it would without the guard
+                self.drop(topic, msg, err)
+
+        return callback
+
+    def drop(self, topic: str, msg, err: Exception) -> None:
+        sender = err.sender if isinstance(err, MessageError) else None
+        if sender is None:
+            try:
+                sender = codecs.peek_sender(msg)
+            except Exception:
+                sender = None
+        key = (topic, sender)
+        first = key not in self.dropped
+        self.dropped[key] = self.dropped.get(key, 0) + 1
+        self.on_drop(topic, sender, err)
+        if first:  # once per topic and sender: a flood must not flood the log
+            who = f" (sender {sender})" if sender is not None else ""
+            if isinstance(err, MessageError):
+                what = str(err)
+            else:
+                what = f"could not handle it: {type(err).__name__}: {err}\n{traceback.format_exc()}"
+            self.node.get_logger().warning(
+                f"dropped a message on {topic}{who}: {what} (further ones from it are counted silently)"
+            )
