@@ -42,6 +42,7 @@ import itertools
 import json
 import os
 import platform
+import secrets
 import shutil
 import signal
 import statistics
@@ -135,6 +136,7 @@ class StampedLaunch(Launch):
     def start(self) -> None:
         py = sys.executable
         agent_args = ["-p", f"checkpoint:={self._quote(self.checkpoint)}", *params.to_ros_args(self.agent_config)]
+        agent_args += self._key_ros_args()
         if self.single_process:
             ids = f"0-{self.num_agents - 1}"
             self.agents["agents"] = self._spawn(
@@ -144,7 +146,7 @@ class StampedLaunch(Launch):
             for i in range(self.num_agents):
                 cmd = [py, HELPERS, "agent", "--ros-args", "-p", f"agent_id:={i}", *agent_args]
                 self.agents[f"agent_{i}"] = self._spawn(cmd, f"agent_{i}")
-        world_cmd = [py, HELPERS, "world", "--ros-args", *params.to_ros_args(self.world_config)]
+        world_cmd = [py, HELPERS, "world", "--ros-args", *params.to_ros_args(self.world_config), *self._key_ros_args()]
         self.world = self._spawn(world_cmd, None, stdout=subprocess.PIPE)
         self._reader = threading.Thread(target=self._read_world, daemon=True)
         self._reader.start()
@@ -248,7 +250,14 @@ class RunFailed(RuntimeError):
 
 # Many parameters on purpose: one launch, measured top to bottom: splitting it would scatter the timing.
 def run_ros(  # noqa: PLR0913, PLR0915, PLR0917
-    case: Case, single: bool, checkpoint: str, backend: str, args, registry: list, processes: Processes
+    case: Case,
+    single: bool,
+    checkpoint: str,
+    backend: str,
+    args,
+    registry: list,
+    processes: Processes,
+    key_file: str = "",
 ) -> dict:
     """One launch of the world and the agents; measurements of ticks warmup .. warmup+ticks-1."""
     steps = args.warmup + args.ticks
@@ -278,6 +287,7 @@ def run_ros(  # noqa: PLR0913, PLR0915, PLR0917
         os.path.join(tmp, "logs"),
         False,
         env=env,
+        key_file=key_file,
     )
     registry.append(launch)
     where = f"{case.agents} agents, {'single process' if single else 'one process each'}"
@@ -610,6 +620,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="executor of every node (DHC_EXECUTOR; default: as set, else events)",
     )
+    p.add_argument(
+        "--key",
+        choices=["off", "on", "both"],
+        default="off",
+        help="the shared-key mode (every message signed, HMAC-SHA256): off, on, or both side by side",
+    )
     p.add_argument("--no-memory-check", action="store_true", help="run even when free memory looks too small")
     p.add_argument("--json", default=None, help="also write the measurements here")
     p.add_argument("--keep", action="store_true", help="keep each run's logs and time stamps (paths on stderr)")
@@ -646,6 +662,12 @@ def main(argv: list[str] | None = None) -> int:  # noqa: PLR0915
     if args.big:
         cases.append(make_case(128, 80, args.index, args.seed))
     modes = list(MODES) if args.modes == "both" else [args.modes]
+    keys = {"off": [""], "on": ["key"], "both": ["", "key"]}[args.key]
+    key_file = ""
+    if "key" in keys:
+        key_file = os.path.join(tempfile.mkdtemp(prefix="dhc_bench_key_"), "dhc.key")
+        with open(key_file, "w") as f:
+            f.write(secrets.token_hex(32))
 
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _raise_interrupt)
@@ -658,9 +680,9 @@ def main(argv: list[str] | None = None) -> int:  # noqa: PLR0915
         for case, backend in itertools.product(cases, args.backends):
             # The floor computes with the agents' backend, so the traces compare exactly.
             floor = centralized(policies[backend], case.instance, args.warmup + args.ticks, args.warmup)
-            for mode in modes:
+            for mode, keyed in itertools.product(modes, keys):
                 single = MODES[mode]
-                label = f"{mode}, {backend}"
+                label = f"{mode}, {backend}" + (", key" if keyed else "")
                 need = memory_needed(case.agents, single, backend)
                 avail = psutil.virtual_memory().available
                 if need > avail and not args.no_memory_check:
@@ -670,7 +692,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: PLR0915
                     )
                     continue
                 try:
-                    r = run_ros(case, single, checkpoint, backend, args, registry, processes)
+                    r = run_ros(case, single, checkpoint, backend, args, registry, processes, key_file if keyed else "")
                 except RunFailed as err:
                     skipped.append(f"{case.agents} agents, {label}: FAILED: {err}")
                     code = 1

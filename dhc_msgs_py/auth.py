@@ -81,6 +81,15 @@ def map_context(grid: np.ndarray) -> bytes:
     return hashlib.sha256(struct.pack("<II", *cells.shape) + cells.tobytes()).digest()
 
 
+def strip_tag(msg) -> bool:
+    """Remove a tag entry from `msg` if it has one (reading needs no key: dhc-echo); True if it had one."""
+    dims = list(getattr(getattr(msg, "layout", None), "dim", ()))
+    if dims and isinstance(dims[-1].label, str) and dims[-1].label.startswith(TAG_PREFIX):
+        msg.layout.dim = dims[:-1]
+        return True
+    return False
+
+
 class Authenticator:
     def __init__(self, key: bytes):
         if len(key) < MIN_KEY_BYTES:
@@ -110,11 +119,9 @@ class Authenticator:
     def split(kind: str, msg) -> tuple[object, str]:
         """`msg` with its tag entry removed (in place), and the tag; AuthError if it has none."""
         dims = list(getattr(getattr(msg, "layout", None), "dim", ()))
-        label = dims[-1].label if dims else ""
-        if not isinstance(label, str) or not label.startswith(TAG_PREFIX):
+        if not strip_tag(msg):
             raise AuthError(kind, "hmac", "no authentication tag: sent without the key")
-        msg.layout.dim = dims[:-1]
-        return msg, label[len(TAG_PREFIX) :]
+        return msg, dims[-1].label[len(TAG_PREFIX) :]
 
     def check(self, kind: str, topic: str, msg, tag: str, contexts: Sequence[bytes]) -> bytes:
         """The context in which `tag` is the tag of `msg` (without its tag entry); AuthError if none.

@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from dhc_msgs_py import codecs, qos, topics, values
+from dhc_msgs_py import auth, codecs, qos, topics, values
 from dhc_msgs_py.ros_env import describe_env, setup_ros_env
 from dhc_msgs_py.values import MessageError
 from sim_world.grid import action_name
@@ -206,13 +206,15 @@ def _echo(node, topic: str, namespace: str, count: int) -> int:
         nonlocal seen
         seen += 1
         try:
-            print(show(msg), flush=True)
+            signed = auth.strip_tag(msg)  # shown, not verified: dhc-echo holds no key
+            print(show(msg) + ("\n(signed: hmac tag not checked)" if signed else ""), flush=True)
         except MessageError as err:
             print(f"malformed: {err}", flush=True)
         print("---", flush=True)
 
     def on_episode(msg) -> None:
         with contextlib.suppress(MessageError):
+            auth.strip_tag(msg)
             shape[0] = tuple(codecs.decode_episode(msg).map_shape)
 
     if topics.parse_agent_topic(topic, namespace) is not None:
