@@ -44,6 +44,7 @@ def files(tmp_path_factory):
     (tmp / "text.npz").write_text("maps, starts, goals\n")
     (tmp / "notes.txt").write_text("not a checkpoint\n")
     (tmp / "typo.yaml").write_text("dhc_world:\n  ros__parameters:\n    max_stepz: 20\n")
+    (tmp / "short.key").write_text("abcd\n")
     return tmp
 
 
@@ -67,6 +68,12 @@ MISTAKES = [
     ("dhc-agent", "--ids 3-1", r"--ids 3-1: the range 3-1 runs backwards; write 1-3"),
     ("dhc-agent", "--ros-args -p agent_id:=0 -p msg_timeot:=1", r"did you mean 'msg_timeout'"),
     ("dhc-make-instances", "--agents 4 --seed 1 --out-dir {d}/notes.txt", r"--out-dir .*notes\.txt: exists and is not"),
+    # The shared key: a missing file, or one too short to be a key.
+    ("dhc-launch", "--random-seed 1 --key-file {d}/absent.key", r"key file .*absent\.key: No such file"),
+    ("dhc-world", "--ros-args -p random_seed:=1 -p key_file:={d}/short.key", r"short\.key: 4 bytes, need at least 16"),
+    ("dhc-agent", "--ros-args -p agent_id:=0 -p key_file:={d}/short.key", r"short\.key: 4 bytes, need at least 16"),
+    ("dhc-eval", "--instances {d}/good.npz --key-file {d}/short.key", r"--key-file signs ROS messages; it goes with"),
+    ("dhc-eval", "--runtime ros --instances {d}/good.npz --key-file {d}/short.key", r"--key-file: key file .*short"),
 ]
 
 
