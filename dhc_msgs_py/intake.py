@@ -13,7 +13,11 @@ from __future__ import annotations
 import traceback
 from collections.abc import Callable
 
+import numpy as np
+
 from dhc_msgs_py import codecs
+from dhc_msgs_py.auth import TAG_PREFIX
+from dhc_msgs_py.cdr import parse_multiarray
 from dhc_msgs_py.values import MessageError
 
 
@@ -48,9 +52,20 @@ class Intake:
         if first:  # once per topic and sender: a flood must not flood the log
             who = f" (sender {sender})" if sender is not None else ""
             if isinstance(err, MessageError):
-                what = str(err)
+                what = str(err) + (" (it is signed: give this node the run's key_file)" if _signed(msg) else "")
             else:
                 what = f"could not handle it: {type(err).__name__}: {err}\n{traceback.format_exc()}"
             self.node.get_logger().warning(
                 f"dropped a message on {topic}{who}: {what} (further ones from it are counted silently)"
             )
+
+
+def _signed(msg) -> bool:
+    """Whether a message (or its serialized bytes) ends with an authentication tag entry."""
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        try:
+            msg = parse_multiarray(msg, np.uint8)
+        except MessageError:
+            return False
+    dims = getattr(getattr(msg, "layout", None), "dim", None)
+    return bool(dims) and str(getattr(dims[-1], "label", "")).startswith(TAG_PREFIX)
