@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -330,3 +331,23 @@ def test_unreadable_bytes_are_message_errors():
     bad_label = bytearray(raw)
     bad_label[12] = 0xFF  # inside the first label: not UTF-8
     assert _err(cdr.parse_multiarray, bytes(bad_label), np.float32).field == "encoding"
+
+
+def test_bounds_a_receiver_checks():
+    """Finite but impossible values: a message value no GRU state takes, counters beyond one tick, a shared goal."""
+    vec = np.zeros(8, np.float32)
+    vec[3] = 3e38
+    comm = codecs.encode_comm(values.CommMessage(0, 1, 1, 2, vec))
+    assert "magnitude 3e+38" in str(_err(codecs.decode_comm, comm, dim=8))
+    vec[3] = 1.0  # a GRU state's extreme is fine
+    assert codecs.decode_comm(codecs.encode_comm(values.CommMessage(0, 1, 1, 2, vec)), dim=8).vector[3] == 1.0
+    bounds = {"agent": 1, "num_agents": 4, "rounds": 2}
+    ok = values.ActionMessage(0, 1, 1, 2, skipped=6, received=7, malformed=values.MAX_REPORTED_MALFORMED)
+    assert codecs.decode_action(codecs.encode_action(ok), **bounds) == ok
+    for lie in ({"skipped": 7}, {"received": 8}, {"malformed": values.MAX_REPORTED_MALFORMED + 1}):
+        bad = dataclasses.replace(ok, **lie)
+        assert _err(codecs.decode_action, codecs.encode_action(bad), **bounds).field == "report"
+    shared = codecs.encode_episode(values.EpisodeInfo(0, 10, 1, (4, 4), np.array([[1, 1], [1, 1]])))
+    assert "share a goal" in str(_err(codecs.decode_episode, shared))
+    huge = codecs.encode_episode(values.EpisodeInfo(0, 10, 1, (5000, 4), np.array([[1, 1]])))
+    assert _err(codecs.decode_episode, huge).field == "map_rows/map_cols"
