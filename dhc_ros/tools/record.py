@@ -35,7 +35,7 @@ import time
 from collections.abc import Iterable, Sequence
 from functools import partial
 
-from dhc_msgs_py import codecs, qos, topics, values
+from dhc_msgs_py import auth, codecs, qos, topics, values
 
 SEPARATOR = "=" * 80
 READER_DEPTH = 1000  # the recorder's own queue: a busy machine must not make it drop bursts
@@ -364,6 +364,7 @@ class Recorder:
 
         try:
             msg = deserialize_message(data, Int32MultiArray)
+            auth.strip_tag(msg)  # a keyed run's announcement: read, not verified
             if topic == self._abs(topics.EPISODE):
                 self._add_agents(codecs.decode_episode(msg).num_agents)
             else:

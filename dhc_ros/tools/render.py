@@ -164,6 +164,7 @@ def load_recording(path: str, episode: int | None = None) -> Run:  # noqa: PLR09
     from std_msgs.msg import Int32MultiArray, String
 
     from dhc_msgs_py import codecs, topics, values
+    from dhc_msgs_py.auth import strip_tag
 
     wanted = {topics.MAP: OccupancyGrid, topics.EPISODE: Int32MultiArray, topics.STATUS: Int32MultiArray}
     wanted[topics.RESULT] = String
@@ -188,6 +189,7 @@ def load_recording(path: str, episode: int | None = None) -> Run:  # noqa: PLR09
                         grid = codecs.decode_map(msg)
                         maps[values.map_crc32(grid)] = grid
                     elif name == topics.EPISODE:
+                        strip_tag(msg)  # recorded from a keyed run: drawn, not verified
                         info = codecs.decode_episode(msg)
                         episodes[info.episode] = info
                     elif name == topics.STATUS:

@@ -26,7 +26,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from dhc_msgs_py import codecs, qos, topics, values
+from dhc_msgs_py import auth, codecs, qos, topics, values
 from sim_world.palette import agent_palette
 
 OBSTACLE, FREE = "#", "."
@@ -163,6 +163,7 @@ class TerminalView:
 
     def _on_episode(self, msg) -> None:
         try:
+            auth.strip_tag(msg)  # a keyed run's announcement: shown, not verified
             info = codecs.decode_episode(msg)
         except values.MessageError:
             return
