@@ -28,7 +28,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dhc_msgs_py.values import ActionMessage, CommMessage, EpisodeInfo, Sensing, episode_key
+from dhc_msgs_py.values import (
+    MAX_REPORTED_MALFORMED,
+    ActionMessage,
+    CommMessage,
+    EpisodeInfo,
+    Sensing,
+    episode_key,
+)
 from dhc_ros.policy.action_selection import MODES, AgentSelector
 from dhc_ros.policy.loader import AUTO, BACKENDS
 from sim_world.sensing import assemble, heuristic_maps, select_neighbours
@@ -310,6 +317,8 @@ class AgentCore:
             self.hidden = self.message
             self.phase = IDLE
             self.counters["ticks"] += 1
+            # The world refuses a report beyond the bound: a longer flood is reported over several actions.
+            malformed = min(self.malformed_unreported, MAX_REPORTED_MALFORMED)
             out.append(
                 ActionMessage(
                     self.episode.episode,
@@ -318,11 +327,11 @@ class AgentCore:
                     action,
                     skipped=self._tick_counts["skipped"],
                     received=self._tick_counts["received"],
-                    malformed=self.malformed_unreported,
+                    malformed=malformed,
                     escaped=self.selector.escapes - escapes,
                 )
             )
-            self.malformed_unreported = 0
+            self.malformed_unreported -= malformed
         return out
 
     def _drop_old_buffers(self) -> None:
