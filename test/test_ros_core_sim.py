@@ -329,3 +329,25 @@ def test_agents_start_over_with_a_world_that_restarted_the_same_episode(policy):
         kept.append(out.actions)
         world.step(out.actions)
     assert not np.array_equal(np.array(kept), ref.actions), "the hidden state does not matter here: test nothing"
+
+
+def test_the_world_takes_the_most_common_network_and_refuses_another_until_it_matches():
+    """The join's fingerprint check in the core alone: agents 0 and 1 run one network, agent 2 another."""
+    world = WorldCore(_instances(3, count=1), WorldConfig(random_seed=0, max_steps=5))
+    world.start(0.0)
+
+    def ready(agent: int, dim: int) -> values.Ready:
+        return values.Ready(agent, 0, True, key=world.key, fingerprint=dim, message_dim=dim, rounds=2)
+
+    for i in (2, 0):  # the odd one first: the majority still decides
+        world.on_ready(ready(i, 128 if i == 2 else 256), 0.1)
+    out = world.on_ready(ready(1, 256), 0.2)
+    assert world.refused == {2: (128, 128, 2)} and world.state == values.STATE_RUNNING
+    assert any(k == "log" and text.startswith("REFUSED agent 2: its network") for k, text, *_ in out)
+    assert sorted(o[1] for o in out if o[0] == "sensing") == [0, 1]  # nothing for the refused agent
+    stale = world.relay.counters.stale
+    world.on_comm(values.CommMessage(0, 0, 1, 2, np.zeros(256, np.float32)), 0.3)  # a refused sender's
+    world.on_comm(values.CommMessage(0, 0, 1, 0, np.zeros(128, np.float32)), 0.3)  # a wrong length
+    assert world.relay.counters.stale == stale + 2
+    world.on_ready(ready(2, 256), 0.4)  # restarted with the others' network
+    assert world.refused == {}
