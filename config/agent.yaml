@@ -7,3 +7,4 @@
     suspect_grace: 0.05    # wait for a neighbour that timed out before only this long
     action_selection: ""   # greedy | escape; '' = the checkpoint's own (the shipped model: escape)
     backend: auto          # auto | torch | numpy (auto: numpy for the shipped model and .npz files)
+    key_file: ""           # shared key file, the same as the world's: every message signed, unsigned ones dropped

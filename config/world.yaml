@@ -22,3 +22,4 @@ dhc_world:
     drop_seed: 0
     progress: true
     seed: 0                # run seed, announced with each episode: keys the agents' action-selection draws
+    key_file: ""           # shared key file: every message signed (HMAC-SHA256), unsigned ones dropped; same file for the agents
