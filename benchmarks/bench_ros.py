@@ -29,6 +29,7 @@ agent (or the world) gets there, so the six phases of a tick add up to its tick 
     .venv/bin/python benchmarks/bench_ros.py                       # 4, 16, 64 agents, both modes
     .venv/bin/python benchmarks/bench_ros.py --big                 # and 128 agents on 80x80
     .venv/bin/python benchmarks/bench_ros.py --agents 4 --modes processes --ticks 20
+    .venv/bin/python benchmarks/bench_ros.py --agents 16 --comm relay direct   # the comm modes side by side
 
 Every process it starts is stopped on every exit path (Ctrl-C included) and checked gone.
 """
@@ -248,7 +249,7 @@ class RunFailed(RuntimeError):
 
 # Many parameters on purpose: one launch, measured top to bottom: splitting it would scatter the timing.
 def run_ros(  # noqa: PLR0913, PLR0915, PLR0917
-    case: Case, single: bool, checkpoint: str, backend: str, args, registry: list, processes: Processes
+    case: Case, single: bool, checkpoint: str, backend: str, comm: str, args, registry: list, processes: Processes
 ) -> dict:
     """One launch of the world and the agents; measurements of ticks warmup .. warmup+ticks-1."""
     steps = args.warmup + args.ticks
@@ -267,6 +268,7 @@ def run_ros(  # noqa: PLR0913, PLR0915, PLR0917
         result_path=result_path,
         trace=True,
         progress=False,
+        comm=comm,
     )
     env = dict(os.environ)
     env[STAMPS_ENV] = stamps
@@ -280,7 +282,7 @@ def run_ros(  # noqa: PLR0913, PLR0915, PLR0917
         env=env,
     )
     registry.append(launch)
-    where = f"{case.agents} agents, {'single process' if single else 'one process each'}"
+    where = f"{case.agents} agents, {'single process' if single else 'one process each'}, comm {comm}"
     print(f"# ROS run: {where}, {describe_env(launch.env)}, logs in {launch.log_dir}", file=sys.stderr, flush=True)
     world_lines = JsonLines(os.path.join(stamps, "world.jsonl"))
     started = time.monotonic()
@@ -446,7 +448,7 @@ def mib(x) -> str:
     return "n/a" if x is None else f"{x / MIB:.0f}"
 
 
-def row_timing(case: Case, mode: str, r: dict, floor: dict) -> str:
+def row_timing(case: Case, mode: str, comm: str, r: dict, floor: dict) -> str:
     ros_p50 = pct(r["tick_s"], 50)
     floor_p50 = statistics.median(floor["wall_s"])
     ratio = f"{ros_p50 / floor_p50:.1f}x" if ros_p50 and floor_p50 else "n/a"
@@ -454,6 +456,7 @@ def row_timing(case: Case, mode: str, r: dict, floor: dict) -> str:
     cells = [
         f"{case.agents} ({case.size}x{case.size})",
         mode,
+        comm,
         str(r["ticks_measured"]),
         tps,
         ms_pair(r["tick_s"]),
@@ -464,7 +467,7 @@ def row_timing(case: Case, mode: str, r: dict, floor: dict) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def row_resources(case: Case, mode: str, r: dict, floor: dict, agrees: str) -> str:
+def row_resources(case: Case, mode: str, comm: str, r: dict, floor: dict, agrees: str) -> str:  # noqa: PLR0913, PLR0917
     n = case.agents
     res = r["result"]
     recv = res.get("messages_received_per_agent_tick")
@@ -490,19 +493,22 @@ def row_resources(case: Case, mode: str, r: dict, floor: dict, agrees: str) -> s
     if r["cpu_ticks"]:
         per = {k: 1e3 * v / r["cpu_ticks"] for k, v in r["cpu_s"].items()}
         cpu_txt = f"{per['world'] + per['agents']:.1f} ({per['world']:.1f} + {per['agents']:.1f})"
+        world_cpu_txt = f"{per['world']:.1f}"
     else:
-        cpu_txt = "n/a"
+        cpu_txt = world_cpu_txt = "n/a"
     floor_cpu = statistics.median(floor["cpu_s"])
     steps = res.get("steps") or 1
     cells = [
         f"{n} ({case.size}x{case.size})",
         mode,
+        comm,
         recv_txt,
         per_round,
         str(n - 1),
         f"{res['relay']['forwarded'] / steps:.0f} ({res['relay'].get('bundles', 0) / steps:.0f})",
         *mem_txt,
         f"{mib(wm.get('rss'))} / {mib(wm.get('pss'))}",
+        world_cpu_txt,
         cpu_txt,
         f"{1e3 * floor_cpu:.1f}",
         _calls_text(r),
@@ -519,16 +525,16 @@ def _calls_text(r: dict) -> str:
 
 
 TIMING_HEADER = (
-    "| agents (map) | hosting | ticks | ticks/s | tick p50 / p99 ms | world | sensing | encode | round 1 | round 2 "
-    "| action | centralized step p50 ms | ROS / centralized |\n"
-    "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    "| agents (map) | hosting | comm | ticks | ticks/s | tick p50 / p99 ms | world | sensing | encode | round 1 "
+    "| round 2 | action | centralized step p50 ms | ROS / centralized |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 )
 RESOURCE_HEADER = (
-    "| agents (map) | hosting | msgs received / agent / tick | comm msgs / agent / round | all-to-all / round (n-1) "
-    "| relay deliveries (inbox samples) / tick | RSS / agent MiB | PSS / agent MiB | world RSS / PSS MiB "
-    "| CPU ms / tick (world + agents) | centralized CPU ms / step | agent callbacks / tick (wait timer) "
-    "| msg / action timeouts | trace = centralized |\n"
-    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    "| agents (map) | hosting | comm | msgs received / agent / tick | comm msgs / agent / round "
+    "| all-to-all / round (n-1) | relay deliveries (inbox samples) / tick | RSS / agent MiB | PSS / agent MiB "
+    "| world RSS / PSS MiB | world CPU ms / tick | CPU ms / tick (world + agents) | centralized CPU ms / step "
+    "| agent callbacks / tick (wait timer) | msg / action timeouts | trace = centralized |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 )
 
 NOTES = """\
@@ -545,11 +551,14 @@ World.step in this process, one torch thread, same instance, weights and ticks, 
 CPU (resources table) medians; ratio = ROS tick p50 / centralized step p50. msgs received: sensing +
 inbox messages per agent per tick as the agents report them (mean over agents, and the busiest agent);
 comm msgs / round = (received - 1) / 2, beside n-1, what every agent would receive per round if all
-heard all. relay deliveries: messages the relay delivered (one message to one receiver) per tick; in
+heard all; comm direct: an agent receives the messages of every agent it senses (Chebyshev 5), the relay
+those of every agent within its radio range (4). relay deliveries: messages the relay delivered (one
+message to one receiver) per tick; in
 brackets the inbox samples that carried them (one bundle per receiver and round; --bundle-wait 0: one per
 delivery). RSS / PSS: per agent process at the last measured tick (mean and max over processes);
 single process: the process's total / n. PSS from /proc/PID/smaps_rollup. CPU / tick: user + sys CPU
-of every process of the run (world + agents) between the two measurement points / ticks between them.
+of every process of the run (world + agents) between the two measurement points / ticks between them;
+world CPU / tick: the world process's share alone (with comm relay it carries every message).
 agent callbacks / tick: executor callbacks an agent node ran per tick (sensing + inbox messages + wait
 timer + readiness timer), mean over agents; in brackets the wait timer's share (50 Hz while it waits).
 msg / action timeouts: neighbour messages skipped / actions missed over the episode (0 when nothing
@@ -586,6 +595,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--modes", choices=["both", *MODES], default="both", help="hosting modes to run")
     p.add_argument(
         "--backends", nargs="+", choices=["torch", "numpy"], default=["torch", "numpy"], help="agents' backends to run"
+    )
+    p.add_argument(
+        "--comm",
+        nargs="+",
+        choices=["relay", "direct"],
+        default=["relay", "direct"],
+        help="comm modes to run, side by side per case (relay: through the world; direct: agent to agent)",
     )
     p.add_argument("--ticks", type=int, default=30, help="measured ticks per run (after --warmup)")
     p.add_argument("--warmup", type=int, default=3, help="ticks run before the measurement starts (>= 1)")
@@ -658,30 +674,30 @@ def main(argv: list[str] | None = None) -> int:  # noqa: PLR0915
         for case, backend in itertools.product(cases, args.backends):
             # The floor computes with the agents' backend, so the traces compare exactly.
             floor = centralized(policies[backend], case.instance, args.warmup + args.ticks, args.warmup)
-            for mode in modes:
+            for mode, comm in itertools.product(modes, args.comm):
                 single = MODES[mode]
                 label = f"{mode}, {backend}"
                 need = memory_needed(case.agents, single, backend)
                 avail = psutil.virtual_memory().available
                 if need > avail and not args.no_memory_check:
                     skipped.append(
-                        f"{case.agents} agents, {label}: needs about {need / 2**30:.1f} GiB, "
+                        f"{case.agents} agents, {label}, {comm}: needs about {need / 2**30:.1f} GiB, "
                         f"{avail / 2**30:.1f} GiB available (--no-memory-check runs it anyway)"
                     )
                     continue
                 try:
-                    r = run_ros(case, single, checkpoint, backend, args, registry, processes)
+                    r = run_ros(case, single, checkpoint, backend, comm, args, registry, processes)
                 except RunFailed as err:
-                    skipped.append(f"{case.agents} agents, {label}: FAILED: {err}")
+                    skipped.append(f"{case.agents} agents, {label}, {comm}: FAILED: {err}")
                     code = 1
                     continue
                 common = min(len(r["actions"]), len(floor["actions"]))
                 same = bool(np.array_equal(r["actions"][:common], floor["actions"][:common]))
                 agrees = "yes" if same and common == len(r["actions"]) else f"NO ({common} ticks compared)"
-                timing_rows.append(row_timing(case, label, r, floor))
-                resource_rows.append(row_resources(case, label, r, floor, agrees))
-                records.append(_record(case, label, r, floor, agrees))
-                print(f"# done: {case.agents} agents, {label}; load {load_text()}", file=sys.stderr, flush=True)
+                timing_rows.append(row_timing(case, label, comm, r, floor))
+                resource_rows.append(row_resources(case, label, comm, r, floor, agrees))
+                records.append(_record(case, label, comm, r, floor, agrees))
+                print(f"# done: {case.agents} agents, {label}, {comm}; load {load_text()}", file=sys.stderr, flush=True)
     except KeyboardInterrupt:
         print("bench_ros: interrupted, stopping every process", file=sys.stderr, flush=True)
         code = 130
@@ -725,7 +741,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: PLR0915
     return code
 
 
-def _record(case: Case, mode: str, r: dict, floor: dict, agrees: str) -> dict:
+def _record(case: Case, mode: str, comm: str, r: dict, floor: dict, agrees: str) -> dict:  # noqa: PLR0913, PLR0917
     def stats(values):
         return {"p50_ms": 1e3 * pct(values, 50), "p99_ms": 1e3 * pct(values, 99)} if values else None
 
@@ -734,6 +750,7 @@ def _record(case: Case, mode: str, r: dict, floor: dict, agrees: str) -> dict:
         "map": case.size,
         "instance": case.source,
         "mode": mode,
+        "comm": comm,
         "domain": r["domain"],
         "ticks_measured": r["ticks_measured"],
         "ticks_per_s": r["ticks_per_s"],

@@ -16,14 +16,16 @@ the points of a tick, counts callbacks, and appends one JSON line per tick to
   resolved the tick with, `begin` the `now` it began the tick with;
 - agent (`agent_<i>.jsonl`), per action sent: `s` the entry of the sensing callback that
   started the tick, `p1`/`p2` after round 1/2 was published, `pa` after the action was
-  published; `inbox`, `wait_timer`, `ready`: how often the node's inbox, wait-timer and
+  published; `inbox`, `wait_timer`, `ready`: how often the node's inbox (comm direct: its
+  subscriptions to the sensed agents' comm topics), wait-timer and
   readiness (link timer) callbacks ran since its previous action, to explain the CPU per tick.
 
 The hooks add a clock read per event and one line written per tick; they change no
 decision of the nodes. They rely on these names of the stock nodes (a rename breaks the
 benchmark, loudly): `WorldNode._emit`, `WorldNode.core`, `WorldCore._begin_tick`,
 `WorldCore._resolve`, `WorldCore.on_comm`, `WorldCore.on_action`, `AgentNode._on_sensing`,
-`AgentNode._on_inbox`, `AgentNode._on_wait_timer`, `AgentNode._publish_ready`, `AgentNode._publish`.
+`AgentNode._on_inbox`, `AgentNode._on_peer_comm`, `AgentNode._on_wait_timer`, `AgentNode._publish_ready`,
+`AgentNode._publish`.
 """
 
 from __future__ import annotations
@@ -124,7 +126,16 @@ def stamped_agent_node_class():
 
         def __init__(self, agent_id=None, **kwargs):
             super().__init__(agent_id, **kwargs)
-            _require(self, "core", "_on_sensing", "_on_inbox", "_on_wait_timer", "_publish_ready", "_publish")
+            _require(
+                self,
+                "core",
+                "_on_sensing",
+                "_on_inbox",
+                "_on_peer_comm",
+                "_on_wait_timer",
+                "_publish_ready",
+                "_publish",
+            )
             self._bench_out = _stamp_file(f"agent_{self.agent_id}.jsonl")
             self._bench_sensed = 0.0
             self._bench_pub: dict[str, float] = {}
@@ -133,6 +144,10 @@ def stamped_agent_node_class():
         def _on_inbox(self, msg) -> None:
             self._bench_calls["inbox"] += 1
             super()._on_inbox(msg)
+
+        def _on_peer_comm(self, j, msg) -> None:  # comm direct: a sensed agent's message, counted as inbox
+            self._bench_calls["inbox"] += 1
+            super()._on_peer_comm(j, msg)
 
         def _on_wait_timer(self) -> None:
             self._bench_calls["wait_timer"] += 1

@@ -10,6 +10,7 @@ the timeouts and malformed counters the world reported, and the ticks per second
     .venv/bin/python benchmarks/ros_equivalence.py                                   # untrained, 4 per group
     .venv/bin/python benchmarks/ros_equivalence.py --checkpoint models/dhc_default.pt --instances 8
     .venv/bin/python benchmarks/ros_equivalence.py --groups 8 16 --single-process
+    .venv/bin/python benchmarks/ros_equivalence.py --comm direct --instances 7        # agents subscribe to each other
 
 A script, not a test: with 32 agents on two cores a group takes minutes. Exit 0 when every
 instance agreed, 1 otherwise. ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a private domain per run.
@@ -69,6 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--single-from", type=int, default=16, help="groups this large run single-process anyway")
     p.add_argument("--json", default=None, help="also write the per-group summary here")
     p.add_argument("--seed", type=int, default=0, help="run seed of the action-selection draws")
+    p.add_argument(
+        "--comm",
+        choices=["relay", "direct"],
+        default="relay",
+        help="agents' messages through the world's relay, or direct between the agents",
+    )
     args = p.parse_args(argv)
 
     import torch
@@ -87,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(
         f"network: {describe(checkpoint)}, {policy.backend} backend; action selection {policy.selection.mode}, "
-        f"seed {args.seed}; step limit {args.max_steps}",
+        f"seed {args.seed}; step limit {args.max_steps}; comm {args.comm}",
         flush=True,
     )
     summary = []
@@ -98,7 +105,13 @@ def main(argv: list[str] | None = None) -> int:
         counters: list[dict] = []
         try:
             results = ros_runtime.evaluate(
-                checkpoint, instances, args.max_steps, single_process=single, counters=counters, seed=args.seed
+                checkpoint,
+                instances,
+                args.max_steps,
+                single_process=single,
+                counters=counters,
+                seed=args.seed,
+                comm=args.comm,
             )
         except ros_runtime.RosRuntimeError as err:
             print(f"{agents} agents ({source}): ROS run failed: {err}", flush=True)
@@ -112,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
             "agents": agents,
             "source": source,
             "hosting": "single process" if single else "one process each",
+            "comm": args.comm,
             "equal": sum(equal),
             "total": len(equal),
             "solved_ros": sum(r.success for r in results),

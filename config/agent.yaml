@@ -7,3 +7,4 @@
     suspect_grace: 0.05    # wait for a neighbour that timed out before only this long
     action_selection: ""   # greedy | escape; '' = the checkpoint's own (the shipped model: escape)
     backend: auto          # auto | torch | numpy (auto: numpy for the shipped model and .npz files)
+    comm: relay            # relay | direct: must match the world's comm

@@ -20,5 +20,6 @@ dhc_world:
     comm_range: 4          # Chebyshev radio range of the relay (neighbours are always within 4)
     drop_probability: 0.0  # lossy-link test hook
     drop_seed: 0
+    comm: relay            # relay | direct (agents subscribe to each other; the agents' comm must match)
     progress: true
     seed: 0                # run seed, announced with each episode: keys the agents' action-selection draws

@@ -16,8 +16,9 @@ Layouts (type: layout.dim header ; body dims -> data):
   -> 2*k*k window cells (channel 0 other agents, 1 obstacles; 0/1), then m rows (id, d_row, d_col).
 - action: Int32MultiArray: episode, tick, agent ; report 5 -> action, neighbour messages skipped,
   messages received, malformed messages received (this tick), escaped (1: an escape draw, not the argmax).
-- episode: Int32MultiArray: episode, max_steps, map_crc32, map_rows, map_cols, seed ; goals n, field 2
-  -> n rows (goal row, goal col). The seed keys the agents' action-selection draws.
+- episode: Int32MultiArray: episode, max_steps, map_crc32, map_rows, map_cols, seed, comm ; goals n, field 2
+  -> n rows (goal row, goal col). The seed keys the agents' action-selection draws; comm is the
+  index of the world's mode in `values.COMM_MODES` (0 relay, 1 direct).
 - ready: Int32MultiArray: agent ; fields 3 -> episode ready for (-1: none), linked (0/1: it sees a
   peer on each of its topics), pid.
 - status: Int32MultiArray: episode, tick, max_steps, on_goal, state ; agents n, field 2 -> n rows (row, col).
@@ -55,6 +56,7 @@ from dhc_msgs_py.cdr import (
     serialize_multiarray,
 )
 from dhc_msgs_py.values import (
+    COMM_MODES,
     STATE_NAMES,
     ActionMessage,
     CommMessage,
@@ -381,6 +383,7 @@ def encode_episode(info: EpisodeInfo) -> Int32MultiArray:
             ("map_rows", info.map_shape[0]),
             ("map_cols", info.map_shape[1]),
             ("seed", info.seed),
+            ("comm", COMM_MODES.index(info.comm)),
         ]
     ) + _body_dims([("goals", len(goals)), ("field", 2)])
     msg.data = goals.reshape(-1)
@@ -389,9 +392,11 @@ def encode_episode(info: EpisodeInfo) -> Int32MultiArray:
 
 def decode_episode(msg: Int32MultiArray) -> EpisodeInfo:
     kind = "episode"
-    (episode, max_steps, crc, rows, cols, seed), (n, f) = _read_layout(
-        kind, msg, ("episode", "max_steps", "map_crc32", "map_rows", "map_cols", "seed"), ("goals", "field")
+    (episode, max_steps, crc, rows, cols, seed, comm), (n, f) = _read_layout(
+        kind, msg, ("episode", "max_steps", "map_crc32", "map_rows", "map_cols", "seed", "comm"), ("goals", "field")
     )
+    if comm >= len(COMM_MODES):
+        raise MessageError(kind, "comm", f"is {comm}, expected one of 0..{len(COMM_MODES) - 1} ({COMM_MODES})")
     if f != 2 or n < 1:
         raise MessageError(kind, "goals", f"shape ({n}, {f}), expected (n >= 1, 2)")
     data = np.asarray(msg.data, dtype=np.int64)
@@ -400,7 +405,7 @@ def decode_episode(msg: Int32MultiArray) -> EpisodeInfo:
     goals = data.reshape(n, 2)
     if (goals < 0).any() or (goals[:, 0] >= rows).any() or (goals[:, 1] >= cols).any():
         raise MessageError(kind, "goals", f"a goal is off the {rows}x{cols} map")
-    return EpisodeInfo(episode, max_steps, crc, (rows, cols), goals, seed)
+    return EpisodeInfo(episode, max_steps, crc, (rows, cols), goals, seed, COMM_MODES[comm])
 
 
 # --------------------------------------------------------------------------- readiness

@@ -46,6 +46,18 @@ TICK = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 
+# Direct mode: an agent subscribes to a neighbour's comm topic the tick it first senses it, when that
+# neighbour may already have published its messages of the tick. Transient local with the last two
+# samples (both rounds of a tick) hands them to the new subscription as it matches, instead of the
+# agent waiting `msg_timeout` for a message it can no longer get. Readers that are volatile (the
+# world's relay, dhc-echo, dhc-record) stay compatible with these writers.
+COMM_DIRECT = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=2,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
 INBOX = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=128,

@@ -22,6 +22,11 @@ STATE_ALL_DONE = 3
 
 STATE_NAMES = ("joining", "running", "episode done", "all done")
 
+# How the agents' round messages travel: through the world's relay (the simulated radio medium,
+# into each agent's inbox), or directly (each agent subscribes to the comm topics of the agents it
+# senses). The world announces its mode with each episode; the index is what travels.
+COMM_MODES = ("relay", "direct")
+
 
 class MessageError(ValueError):
     """A message that cannot be used; `field` names what is wrong, `sender` is known or None."""
@@ -107,6 +112,7 @@ class EpisodeInfo:
     map_shape: tuple[int, int]
     goals: np.ndarray  # (n, 2) int64
     seed: int = 0  # run seed: keys the agents' action-selection draws with (episode, agent, tick)
+    comm: str = COMM_MODES[0]  # one of COMM_MODES: how the agents' messages travel in this run
 
     @property
     def num_agents(self) -> int:
@@ -122,7 +128,10 @@ def episode_key(info: EpisodeInfo) -> int:
     """31-bit checksum of a whole announcement, echoed in `Ready`: a world counts readiness only
     for what it announced itself, not a stale one for another instance under the same id (a
     restarted world numbers its episodes from 0 again)."""
-    head = np.array([info.episode, info.max_steps, info.map_crc32, *info.map_shape, info.seed], dtype=np.int64)
+    head = [info.episode, info.max_steps, info.map_crc32, *info.map_shape, info.seed]
+    if info.comm != COMM_MODES[0]:  # relay announcements keep the keys they always had
+        head.append(COMM_MODES.index(info.comm))
+    head = np.array(head, dtype=np.int64)
     body = np.ascontiguousarray(np.asarray(info.goals, dtype=np.int64))
     return zlib.crc32(body.tobytes(), zlib.crc32(head.tobytes())) & 0x7FFFFFFF
 

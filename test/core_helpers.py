@@ -102,3 +102,26 @@ def exercised(results, instances, radius: int = 4, k: int = 2) -> dict[str, int]
         esc = res["escapes"] if isinstance(res, dict) else res.escapes
         escapes += int(sum(esc or []))
     return {"actions": len(actions), "collisions": collisions, "capped": capped, "solved": solved, "escapes": escapes}
+
+
+def neighbour_arrivals(results, instances, radius: int = 4, k: int = 2) -> dict[str, int]:
+    """Agent-ticks (tick > 0) where an agent's neighbour was not its neighbour the tick before
+    (`appeared`), and of those, where it was not even sensed the tick before (`unsensed`): a
+    direct-mode agent subscribes to that neighbour's comm topic in the very tick it needs it."""
+    from sim_world.sensing import SENSING_RADIUS, select_neighbours, sensed_agents
+
+    appeared = unsensed = 0
+    for res, inst in zip(results, instances, strict=True):
+        n = inst.num_agents
+        pos = np.asarray(res["positions"] if isinstance(res, dict) else res.positions).reshape(-1, n, 2)
+        before = None
+        for p in pos[:-1]:
+            sensed = [sensed_agents(p, i, SENSING_RADIUS) for i in range(n)]
+            now = [(select_neighbours(sensed[i], k, radius), {o[0] for o in sensed[i]}) for i in range(n)]
+            if before is not None:
+                for i in range(n):
+                    fresh = [j for j in now[i][0] if j not in before[i][0]]
+                    appeared += len(fresh)
+                    unsensed += sum(j not in before[i][1] for j in fresh)
+            before = now
+    return {"appeared": appeared, "unsensed": unsensed}

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dhc_msgs_py.values import ActionMessage, CommMessage, EpisodeInfo, Sensing, episode_key
+from dhc_msgs_py.values import COMM_MODES, ActionMessage, CommMessage, EpisodeInfo, Sensing, episode_key
 from dhc_ros.policy.action_selection import MODES, AgentSelector
 from dhc_ros.policy.loader import AUTO, BACKENDS
 from sim_world.sensing import assemble, heuristic_maps, select_neighbours
@@ -39,8 +39,8 @@ if TYPE_CHECKING:  # either backend: torch's DHCPolicy or numpy_net's NumpyPolic
 
 @dataclasses.dataclass
 class AgentConfig:
-    """How one agent node runs: its timeouts, action selection and backend (the checkpoint and id are
-    node parameters of their own)."""
+    """How one agent node runs: its timeouts, action selection, backend and comm mode (the checkpoint
+    and id are node parameters of their own)."""
 
     msg_timeout: float = dataclasses.field(
         default=2.0, metadata={"help": "seconds to wait for a neighbour's message of a round before skipping it"}
@@ -59,7 +59,17 @@ class AgentConfig:
         },
     )
 
+    comm: str = dataclasses.field(
+        default=COMM_MODES[0],
+        metadata={
+            "help": "relay | direct: neighbours' messages come from the world's relay (this agent's inbox), or "
+            "straight from the comm topics of the agents it senses; must match the world's comm"
+        },
+    )
+
     def __post_init__(self) -> None:
+        if self.comm not in COMM_MODES:
+            raise ValueError(f"comm must be one of {COMM_MODES}, got {self.comm!r}")
         if self.action_selection not in ("", *MODES):
             raise ValueError(f"action_selection must be one of {MODES} or '', got {self.action_selection!r}")
         if self.backend not in BACKENDS:
@@ -330,7 +340,8 @@ class AgentCore:
 def _same_episode(a: EpisodeInfo | None, b: EpisodeInfo) -> bool:
     return (
         a is not None
-        and (a.episode, a.max_steps, a.map_crc32, a.seed) == (b.episode, b.max_steps, b.map_crc32, b.seed)
+        and (a.episode, a.max_steps, a.map_crc32, a.seed, a.comm)
+        == (b.episode, b.max_steps, b.map_crc32, b.seed, b.comm)
         and tuple(a.map_shape) == tuple(b.map_shape)
         and np.array_equal(a.goals, b.goals)
     )

@@ -63,6 +63,7 @@ def evaluate(  # noqa: PLR0913
     seed: int = 0,
     action_selection: str = "",
     backend: str = "auto",
+    comm: str = "relay",
 ) -> list[EpisodeResult]:
     """One `EpisodeResult` per instance, in order, from a ROS run of the instances.
 
@@ -72,6 +73,7 @@ def evaluate(  # noqa: PLR0913
     object (`update(1)`) or a callable `(index, result)`, called per finished instance.
     `log_dir` keeps the children's logs and each group's result JSON (`group<g>/result.json`);
     `counters`, a list, receives each instance's counters (timeouts, malformed, relay, timing).
+    `comm` is the world's and the agents' comm mode (relay | direct).
     `seed` and `action_selection` set the world's run seed and override the agents' selection;
     episodes are numbered from 0 within each group, as `dhc-eval` numbers the instances of a set.
     """
@@ -102,6 +104,7 @@ def evaluate(  # noqa: PLR0913
                 trace=True,
                 progress=False,
                 seed=seed,
+                comm=comm,
             )
 
             def on_result(summary: dict, group=group) -> None:

@@ -82,7 +82,7 @@ def format_status(s: values.Status) -> str:
 def format_episode(e: values.EpisodeInfo) -> str:
     return (
         f"episode {e.episode}: {e.num_agents} agents, {e.map_shape[0]}x{e.map_shape[1]} map "
-        f"(crc32 {e.map_crc32:08x}), step limit {e.max_steps}, seed {e.seed}; goals {e.goals.tolist()}"
+        f"(crc32 {e.map_crc32:08x}), step limit {e.max_steps}, seed {e.seed}, comm {e.comm}; goals {e.goals.tolist()}"
     )
 
 

@@ -26,6 +26,7 @@ import time
 import numpy as np
 
 from dhc_msgs_py.params import UsageExit
+from dhc_msgs_py.values import COMM_MODES
 from dhc_ros.policy.action_selection import MODES
 from dhc_ros.policy.loader import AUTO, BACKENDS, describe
 from sim_world.instances import Instance, InstanceError, load_movingai, load_npz, open_npz
@@ -224,6 +225,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--single-process", action="store_true", help="with --runtime ros: host all agent nodes in one process"
     )
+    p.add_argument(
+        "--comm",
+        choices=COMM_MODES,
+        default=COMM_MODES[0],
+        help="with --runtime ros: agents' messages through the world's relay, or direct between the agents",
+    )
     return p
 
 
@@ -256,6 +263,7 @@ def check_args(args: argparse.Namespace) -> None:
         (args.agents is not None and args.agents < 1, f"--agents must be >= 1, got {args.agents}"),
         (bool(args.actions) and len(args.instances) > 1, "--actions replays one set at a time"),
         (args.runtime == "ros" and bool(args.actions), "--actions replays through the world alone; use centralized"),
+        (args.runtime != "ros" and args.comm != COMM_MODES[0], f"--comm {args.comm} goes with --runtime ros"),
     ]
     for bad, message in checks:
         if bad:
@@ -302,6 +310,7 @@ def main(argv: list[str] | None = None) -> int:
                 seed=args.seed,
                 action_selection=args.action_selection or "",
                 backend=args.backend,
+                comm=args.comm,
             )
         else:
             results = run_centralized(
@@ -315,6 +324,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         source = args.actions or describe(checkpoint)
         extra = {"runtime": args.runtime, "policy": source, "wall_s": round(time.perf_counter() - t0, 3)}
+        if args.runtime == "ros":
+            extra["comm"] = args.comm
         if selection is not None:
             extra |= {"action_selection": selection.to_dict(), "seed": args.seed, "backend": args.backend}
         summaries.append(summarize(path, instances, results, args.max_steps, extra))

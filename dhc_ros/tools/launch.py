@@ -6,6 +6,7 @@
     dhc-launch ... --record run.mcap     # also record every project topic (dhc-record) to MCAP
     dhc-launch ... --view                # draw the grid live in this terminal (dhc_ros.tools.terminal_view)
     dhc-launch ... --namespace sim2      # the whole simulation under /sim2/dhc/...: runs side by side in one domain
+    dhc-launch ... --comm direct         # agents subscribe to each other's messages; the world relays nothing
     dhc-launch --map M.map --scen S.scen # a MovingAI instance, as many agents as the scenario has (or --agents N)
 
 Each child runs in its own process group (and dies with the launcher via
@@ -26,6 +27,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import dataclasses
 import json
 import os
 import shlex
@@ -79,7 +81,8 @@ class Launch:
         self.num_agents = load_instances(world)[0].num_agents  # refuses a bad source before any process starts
         self.checkpoint = checkpoint
         self.single_process = single_process
-        self.agent_config = agent or AgentConfig()
+        # One comm mode for the whole run: the world's (an agent of another mode would refuse its episodes).
+        self.agent_config = dataclasses.replace(agent or AgentConfig(), comm=world.comm)
         self.namespace = topics.normalize_namespace(namespace)
         # A folder of our own making goes again after a good run, unless asked to keep it.
         self.temp_logs = log_dir is None and not keep_logs
@@ -355,7 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--record", default="", metavar="OUT.mcap", help="record every project topic to this MCAP file")
     parser.add_argument("--view", action="store_true", help="draw the grid live in this terminal")
     params.add_arguments(parser, WorldConfig)
-    params.add_arguments(parser, AgentConfig)
+    params.add_arguments(parser, AgentConfig, skip=("comm",))  # --comm: WorldConfig's, given to both
     # No fixed default: a MovingAI scenario says how many agents it has, random instances get WorldConfig's.
     parser.set_defaults(agents=None)
     for action in parser._actions:

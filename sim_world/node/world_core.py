@@ -25,6 +25,7 @@ from collections.abc import Callable
 import numpy as np
 
 from dhc_msgs_py.values import (
+    COMM_MODES,
     STATE_ALL_DONE,
     STATE_EPISODE_DONE,
     STATE_JOINING,
@@ -82,6 +83,14 @@ class WorldConfig:
             "0: every message alone"
         },
     )
+    comm: str = dataclasses.field(
+        default=COMM_MODES[0],
+        metadata={
+            "help": "relay | direct: agents' messages go through this node's relay (radio range comm_range, "
+            "drops, bundles), or each agent subscribes to the comm topics of the agents it senses and this "
+            "node relays nothing (announced with each episode; the agents must run the same mode)"
+        },
+    )
     progress: bool = dataclasses.field(default=True, metadata={"help": "print progress lines"})
     seed: int = dataclasses.field(
         default=0, metadata={"help": "run seed, announced with each episode: keys the agents' action-selection draws"}
@@ -104,6 +113,13 @@ class WorldConfig:
         for name in ("tick_rate", "bundle_wait"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.comm not in COMM_MODES:
+            raise ValueError(f"comm must be one of {COMM_MODES}, got {self.comm!r}")
+        if self.comm != "relay" and self.drop_probability > 0:
+            raise ValueError(
+                f"drop_probability {self.drop_probability} needs comm relay: it drops the relay's deliveries, "
+                f"and with comm {self.comm} the world relays nothing"
+            )
         return self
 
 
@@ -207,6 +223,12 @@ class WorldCore:
     def on_malformed(self, topic: str) -> None:
         self._stats.malformed[topic] = self._stats.malformed.get(topic, 0) + 1
 
+    @property
+    def relaying(self) -> bool:
+        """Whether this world carries the agents' messages (comm relay); in direct mode it only needs
+        each agent's action."""
+        return self.config.comm == "relay"
+
     def on_comm(self, m: CommMessage, now: float) -> list:
         """Relay one agent's round message to the inboxes of the agents in range (bundled, see CommRelay)."""
         return [("inbox", j, b) for j, b in self.relay.route(m, now)]
@@ -257,7 +279,7 @@ class WorldCore:
                 return []
             if now - self._phase_start >= self.config.action_timeout:
                 return self._resolve(now)
-            return [("inbox", j, b) for j, b in self.relay.flush(now)]
+            return [("inbox", j, b) for j, b in self.relay.flush(now)] if self.relaying else []
         return []
 
     def waiting_on(self) -> list[int]:
@@ -288,7 +310,13 @@ class WorldCore:
         self._trace_positions = [self.world.positions.copy()]
         self._trace_actions = []
         info = EpisodeInfo(
-            episode, self.config.max_steps, map_crc32(inst.grid), inst.shape, inst.goals, self.config.seed
+            episode,
+            self.config.max_steps,
+            map_crc32(inst.grid),
+            inst.shape,
+            inst.goals,
+            self.config.seed,
+            self.config.comm,
         )
         self.key = episode_key(info)
         return [("map", inst.grid), ("episode", info), ("status", self._status()), *self.poll(now)]
@@ -313,8 +341,9 @@ class WorldCore:
         self._last_tick_start = now
         if self._stats.first_tick is None:
             self._stats.first_tick = now
-        expected = np.array([not lost for lost in self.lost])
-        self.relay.set_tick(self.episode, self.world.tick, self.world.positions, expected)
+        if self.relaying:
+            expected = np.array([not lost for lost in self.lost])
+            self.relay.set_tick(self.episode, self.world.tick, self.world.positions, expected)
         out: list = [("sensing", s.agent, s) for s in sensings(self.world, self.episode)]
         out.append(("status", self._status()))
         return out
@@ -388,6 +417,7 @@ class WorldCore:
             "msg_timeouts": st.msg_timeouts,
             "agent_malformed": st.agent_malformed,
             "seed": self.config.seed,
+            "comm": self.config.comm,
             "escapes": st.escapes,
             "malformed": dict(sorted(st.malformed.items())),
             "relay": relay,

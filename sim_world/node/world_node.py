@@ -5,11 +5,13 @@
 
 The episode logic is `sim_world.node.world_core.WorldCore`; this node adapts it to topics
 (names in `dhc_msgs_py.topics`, QoS in `dhc_msgs_py.qos`) and checks discovery: an agent
-counts as ready only once this node also sees it on its four per-agent topics. The relay
-runs on the same executor because it needs each tick's positions, which only the world
-has. Each status also goes out on the standard visualisation topics (PoseArray, MarkerArray
-in `map`, see `sim_world.node.visualization`) for RViz2 and Foxglove. Exits 0 when every episode
-ran (solved or not), 2 on a bad configuration.
+counts as ready only once this node also sees it on its per-agent topics (sensing and action,
+and with the relay its comm and inbox). The relay runs on the same executor because it needs
+each tick's positions, which only the world has. With `comm:=direct` the agents subscribe to
+each other's comm topics and this node neither reads their messages nor writes inboxes. Each
+status also goes out on the standard visualisation topics (PoseArray, MarkerArray in `map`, see
+`sim_world.node.visualization`) for RViz2 and Foxglove. Exits 0 when every episode ran (solved or
+not), 2 on a bad configuration.
 """
 
 from __future__ import annotations
@@ -74,9 +76,11 @@ class WorldNode(Node):
             self.create_publisher(Int32MultiArray, topics.sensing(i), qos.TICK, event_callbacks=QUIET_PUB)
             for i in range(n)
         ]
+        # Direct mode: the agents subscribe to each other's comm topics; this node has no part in it.
+        relaying = self.core.relaying
         self.pub_inbox = [
             self.create_publisher(Float32MultiArray, topics.inbox(i), qos.INBOX, event_callbacks=QUIET_PUB)
-            for i in range(n)
+            for i in range(n if relaying else 0)
         ]
         self.sub_action = [
             self.create_subscription(
@@ -98,7 +102,7 @@ class WorldNode(Node):
                 event_callbacks=QUIET_SUB,
                 raw=self.raw,
             )
-            for i in range(n)
+            for i in range(n if relaying else 0)
         ]
         self.sub_ready = self.create_subscription(
             Int32MultiArray, topics.READY, self._on_ready, qos.LATCHED_MANY_WRITERS
@@ -151,9 +155,11 @@ class WorldNode(Node):
         return (
             self._observers_linked()
             and self.pub_sensing[i].get_subscription_count() > 0
-            and self.pub_inbox[i].get_subscription_count() > 0
             and self.sub_action[i].get_publisher_count() > 0
-            and self.sub_comm[i].get_publisher_count() > 0
+            and (
+                not self.core.relaying
+                or (self.pub_inbox[i].get_subscription_count() > 0 and self.sub_comm[i].get_publisher_count() > 0)
+            )
         )
 
     def _malformed(self, topic: str, msg, err: MessageError) -> None:
@@ -241,11 +247,11 @@ class WorldNode(Node):
         outcome = (
             f"solved in {summary['steps']} steps" if summary["success"] else f"not solved ({summary['steps']} steps)"
         )
+        comm = f"relay drops {summary['relay']['dropped']}" if summary["comm"] == "relay" else "comm direct"
         print(
             f"episode {summary['episode']} ({summary['instance']}): {outcome}, {summary['ticks_per_s']} ticks/s; "
             f"action timeouts {sum(summary['action_timeouts'])}, message timeouts {sum(summary['msg_timeouts'])}, "
-            f"malformed {sum(summary['malformed'].values()) + sum(summary['agent_malformed'])}, "
-            f"relay drops {summary['relay']['dropped']}",
+            f"malformed {sum(summary['malformed'].values()) + sum(summary['agent_malformed'])}, {comm}",
             flush=True,
         )
         print(RESULT_PREFIX + json.dumps(brief, sort_keys=True), flush=True)
