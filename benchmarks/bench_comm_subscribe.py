@@ -43,6 +43,7 @@ def _profiles():
 def run_publishers(peers: int, period: float) -> int:
     """The publisher side, in its own process: `peers` nodes, each writing its comm topic."""
     import rclpy
+    from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
     from std_msgs.msg import Float32MultiArray
 
@@ -70,8 +71,8 @@ def run_publishers(peers: int, period: float) -> int:
             end = time.monotonic() + period
             while time.monotonic() < end:
                 executor.spin_once(timeout_sec=max(0.0, end - time.monotonic()))
-    except KeyboardInterrupt:
-        pass
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass  # terminated by the measuring process
     finally:
         rclpy.try_shutdown()
     return 0

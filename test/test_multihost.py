@@ -9,6 +9,12 @@ domain claimed for the test (/dev/shm is shared across namespaces), with UDPv4 a
 transport, so every message crosses the veths. Discovery: SUBNET, or LOCALHOST plus ROS_STATIC_PEERS
 (the other hosts' addresses). Processes are killed and namespaces deleted in `finally`.
 
+With `comm` direct the agents subscribe to each other's comm topics, so agents 0-3 and 4-7 talk
+across the bridge without the world in between. Each node process is checked to run in its host's
+namespace, so nothing of a run can reach the root namespace's interfaces (eth0); the root
+namespace's default-route counters are printed beside the veths' (they move only with the
+machine's other traffic).
+
 Needs root and `ip netns`; skipped with the reason otherwise. Run only these: `pytest -m netns -s`
 (`-s` shows the packet counts and the root namespace's default-route interface counters).
 """
@@ -243,6 +249,18 @@ class Run:
         self._spawn("agents_a", "a", "dhc_ros.agent.node", ["--ids", "0-3"], self.agent_params)
         self._spawn("agents_b", "b", "dhc_ros.agent.node", ["--ids", "4-7"], self.agent_params)
 
+    def check_namespaces(self, deadline: float) -> None:
+        """Each node process runs in its host's namespace, not the root one: none of its packets can
+        reach the root namespace's interfaces (eth0). Checked once `ip netns exec` has become python."""
+        root = os.stat("/proc/self/ns/net").st_ino
+        for name, proc in self.procs.items():
+            host = {"world": "w", "agents_a": "a", "agents_b": "b"}[name]
+            while "python" not in os.path.basename(os.readlink(f"/proc/{proc.pid}/exe")):
+                assert time.monotonic() < deadline and proc.poll() is None, f"{name} never started\n{self.tails()}"
+                time.sleep(0.05)
+            inode = os.stat(f"/proc/{proc.pid}/ns/net").st_ino
+            assert inode == os.stat(f"/run/netns/{self.topo.ns[host]}").st_ino and inode != root, name
+
     def wait_world(self, deadline: float) -> int:
         world = self.procs["world"]
         while time.monotonic() < deadline:
@@ -333,10 +351,15 @@ def _check_crossed(delta: dict, minimum: int) -> None:
         assert delta[f"{h}:{HOST_IF}"][1] >= minimum and delta[f"{h}:{HOST_IF}"][0] >= minimum
 
 
-@pytest.mark.parametrize("static_peers", [False, True], ids=["subnet", "localhost_static_peers"])
-def test_three_hosts_equal_centralized(topology, tmp_path, reference, static_peers):
+@pytest.mark.parametrize(
+    ("static_peers", "comm"),
+    [(False, "relay"), (True, "relay"), (False, "direct")],
+    ids=["subnet", "localhost_static_peers", "subnet_direct"],
+)
+def test_three_hosts_equal_centralized(topology, tmp_path, reference, static_peers, comm):
     """World, agents 0-3 and agents 4-7 on three hosts solve the quickstart instance exactly as the
-    centralized runner does, tick for tick, with no timeout, every message over the veths."""
+    centralized runner does, tick for tick, with no timeout, every message over the veths; with comm
+    direct the agents of the two agent hosts subscribe to each other across the bridge."""
     uplink0 = _root_uplink()
     _check_isolated(topology)
     before = topology.counters()
@@ -345,12 +368,13 @@ def test_three_hosts_equal_centralized(topology, tmp_path, reference, static_pee
         tmp_path,
         static_peers=static_peers,
         # Fault limits, not pacing: a loaded machine must not turn a slow tick into a skipped message.
-        world={"max_steps": MAX_STEPS, "action_timeout": 30.0, "join_timeout": 120.0, "trace": "true"},
-        agent={"msg_timeout": 10.0},
+        world={"max_steps": MAX_STEPS, "action_timeout": 30.0, "join_timeout": 120.0, "trace": "true", "comm": comm},
+        agent={"msg_timeout": 10.0, "comm": comm},
     )
     t0 = time.monotonic()
     try:
         run.start()
+        run.check_namespaces(t0 + RUN_DEADLINE)
         code = run.wait_world(t0 + RUN_DEADLINE)
         wall = time.monotonic() - t0
         assert code == 0, run.tails()
@@ -358,7 +382,7 @@ def test_three_hosts_equal_centralized(topology, tmp_path, reference, static_pee
     finally:
         run.stop()
     after = topology.counters()
-    label = "static peers" if static_peers else "subnet"
+    label = ("static peers" if static_peers else "subnet") + f", comm {comm}"
     delta = _report(label, (before, after), (uplink0, _root_uplink()), wall)
 
     assert ep["absent_at_start"] == [], run.tails()
@@ -368,6 +392,9 @@ def test_three_hosts_equal_centralized(topology, tmp_path, reference, static_pee
     for key in ("action_timeouts", "msg_timeouts", "missing_actions", "late_actions", "rejoins"):
         assert ep[key] == [0] * 8, (key, ep[key])
     assert ep["malformed"] == {}
+    assert ep["comm"] == comm
+    if comm == "direct":
+        assert ep["relay"]["received"] == 0 and ep["relay"]["forwarded"] == 0  # the world carried no message
     # Every tick sends each agent a sensing and takes its action, and every message crosses a veth:
     # each link carried at least one packet per tick and direction.
     _check_crossed(delta, reference.steps)

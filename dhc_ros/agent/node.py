@@ -5,7 +5,9 @@
 
 The tick logic is `dhc_ros.agent.core.AgentCore`; this node adapts it to its topics:
 the map and episode announcement (latched), its own sensing and inbox in, its comm
-messages and action out, and its readiness (latched) for the world's start barrier. The
+messages and action out, and its readiness (latched) for the world's start barrier.
+With `comm:=direct` (the world's mode too) it has no inbox: it subscribes to the comm
+topics of the agents its sensing names, and drops those it no longer senses. The
 checkpoint is loaded and validated before the node creates any topic, so a bad file
 makes the process exit (code 2) with the file and problem named before it can take part.
 Setting the `checkpoint` parameter of a running node loads and validates the new file
@@ -19,6 +21,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from functools import partial
 
 import numpy as np
 import rclpy
@@ -40,6 +43,9 @@ from sim_world.sensing import SENSING_RADIUS
 
 LINK_CHECK_S = 0.1  # readiness / discovery check while not linked for the announced episode
 LINK_IDLE_S = 1.0  # ... once linked: only a lost link (a world gone) is left to notice
+# Direct mode: how long readiness waits to see every other agent's node (then it goes ready without
+# the missing ones: an agent that never started must not hold the others back; the world counts it).
+PEER_WAIT_S = 10.0
 # Tick topics: no default QoS event handlers (each would be one more entity for the executor).
 QUIET_PUB = PublisherEventCallbacks(use_default_callbacks=False)
 QUIET_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
@@ -81,7 +87,9 @@ class AgentNode(Node):
         i = self.agent_id
         # Tick traffic travels serialized (the codecs' CDR fast path) where this middleware allows.
         self.raw = codecs.raw_supported()
-        self.pub_comm = self.create_publisher(Float32MultiArray, topics.comm(i), qos.TICK, event_callbacks=QUIET_PUB)
+        self.direct = config.comm == "direct"
+        comm_qos = qos.COMM_DIRECT if self.direct else qos.TICK
+        self.pub_comm = self.create_publisher(Float32MultiArray, topics.comm(i), comm_qos, event_callbacks=QUIET_PUB)
         self.pub_action = self.create_publisher(Int32MultiArray, topics.action(i), qos.TICK, event_callbacks=QUIET_PUB)
         self.pub_ready = self.create_publisher(Int32MultiArray, topics.READY, qos.LATCHED)
         self.sub_map = self.create_subscription(OccupancyGrid, topics.MAP, self._on_map, qos.LATCHED)
@@ -89,15 +97,24 @@ class AgentNode(Node):
         self.sub_sensing = self.create_subscription(
             Int32MultiArray, topics.sensing(i), self._on_sensing, qos.TICK, event_callbacks=QUIET_SUB, raw=self.raw
         )
-        self.sub_inbox = self.create_subscription(
-            Float32MultiArray, topics.inbox(i), self._on_inbox, qos.INBOX, event_callbacks=QUIET_SUB, raw=self.raw
+        # Relay: every neighbour message comes on this agent's inbox. Direct: on the comm topics of the
+        # agents it senses, subscribed to as they come into sensing range (`_follow`).
+        self.sub_inbox = (
+            None
+            if self.direct
+            else self.create_subscription(
+                Float32MultiArray, topics.inbox(i), self._on_inbox, qos.INBOX, event_callbacks=QUIET_SUB, raw=self.raw
+            )
         )
+        self.peer_subs: dict[int, object] = {}  # direct mode: sensed agent -> subscription to its comm topic
         self._maps: dict[int, object] = {}  # crc32 -> grid, the last few
         self._info: values.EpisodeInfo | None = None
         self._was_linked = False
         self._ready_sent: tuple | None = None
+        self._announced_at = time.monotonic()  # when the current announcement arrived (PEER_WAIT_S)
+        self._peers_missing_logged = False
         self._warned: set[tuple[str, int | None]] = set()
-        self.wrong_id = ""  # set when the world has no agent of this id
+        self.wrong_id = ""  # set when this agent cannot take part: no agent of its id, another comm mode
         # One-shot, armed for the moment a round would give up on a missing neighbour: in a normal
         # tick every message comes first and it never fires (64 polling timers would cost a core).
         self.wait_timer = self.create_timer(1.0, self._on_wait_timer)
@@ -159,6 +176,12 @@ class AgentNode(Node):
                 "start this agent with an id below that"
             )
             return
+        if info.comm != self.core.config.comm:
+            self.wrong_id = (
+                f"agent {self.agent_id}: the world runs comm {info.comm}, this agent comm {self.core.config.comm}; "
+                f"start it with -p comm:={info.comm}"
+            )
+            return
         self._info = info
         self._try_episode()
 
@@ -169,6 +192,8 @@ class AgentNode(Node):
         grid = self._maps[info.map_crc32]
         if grid.shape != tuple(info.map_shape):
             return
+        if self.core.ready_key != values.episode_key(info):
+            self._announced_at = time.monotonic()
         self._publish(self.core.set_episode(info, grid, time.monotonic()))
         self._publish_ready()
 
@@ -188,7 +213,39 @@ class AgentNode(Node):
         except MessageError as err:
             self._malformed(topics.sensing(self.agent_id), msg, err)
             return
+        if self.direct:
+            self._follow([other[0] for other in s.others])
         self._publish(self.core.on_sensing(s, time.monotonic()))
+
+    def _follow(self, sensed: list[int]) -> None:
+        """Direct mode: be subscribed to the comm topic of exactly the agents sensed this tick. A neighbour
+        is always a sensed agent, and one at sensing range 5 may be a neighbour (range 4) next tick, so
+        the subscription usually exists a tick early. When it does not (two agents closing in from 6),
+        the writer's transient-local history hands the new subscription this tick's messages as it
+        matches (benchmarks/bench_comm_subscribe.py: about 12 ms on this host), inside `msg_timeout`."""
+        for j in [j for j in self.peer_subs if j not in sensed]:
+            self.destroy_subscription(self.peer_subs.pop(j))
+        for j in sensed:
+            if j not in self.peer_subs:
+                self.peer_subs[j] = self.create_subscription(
+                    Float32MultiArray,
+                    topics.comm(j),
+                    partial(self._on_peer_comm, j),
+                    qos.COMM_DIRECT,
+                    event_callbacks=QUIET_SUB,
+                    raw=self.raw,
+                )
+
+    def _on_peer_comm(self, j: int, msg) -> None:
+        info = self.core.episode
+        try:
+            if self.raw:
+                msg = cdr.parse_multiarray(msg, np.float32, "comm")
+            m = codecs.decode_comm(msg, num_agents=info.num_agents if info else None, sender=j)
+        except MessageError as err:
+            self._malformed(topics.comm(j), msg, err)
+            return
+        self._publish(self.core.on_comm(m, time.monotonic()))
 
     def _on_inbox(self, msg) -> None:
         info = self.core.episode
@@ -235,15 +292,39 @@ class AgentNode(Node):
             self.link_timer.reset()
 
     def _linked(self) -> bool:
+        """It sees the world on its topics (with the relay also on its comm and inbox; in direct mode a
+        comm topic may rightly have no reader: no agent senses this one)."""
         return (
             self.sub_sensing.get_publisher_count() > 0
-            and self.sub_inbox.get_publisher_count() > 0
-            and self.pub_comm.get_subscription_count() > 0
             and self.pub_action.get_subscription_count() > 0
+            and (
+                self.direct or (self.sub_inbox.get_publisher_count() > 0 and self.pub_comm.get_subscription_count() > 0)
+            )
         )
 
+    def _peers_seen(self) -> bool:
+        """Direct mode, for readiness: this agent sees every other agent's node (or PEER_WAIT_S has
+        passed). At tick 0 every subscription is new; seeing a peer's node means the two processes
+        have discovered each other, so a subscription made then matches in milliseconds."""
+        info = self.core.episode
+        if not self.direct:
+            return True
+        if info is None:
+            return False
+        ns = self.get_namespace()
+        seen = {name for name, space in self.get_node_names_and_namespaces() if space == ns}
+        missing = [j for j in range(info.num_agents) if j != self.agent_id and f"dhc_agent_{j}" not in seen]
+        if not missing:
+            return True
+        if time.monotonic() - self._announced_at < PEER_WAIT_S:
+            return False
+        if not self._peers_missing_logged:
+            self._peers_missing_logged = True
+            self.get_logger().warning(f"agents {missing} not seen after {PEER_WAIT_S:.0f} s; ready without them")
+        return True
+
     def _publish_ready(self) -> None:
-        state = (self.core.ready_episode, self._linked(), self.core.ready_key)
+        state = (self.core.ready_episode, self._linked() and self._peers_seen(), self.core.ready_key)
         if state != self._ready_sent:
             self._ready_sent = state
             ready = values.Ready(self.agent_id, state[0], state[1], os.getpid(), state[2])
