@@ -76,6 +76,19 @@ def test_episode_round_trip():
         3,
     )
     np.testing.assert_array_equal(out.goals, goals)
+    assert out.comm == "relay"
+
+
+def test_episode_carries_the_comm_mode():
+    info = values.EpisodeInfo(0, 10, 1, (4, 4), np.array([[3, 3]]), seed=5, comm="direct")
+    msg = codecs.encode_episode(info)
+    out = codecs.decode_episode(msg)
+    assert (out.comm, out.seed) == ("direct", 5)
+    # An agent ready for the relay announcement is not ready for the direct one.
+    assert values.episode_key(out) != values.episode_key(values.EpisodeInfo(0, 10, 1, (4, 4), np.array([[3, 3]]), 5))
+    next(d for d in msg.layout.dim if d.label == "comm").size = 2
+    err = _err(codecs.decode_episode, msg)
+    assert err.field == "comm" and "relay" in str(err)
 
 
 def test_ready_round_trip():
