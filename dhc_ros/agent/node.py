@@ -18,6 +18,7 @@ episode.
 
 from __future__ import annotations
 
+import collections
 import os
 import sys
 import time
@@ -69,6 +70,43 @@ def cached_policy(spec: str, backend: str):
     return _policy_cache[spec, backend]
 
 
+class PeerFeed:
+    """Direct mode: the subscription to one agent's comm topic, shared by the agents of this process
+    that sense it, so that a process hosting many agents decodes each message once and does not make
+    and drop a subscription each time one of its agents starts or stops sensing that sender. It keeps
+    the sender's last two messages for an agent that joins an existing feed: what the topic's
+    transient-local history gives a new subscription."""
+
+    def __init__(self, owner: AgentNode, key: tuple, sender: int):
+        self.key = key
+        self.owner = owner  # the node the subscription belongs to, until no agent listens
+        self.listeners: list[AgentNode] = []
+        self.recent: collections.deque = collections.deque(maxlen=2)
+        self.subscription = owner.create_subscription(
+            Float32MultiArray,
+            topics.comm(sender),
+            partial(owner._on_peer_comm, sender),
+            qos.COMM_DIRECT,
+            event_callbacks=QUIET_SUB,
+            raw=owner.raw,
+        )
+
+    def join(self, node: AgentNode) -> list:
+        """Add a listener; the recent messages it has not seen."""
+        self.listeners.append(node)
+        return list(self.recent)
+
+    def leave(self, node: AgentNode) -> None:
+        if node in self.listeners:
+            self.listeners.remove(node)
+        if not self.listeners:
+            self.owner.destroy_subscription(self.subscription)
+            _feeds.pop(self.key, None)
+
+
+_feeds: dict[tuple, PeerFeed] = {}  # (context, namespace, sender) -> its feed in this process
+
+
 class AgentNode(Node):
     def __init__(self, agent_id: int | None = None, **node_kwargs):
         overrides = [Parameter("agent_id", value=agent_id)] if agent_id is not None else None
@@ -106,7 +144,7 @@ class AgentNode(Node):
                 Float32MultiArray, topics.inbox(i), self._on_inbox, qos.INBOX, event_callbacks=QUIET_SUB, raw=self.raw
             )
         )
-        self.peer_subs: dict[int, object] = {}  # direct mode: sensed agent -> subscription to its comm topic
+        self.followed: set[int] = set()  # direct mode: the sensed agents whose comm messages it takes
         self._maps: dict[int, object] = {}  # crc32 -> grid, the last few
         self._info: values.EpisodeInfo | None = None
         self._was_linked = False
@@ -218,34 +256,58 @@ class AgentNode(Node):
         self._publish(self.core.on_sensing(s, time.monotonic()))
 
     def _follow(self, sensed: list[int]) -> None:
-        """Direct mode: be subscribed to the comm topic of exactly the agents sensed this tick. A neighbour
-        is always a sensed agent, and one at sensing range 5 may be a neighbour (range 4) next tick, so
+        """Direct mode: listen to the comm topic of exactly the agents sensed this tick. A neighbour is
+        always a sensed agent, and one at sensing range 5 may be a neighbour (range 4) next tick, so
         the subscription usually exists a tick early. When it does not (two agents closing in from 6),
         the writer's transient-local history hands the new subscription this tick's messages as it
-        matches (benchmarks/bench_comm_subscribe.py: about 12 ms on this host), inside `msg_timeout`."""
-        for j in [j for j in self.peer_subs if j not in sensed]:
-            self.destroy_subscription(self.peer_subs.pop(j))
+        matches (benchmarks/bench_comm_subscribe.py: about 12 ms on this host), inside `msg_timeout`.
+        The agents hosted in one process share one subscription per sender (`PeerFeed`)."""
+        now = time.monotonic()
+        for j in [j for j in self.followed if j not in sensed]:
+            self.followed.discard(j)
+            feed = _feeds.get(self._feed_key(j))
+            if feed is not None:
+                feed.leave(self)
         for j in sensed:
-            if j not in self.peer_subs:
-                self.peer_subs[j] = self.create_subscription(
-                    Float32MultiArray,
-                    topics.comm(j),
-                    partial(self._on_peer_comm, j),
-                    qos.COMM_DIRECT,
-                    event_callbacks=QUIET_SUB,
-                    raw=self.raw,
-                )
+            key = self._feed_key(j)
+            feed = _feeds.get(key)
+            if feed is None:
+                feed = _feeds[key] = PeerFeed(self, key, j)
+            if self not in feed.listeners:
+                self.followed.add(j)
+                self._publish(self.core.on_comms(feed.join(self), now))
+
+    def _feed_key(self, j: int) -> tuple:
+        return (id(self.context), self.get_namespace(), j)
 
     def _on_peer_comm(self, j: int, msg) -> None:
+        """A message on agent j's comm topic, for every agent of this process that listens to j."""
+        feed = _feeds.get(self._feed_key(j))
+        if feed is None or feed.owner is not self:
+            return  # a sample the executor had queued before the subscription went
         info = self.core.episode
         try:
             if self.raw:
                 msg = cdr.parse_multiarray(msg, np.float32, "comm")
             m = codecs.decode_comm(msg, num_agents=info.num_agents if info else None, sender=j)
         except MessageError as err:
-            self._malformed(topics.comm(j), msg, err)
+            for node in list(feed.listeners):
+                node._malformed(topics.comm(j), msg, err)
             return
-        self._publish(self.core.on_comm(m, time.monotonic()))
+        feed.recent.append(m)
+        now = time.monotonic()
+        for node in list(feed.listeners):
+            node._publish(node.core.on_comm(m, now))
+
+    def destroy_node(self) -> None:
+        for j in list(self.followed):
+            feed = _feeds.get(self._feed_key(j))
+            if feed is not None:
+                feed.leave(self)
+        self.followed.clear()
+        for key in [k for k, feed in _feeds.items() if feed.owner is self]:
+            del _feeds[key]  # its subscription goes with this node; a listener left makes a new one
+        super().destroy_node()
 
     def _on_inbox(self, msg) -> None:
         info = self.core.episode

@@ -424,7 +424,8 @@ def main(argv: list[str] | None = None) -> int:
     logs = launch.log_dir + (" (removed after a good run; --keep-logs keeps it)" if launch.temp_logs else "")
     print(
         f"dhc-launch: world + {launch.num_agents} agents "
-        f"({'one process' if ns.single_process else 'one process each'}), network: {describe(launch.checkpoint)}, "
+        f"({'one process' if ns.single_process else 'one process each'}, comm {launch.world_config.comm}), "
+        f"network: {describe(launch.checkpoint)}, "
         f"{describe_env(launch.env)}, namespace {launch.namespace}, logs in {logs}\n"
         f"dhc-launch: to watch from another shell: {launch.echo_command()}",
         flush=True,
