@@ -23,3 +23,4 @@ dhc_world:
     comm: relay            # relay | direct (agents subscribe to each other; the agents' comm must match)
     progress: true
     seed: 0                # run seed, announced with each episode: keys the agents' action-selection draws
+    key_file: ""           # shared key file: every message signed (HMAC-SHA256), unsigned ones dropped; same file for the agents

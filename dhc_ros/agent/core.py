@@ -28,7 +28,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dhc_msgs_py.values import COMM_MODES, ActionMessage, CommMessage, EpisodeInfo, Sensing, episode_key
+from dhc_msgs_py.values import (
+    COMM_MODES,
+    MAX_REPORTED_MALFORMED,
+    ActionMessage,
+    CommMessage,
+    EpisodeInfo,
+    Sensing,
+    episode_key,
+)
 from dhc_ros.policy.action_selection import MODES, AgentSelector
 from dhc_ros.policy.loader import AUTO, BACKENDS
 from sim_world.sensing import assemble, heuristic_maps, select_neighbours
@@ -237,7 +245,10 @@ class AgentCore:
                 # a restarted world may send its first ticks before this agent has their sensing.
                 self.counters["stale"] += 1
         slot = self._buffer.setdefault((m.episode, m.tick, m.round), {})
-        slot.setdefault(m.sender, m.vector)  # first copy wins
+        if m.sender in slot:
+            self.counters["stale"] += 1  # a copy (replayed or duplicated): the first one counts, and is counted
+            return
+        slot[m.sender] = m.vector
         self.suspects.discard(m.sender)
         if m.tick == self.tick:
             self._tick_counts["received"] += 1
@@ -317,6 +328,8 @@ class AgentCore:
             self.hidden = self.message
             self.phase = IDLE
             self.counters["ticks"] += 1
+            # The world refuses a report beyond the bound: a longer flood is reported over several actions.
+            malformed = min(self.malformed_unreported, MAX_REPORTED_MALFORMED)
             out.append(
                 ActionMessage(
                     self.episode.episode,
@@ -325,11 +338,11 @@ class AgentCore:
                     action,
                     skipped=self._tick_counts["skipped"],
                     received=self._tick_counts["received"],
-                    malformed=self.malformed_unreported,
+                    malformed=malformed,
                     escaped=self.selector.escapes - escapes,
                 )
             )
-            self.malformed_unreported = 0
+            self.malformed_unreported -= malformed
         return out
 
     def _drop_old_buffers(self) -> None:

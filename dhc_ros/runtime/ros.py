@@ -63,6 +63,7 @@ def evaluate(  # noqa: PLR0913
     seed: int = 0,
     action_selection: str = "",
     backend: str = "auto",
+    key_file: str = "",
     comm: str = "relay",
 ) -> list[EpisodeResult]:
     """One `EpisodeResult` per instance, in order, from a ROS run of the instances.
@@ -76,6 +77,7 @@ def evaluate(  # noqa: PLR0913
     `comm` is the world's and the agents' comm mode (relay | direct).
     `seed` and `action_selection` set the world's run seed and override the agents' selection;
     episodes are numbered from 0 within each group, as `dhc-eval` numbers the instances of a set.
+    `key_file`: sign every message with this shared key (`dhc_msgs_py.auth`).
     """
     if not instances:
         return []
@@ -122,6 +124,7 @@ def evaluate(  # noqa: PLR0913
                 log_dir=group_log,
                 echo=False,
                 on_result=on_result,
+                key_file=key_file,
             )
             code = launch.run(timeout)
             if code != 0 or not os.path.exists(result_path):

@@ -231,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=COMM_MODES[0],
         help="with --runtime ros: agents' messages through the world's relay, or direct between the agents",
     )
+    p.add_argument(
+        "--key-file", default="", metavar="KEY", help="with --runtime ros: sign every message with this shared key"
+    )
     return p
 
 
@@ -264,10 +267,18 @@ def check_args(args: argparse.Namespace) -> None:
         (bool(args.actions) and len(args.instances) > 1, "--actions replays one set at a time"),
         (args.runtime == "ros" and bool(args.actions), "--actions replays through the world alone; use centralized"),
         (args.runtime != "ros" and args.comm != COMM_MODES[0], f"--comm {args.comm} goes with --runtime ros"),
+        (bool(args.key_file) and args.runtime != "ros", "--key-file signs ROS messages; it goes with --runtime ros"),
     ]
     for bad, message in checks:
         if bad:
             raise UsageExit(f"dhc-eval: {message}")
+    if args.key_file:
+        from dhc_msgs_py.auth import load_key
+
+        try:
+            load_key(args.key_file)
+        except ValueError as exc:
+            raise UsageExit(f"dhc-eval: --key-file: {exc}") from None
 
 
 def load_sets(args: argparse.Namespace) -> list[tuple[str, list[Instance]]]:
@@ -311,6 +322,7 @@ def main(argv: list[str] | None = None) -> int:
                 action_selection=args.action_selection or "",
                 backend=args.backend,
                 comm=args.comm,
+                key_file=args.key_file,
             )
         else:
             results = run_centralized(
