@@ -1,11 +1,13 @@
 """Direct communication (`comm: direct`): each agent subscribes to the comm topics of the agents it
 senses and the world relays nothing; real world and agent processes over DDS, the shipped model,
-equal to the centralized runner tick for tick. Preconditions asserted: neighbours appear mid-episode
+equal to the centralized runner tick for tick (the one-process case signed with a shared key, so
+the agents verify each other's messages). Preconditions asserted: neighbours appear mid-episode
 (some not even sensed the tick before, so their subscription is made in the tick it is needed) and
 the 2-nearest cap binds."""
 
 from __future__ import annotations
 
+import secrets
 import subprocess
 import sys
 import time
@@ -35,8 +37,18 @@ def _instances(single_process: bool):
 @pytest.mark.parametrize("single_process", [False, True], ids=["one-process-per-agent", "one-process"])
 def test_direct_comm_equals_centralized(tmp_path, single_process):
     instances, max_steps = _instances(single_process)
+    key_file = ""
+    if single_process:  # and signed: the agents verify each other's comm messages with the shared key
+        key_file = str(tmp_path / "dhc.key")
+        Path(key_file).write_text(secrets.token_hex(32))
     results = ros_runtime.evaluate(
-        "", instances, max_steps, single_process=single_process, log_dir=str(tmp_path / "logs"), comm="direct"
+        "",
+        instances,
+        max_steps,
+        single_process=single_process,
+        log_dir=str(tmp_path / "logs"),
+        comm="direct",
+        key_file=key_file,
     )
     policy = load_policy()
     refs = [run_episode(policy, inst, max_steps, episode=k) for k, inst in enumerate(instances)]
@@ -51,6 +63,7 @@ def test_direct_comm_equals_centralized(tmp_path, single_process):
         assert c["comm"] == "direct"
         assert sum(c["msg_timeouts"]) == 0 and sum(c["action_timeouts"]) == 0, c
         assert c["malformed"] == {} and sum(c["agent_malformed"]) == 0
+        assert not any(c.get("auth_rejected", {}).values()), c.get("auth_rejected")
         assert all(v == 0 for v in c["relay"].values()), c["relay"]  # the world carried no message
         # Each agent heard its own sensing and the messages of the agents it sensed.
         assert c["messages_received_per_agent_tick"] > 1, c
