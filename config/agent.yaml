@@ -8,3 +8,4 @@
     action_selection: ""   # greedy | escape; '' = the checkpoint's own (the shipped model: escape)
     backend: auto          # auto | torch | numpy (auto: numpy for the shipped model and .npz files)
     key_file: ""           # shared key file, the same as the world's: every message signed, unsigned ones dropped
+    comm: relay            # relay | direct: must match the world's comm

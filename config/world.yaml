@@ -21,6 +21,7 @@ dhc_world:
     comm_range: 4          # Chebyshev radio range of the relay (neighbours are always within 4)
     drop_probability: 0.0  # lossy-link test hook
     drop_seed: 0
+    comm: relay            # relay | direct (agents subscribe to each other; the agents' comm must match)
     progress: true
     seed: 0                # run seed, announced with each episode: keys the agents' action-selection draws
     key_file: ""           # shared key file: every message signed (HMAC-SHA256), unsigned ones dropped; same file for the agents

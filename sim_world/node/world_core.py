@@ -33,6 +33,7 @@ from collections.abc import Callable
 import numpy as np
 
 from dhc_msgs_py.values import (
+    COMM_MODES,
     STATE_ALL_DONE,
     STATE_EPISODE_DONE,
     STATE_JOINING,
@@ -101,6 +102,14 @@ class WorldConfig:
             "0: every message alone"
         },
     )
+    comm: str = dataclasses.field(
+        default=COMM_MODES[0],
+        metadata={
+            "help": "relay | direct: agents' messages go through this node's relay (radio range comm_range, "
+            "drops, bundles), or each agent subscribes to the comm topics of the agents it senses and this "
+            "node relays nothing (announced with each episode; the agents must run the same mode)"
+        },
+    )
     progress: bool = dataclasses.field(default=True, metadata={"help": "print progress lines"})
     seed: int = dataclasses.field(
         default=0, metadata={"help": "run seed, announced with each episode: keys the agents' action-selection draws"}
@@ -123,6 +132,13 @@ class WorldConfig:
         for name in ("tick_rate", "bundle_wait"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.comm not in COMM_MODES:
+            raise ValueError(f"comm must be one of {COMM_MODES}, got {self.comm!r}")
+        if self.comm != "relay" and self.drop_probability > 0:
+            raise ValueError(
+                f"drop_probability {self.drop_probability} needs comm relay: it drops the relay's deliveries, "
+                f"and with comm {self.comm} the world relays nothing"
+            )
         return self
 
 
@@ -278,6 +294,12 @@ class WorldCore:
     def rounds(self) -> int | None:
         return self.network[2] if self.network else None
 
+    @property
+    def relaying(self) -> bool:
+        """Whether this world carries the agents' messages (comm relay); in direct mode it only needs
+        each agent's action."""
+        return self.config.comm == "relay"
+
     def on_comm(self, m: CommMessage, now: float) -> list:
         """Relay one agent's round message to the inboxes of the agents in range (bundled, see CommRelay)."""
         if m.sender in self.refused or self.message_dim is None or m.vector.size != self.message_dim:
@@ -335,7 +357,7 @@ class WorldCore:
                 return []
             if now - self._phase_start >= self.config.action_timeout:
                 return self._resolve(now)
-            return [("inbox", j, b) for j, b in self.relay.flush(now)]
+            return [("inbox", j, b) for j, b in self.relay.flush(now)] if self.relaying else []
         return []
 
     def waiting_on(self) -> list[int]:
@@ -401,7 +423,14 @@ class WorldCore:
         self._trace_positions = [self.world.positions.copy()]
         self._trace_actions = []
         info = EpisodeInfo(
-            episode, self.config.max_steps, map_crc32(inst.grid), inst.shape, inst.goals, self.config.seed, self.run_id
+            episode,
+            self.config.max_steps,
+            map_crc32(inst.grid),
+            inst.shape,
+            inst.goals,
+            self.config.seed,
+            self.config.comm,
+            self.run_id,
         )
         self.key = episode_key(info)
         self._announced.add(self.key)
@@ -430,8 +459,9 @@ class WorldCore:
         self._last_tick_start = now
         if self._stats.first_tick is None:
             self._stats.first_tick = now
-        expected = np.array([not lost for lost in self.lost])
-        self.relay.set_tick(self.episode, self.world.tick, self.world.positions, expected)
+        if self.relaying:
+            expected = np.array([not lost for lost in self.lost])
+            self.relay.set_tick(self.episode, self.world.tick, self.world.positions, expected)
         out: list = [("sensing", s.agent, s) for s in sensings(self.world, self.episode) if s.agent not in self.refused]
         out.append(("status", self._status()))
         return out
@@ -507,6 +537,7 @@ class WorldCore:
             "msg_timeouts": st.msg_timeouts,
             "agent_malformed": st.agent_malformed,
             "seed": self.config.seed,
+            "comm": self.config.comm,
             "run": self.run_id,
             "escapes": st.escapes,
             "malformed": dict(sorted(st.malformed.items())),
