@@ -134,6 +134,10 @@ class StampedLaunch(Launch):
 
     def start(self) -> None:
         py = sys.executable
+        world_cmd = [py, HELPERS, "world", "--ros-args", *params.to_ros_args(self.world_config)]
+        self.world = self._spawn(world_cmd, None, stdout=subprocess.PIPE)  # first, as dhc-launch: a low DDS id
+        self._reader = threading.Thread(target=self._read_world, daemon=True)
+        self._reader.start()
         agent_args = ["-p", f"checkpoint:={self._quote(self.checkpoint)}", *params.to_ros_args(self.agent_config)]
         if self.single_process:
             ids = f"0-{self.num_agents - 1}"
@@ -144,10 +148,6 @@ class StampedLaunch(Launch):
             for i in range(self.num_agents):
                 cmd = [py, HELPERS, "agent", "--ros-args", "-p", f"agent_id:={i}", *agent_args]
                 self.agents[f"agent_{i}"] = self._spawn(cmd, f"agent_{i}")
-        world_cmd = [py, HELPERS, "world", "--ros-args", *params.to_ros_args(self.world_config)]
-        self.world = self._spawn(world_cmd, None, stdout=subprocess.PIPE)
-        self._reader = threading.Thread(target=self._read_world, daemon=True)
-        self._reader.start()
 
 
 class Processes:

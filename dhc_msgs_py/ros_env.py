@@ -12,6 +12,23 @@ same one.
 
 A claim is an exclusive `flock` on /tmp/dhc_ros_domains/<id>.lock held for the life of
 the process (children inherit the variable, not the lock; the parent outlives them).
+
+Many processes on one host: with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, rmw_fastrtps (Jazzy)
+turns multicast off and sends its discovery announcements to 127.0.0.1 on the ports of
+participant ids 0..31 only (its UDP transport's `maxInitialPeersRange = 32`). Two participants
+with ids of 32 and above never hear of each other: since the world starts after its agents,
+a run of 33 or more agent processes never joined (agent 32 onwards never saw the world).
+`setup_ros_env` therefore gives Fast DDS a default profile (FASTRTPS_DEFAULT_PROFILES_FILE,
+unless the user set one) listing the discovery ports of every participant id of the domain,
+0..PARTICIPANT_IDS - 1, as initial peers; the ports of one domain hold no more ids than that
+without reaching into the next domain's.
+
+The same profile carries the data over loopback UDP instead of Fast DDS's shared memory
+(the participants announce a 127.0.0.1 UDP locator only, so no peer pushes into their
+shared-memory ports). With tens of processes on a loaded host a listener is often not
+scheduled within the shared-memory port's health-check timeout (1 s); the port is then
+"regenerated", and Fast DDS 2.14 could hang for good there (seen: processes stuck in
+SharedMemManager::Port::regenerate_port at start-up; eProsima/Fast-DDS#6484).
 """
 
 from __future__ import annotations
@@ -26,6 +43,13 @@ DEFAULT_DOMAIN_ID = 42
 # Ids above 101 collide with Linux's ephemeral port range under the default DDS port mapping.
 CLAIMABLE = range(1, 102)
 LOCK_DIR = "/tmp/dhc_ros_domains"
+PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+RMW_ENV = "RMW_IMPLEMENTATION"
+PEERS_PREFIX = "fastdds_localhost_v2_"  # + domain + ".xml", in LOCK_DIR
+# RTPS's port mapping (spec 9.6.1.1, Fast DDS's defaults): discovery unicast port of participant p
+# in domain d = PORT_BASE + DOMAIN_GAIN * d + UNICAST_OFFSET + PARTICIPANT_GAIN * p.
+PORT_BASE, DOMAIN_GAIN, UNICAST_OFFSET, PARTICIPANT_GAIN = 7400, 250, 10, 2
+PARTICIPANT_IDS = (DOMAIN_GAIN - UNICAST_OFFSET) // PARTICIPANT_GAIN  # 120: ids 0..119 stay in their domain
 
 _held_locks: dict[int, int] = {}
 _held_simulations: list[int] = []  # lock fds, held until the process exits
@@ -59,7 +83,53 @@ def setup_ros_env(fresh_domain: bool = False, env: dict | None = None) -> dict:
     env.setdefault(RANGE_ENV, "LOCALHOST")
     if not env.get(DOMAIN_ENV):
         env[DOMAIN_ENV] = str(claim_free_domain() if fresh_domain else DEFAULT_DOMAIN_ID)
+    _set_localhost_peers(env)
     return env
+
+
+def _set_localhost_peers(env: dict) -> None:
+    """Point Fast DDS at the profile listing every participant id of the domain as an initial peer
+    (module docstring), for a LOCALHOST run on Fast DDS; a profile of the user's own is left alone."""
+    if env.get(RANGE_ENV, "").upper() != "LOCALHOST" or env.get(RMW_ENV, "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
+        return
+    current = env.get(PROFILES_ENV, "")
+    if current and not os.path.basename(current).startswith(PEERS_PREFIX):
+        return
+    try:
+        domain = int(env[DOMAIN_ENV])
+    except ValueError:
+        return  # rcl refuses a bad ROS_DOMAIN_ID itself, naming it
+    env[PROFILES_ENV] = localhost_peers_profile(domain)
+
+
+def discovery_port(domain: int, participant: int) -> int:
+    return PORT_BASE + DOMAIN_GAIN * domain + UNICAST_OFFSET + PARTICIPANT_GAIN * participant
+
+
+def localhost_peers_profile(domain: int) -> str:
+    """The path of the Fast DDS profile for `domain` (written once, atomically, if missing)."""
+    path = os.path.join(LOCK_DIR, f"{PEERS_PREFIX}{domain}.xml")
+    if os.path.isfile(path):
+        return path
+    locators = "".join(
+        f"<locator><udpv4><address>127.0.0.1</address><port>{discovery_port(domain, p)}</port></udpv4></locator>"
+        for p in range(PARTICIPANT_IDS)
+    )
+    text = (
+        '<?xml version="1.0" encoding="UTF-8" ?>\n'
+        '<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">\n'
+        f'<participant profile_name="dhc_ros_localhost_peers_{domain}" is_default_profile="true">'
+        "<rtps><defaultUnicastLocatorList><locator><udpv4><address>127.0.0.1</address></udpv4></locator>"
+        f"</defaultUnicastLocatorList><builtin><initialPeersList>{locators}</initialPeersList></builtin></rtps>"
+        "</participant>\n"
+        "</profiles>\n"
+    )
+    os.makedirs(LOCK_DIR, exist_ok=True)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+    return path
 
 
 def claim_simulation(domain: str, namespace: str) -> bool:

@@ -11,10 +11,11 @@ import os
 
 import pytest
 
-from dhc_msgs_py.ros_env import DOMAIN_ENV, RANGE_ENV, claim_free_domain
+from dhc_msgs_py.ros_env import DOMAIN_ENV, RANGE_ENV, claim_free_domain, setup_ros_env
 
 os.environ[RANGE_ENV] = "LOCALHOST"
 os.environ[DOMAIN_ENV] = str(claim_free_domain())
+setup_ros_env()  # the rest of the environment every tool sets (the Fast DDS profile)
 # Two cores shared by everyone: torch's intra-op threads spin against each other and other
 # processes (a batched 6-agent episode took 118 s with 2 threads under load, 4.6 s with 1).
 # Set before any test imports torch; child processes inherit it.

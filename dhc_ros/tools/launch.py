@@ -183,6 +183,11 @@ class Launch:
 
     def start(self) -> None:
         self._start_observers()
+        if not self.record:
+            # First, so it holds a low DDS participant id: every agent's discovery reaches ids
+            # 0..119 of the domain, so a run of more than 119 agent processes joins only if the
+            # world is among them (dhc_msgs_py.ros_env). The world waits for its agents anyway.
+            self._start_world()
         py = sys.executable
         agent_args = [
             *self._ns_ros_args(),
@@ -204,7 +209,10 @@ class Launch:
             # recorder sees every agent, and (observers, recorder) holding tick 0 until the recorder and the
             # view listen to the world on every topic, the recording has every tick from 0.
             self._wait_for_line("record", LINKED_LINE, 60.0, required=False)
-        world_cmd = [py, "-m", "sim_world.node.world_node", "--ros-args", *self._ns_ros_args()]
+            self._start_world()
+
+    def _start_world(self) -> None:
+        world_cmd = [sys.executable, "-m", "sim_world.node.world_node", "--ros-args", *self._ns_ros_args()]
         world_cmd += params.to_ros_args(self.world_config)
         if self.observers:
             world_cmd += ["-p", f"observers:={len(self.observers)}"]

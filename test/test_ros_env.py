@@ -1,0 +1,46 @@
+"""The ROS environment every tool sets up: the Fast DDS profile that lets more than 32 processes of one
+host find each other under LOCALHOST discovery (dhc_msgs_py.ros_env's docstring says why)."""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+from dhc_msgs_py import ros_env
+from dhc_msgs_py.ros_env import PROFILES_ENV, discovery_port, setup_ros_env
+
+NS = {"p": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+
+
+def _profile(env: dict) -> ET.Element:
+    return ET.parse(env[PROFILES_ENV]).getroot()
+
+
+def test_localhost_runs_get_every_participant_id_of_their_domain_as_initial_peers():
+    env = setup_ros_env(env={"ROS_DOMAIN_ID": "17"})
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    participant = _profile(env).find("p:participant", NS)
+    assert participant.get("is_default_profile") == "true"
+    peers = participant.findall("p:rtps/p:builtin/p:initialPeersList/p:locator/p:udpv4", NS)
+    ports = [int(p.find("p:port", NS).text) for p in peers]
+    assert {p.find("p:address", NS).text for p in peers} == {"127.0.0.1"}
+    # Far past rmw_fastrtps's own 32, and every port inside domain 17's range, none in domain 18's.
+    assert ports == [discovery_port(17, i) for i in range(120)]
+    assert ports[0] == 7400 + 250 * 17 + 10 and max(ports) < discovery_port(18, 0) - 10
+    # The data goes over loopback UDP: the participant announces no shared-memory locator.
+    data = participant.findall("p:rtps/p:defaultUnicastLocatorList/p:locator", NS)
+    assert [[c.tag.split("}")[1] for c in loc] for loc in data] == [["udpv4"]]
+    assert data[0].find("p:udpv4/p:address", NS).text == "127.0.0.1"
+
+
+def test_the_profile_follows_the_domain_and_leaves_other_setups_alone(tmp_path):
+    first = setup_ros_env(env={"ROS_DOMAIN_ID": "17"})
+    moved = setup_ros_env(env={"ROS_DOMAIN_ID": "23", PROFILES_ENV: first[PROFILES_ENV]})  # a child in another domain
+    assert moved[PROFILES_ENV] != first[PROFILES_ENV]
+    ports = [int(p.text) for p in _profile(moved).iter(f"{{{NS['p']}}}port")]
+    assert ports[0] == discovery_port(23, 0)
+    own = tmp_path / "mine.xml"
+    own.write_text("<profiles/>")
+    assert setup_ros_env(env={"ROS_DOMAIN_ID": "17", PROFILES_ENV: str(own)})[PROFILES_ENV] == str(own)
+    for other in ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}, {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}):
+        assert PROFILES_ENV not in setup_ros_env(env={"ROS_DOMAIN_ID": "17", **other})
+    assert ros_env.PARTICIPANT_IDS == 120
