@@ -135,6 +135,32 @@ def test_batched_step_equals_torch(pairs, name):
         world.step(a.actions)
 
 
+@pytest.mark.parametrize("name", ["shipped", "paper"])
+def test_many_agent_calls_equal_the_per_agent_ones(pairs, name):
+    """What one-process hosting batches: n agents' encodes, rounds (each with its own 0..3 neighbours,
+    padded to the widest) and Q heads in one call each, on both backends, equal the per-agent calls."""
+    ref, fast = pairs[name]
+    rng = np.random.default_rng(5)
+    inputs = [random_inputs(rng, ref.config) for _ in range(7)]
+    obs, hidden = np.stack([o for o, _ in inputs]), np.stack([h for _, h in inputs])
+    owns = ref.encode_many(obs, hidden)
+    counts = [0, 1, 3, 2, 0, 1, 3]
+    neighbours = [owns[rng.choice(len(owns), k, replace=False)] for k in counts]
+    for policy in (ref, fast):
+        e = policy.encode_many(obs, hidden)
+        assert e.shape == (7, ref.config.hidden_dim) and e.dtype == np.float32
+        np.testing.assert_allclose(e, np.stack([policy.encode(o, h) for o, h in inputs]), atol=ATOL, rtol=0)
+        rounds = policy.comm_round_many(owns, neighbours)
+        assert rounds.shape == owns.shape and rounds.dtype == np.float32
+        one = np.stack([policy.comm_round(own, m) for own, m in zip(owns, neighbours, strict=True)])
+        np.testing.assert_allclose(rounds, one, atol=ATOL, rtol=0)
+        for i, k in enumerate(counts):  # without neighbours the message stays, bit for bit; with, it moves
+            assert np.array_equal(rounds[i], owns[i]) == (k == 0)
+        np.testing.assert_allclose(policy.q_values(rounds), np.stack([policy.q_values(r) for r in rounds]), atol=ATOL)
+        # a group where nobody has a neighbour
+        np.testing.assert_array_equal(policy.comm_round_many(owns[:2], [owns[:0], owns[:0]]), owns[:2])
+
+
 # --------------------------------------------------------------------------- whole episodes, per agent
 
 

@@ -4,6 +4,8 @@ rule's seeded draws on."""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from core_helpers import exercised
@@ -55,6 +57,12 @@ def test_ros_runtime_equals_centralized_with_escape(tmp_path, single_process, ag
     did = exercised(refs, instances)
     assert did["actions"] >= 4 and did["collisions"] > 0 and did["capped"] > 0 and did["escapes"] > 0, did
     assert did["solved"] >= 1, did
+    if single_process:  # the agents' network calls ran batched per phase, not one call per agent
+        log = (tmp_path / "logs" / "group0" / "agents.log").read_text()
+        pattern = r"batched network calls: encode (\d+) calls, ([\d.]+) agents each; round (\d+) calls, ([\d.]+)"
+        batched = re.search(pattern, log)
+        assert batched, log[-2000:]
+        assert float(batched[2]) > 2 and float(batched[4]) > 1.5, batched[0]
     counters = ros_runtime.episode_counters(str(tmp_path / "logs" / "group0" / "result.json"))
     for c in counters:
         assert sum(c["action_timeouts"]) == 0 and sum(c["msg_timeouts"]) == 0

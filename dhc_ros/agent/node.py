@@ -64,6 +64,8 @@ def cached_policy(spec: str, backend: str):
 
 
 class AgentNode(Node):
+    core_class = AgentCore  # one-process hosting runs a core that waits for its batched phase
+
     def __init__(self, agent_id: int | None = None, **node_kwargs):
         overrides = [Parameter("agent_id", value=agent_id)] if agent_id is not None else None
         name = f"dhc_agent_{agent_id if agent_id is not None else _agent_id_from_args()}"
@@ -75,7 +77,7 @@ class AgentNode(Node):
         config = params.declare(self, AgentConfig)
         # Before any topic exists: a bad checkpoint must never take part in an episode.
         policy = cached_policy(self.checkpoint, config.backend)
-        self.core = AgentCore(self.agent_id, policy, config)
+        self.core = self.core_class(self.agent_id, policy, config)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         i = self.agent_id
@@ -332,22 +334,19 @@ def main(args=None) -> int:
     rclpy.init(args=argv)  # installs rclpy's SIGINT/SIGTERM handlers: they shut the context down
     nodes: list[AgentNode] = []
     code = 0
+    batched = None
+    if ids_text:  # several agents in this process: their network calls batched per phase
+        from dhc_ros.agent import batch_host as batched
     try:
         try:
             for i in ids:
-                nodes.append(AgentNode(i))
+                nodes.append(batched.BatchedAgentNode(i) if batched else AgentNode(i))
         except (CheckpointError, ValueError) as err:
             who = f"agent {ids[len(nodes)]}" if ids_text else "agent"
             print(f"dhc-agent: {who}: {err}", file=sys.stderr)
             code = 2
         else:
-            executor = make_executor()
-            for node in nodes:
-                executor.add_node(node)
-            # spin_once with a timeout, never spin(): EventsExecutor.spin() (rclpy 7.1) runs no callback,
-            # busy-loops and ignores SIGTERM; a bounded wait also ends promptly once a signal shut rclpy down.
-            while rclpy.ok() and not any(node.wrong_id for node in nodes):
-                executor.spin_once(timeout_sec=0.5)
+            _spin(nodes, batched)
             wrong = [node.wrong_id for node in nodes if node.wrong_id]
             if wrong:
                 print(f"dhc-agent: {wrong[0]}", file=sys.stderr)
@@ -367,6 +366,26 @@ def main(args=None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return _exit(code, args)
+
+
+def _spin(nodes: list[AgentNode], batched) -> None:
+    """Until rclpy shuts down (a signal) or a node learns its id is not the world's. With `batched`
+    (the batch_host module), the nodes' network calls run a phase at a time for all of them."""
+    executor = make_executor()
+    # spin_once with a timeout, never spin(): EventsExecutor.spin() (rclpy 7.1) runs no callback,
+    # busy-loops and ignores SIGTERM; a bounded wait also ends promptly once a signal shut rclpy down.
+    if batched:
+        host = batched.host(nodes, executor)
+        spin_once = host.spin_once
+    else:
+        executor.add_node(nodes[0])
+        spin_once = lambda: executor.spin_once(timeout_sec=0.5)  # noqa: E731
+    try:
+        while rclpy.ok() and not any(node.wrong_id for node in nodes):
+            spin_once()
+    finally:
+        if batched:
+            batched.log_summary(host)
 
 
 def _exit(code: int, args) -> int:

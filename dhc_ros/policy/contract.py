@@ -78,3 +78,23 @@ class StepOutput:
     q_values: np.ndarray  # (n, 5) float32
     hidden: np.ndarray  # (n, D) float32, e'' = next tick's GRU state
     neighbours: np.ndarray  # (n, n) bool, [i, j] j talked to i
+
+
+def group_keys(owns: np.ndarray, neighbour_messages: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The key sets of n agents' communication rounds as one padded batch, for `comm_round_many`:
+    `owns (n, D)` and one `(k_i, D)` array of neighbour messages each -> `keys (n, 1 + max k, D)`
+    (the agent's own message first, then its neighbours', zero rows after) and `allowed` of the
+    same `(n, 1 + max k)`, True on the real keys. A masked key scores MASKED_SCORE, whose exp()
+    is exactly 0: the padding changes nothing."""
+    n, d = owns.shape
+    counts = [len(m) for m in neighbour_messages]
+    width = 1 + max(counts, default=0)
+    keys = np.zeros((n, width, d), dtype=np.float32)
+    keys[:, 0] = owns
+    allowed = np.zeros((n, width), dtype=bool)
+    allowed[:, 0] = True
+    for i, (k, msgs) in enumerate(zip(counts, neighbour_messages, strict=True)):
+        if k:
+            keys[i, 1 : 1 + k] = np.asarray(msgs, dtype=np.float32).reshape(k, d)
+            allowed[i, 1 : 1 + k] = True
+    return keys, allowed

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from dhc_ros.policy.action_selection import SelectionConfig, greedy
-from dhc_ros.policy.contract import NetConfig, StepOutput
+from dhc_ros.policy.contract import NetConfig, StepOutput, group_keys
 from dhc_ros.policy.network import DHCNet
 from sim_world.sensing import neighbour_mask
 
@@ -71,7 +71,27 @@ class DHCPolicy:
             return np.asarray(own, dtype=np.float32)
         return self.net.comm.round_one(torch.from_numpy(_f32(own)), torch.from_numpy(msgs)).numpy()
 
+    # ------------------------------------------------------------------ many agents, each with its own neighbours
+
+    @torch.inference_mode()
+    def encode_many(self, obs: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+        """`encode` of n agents in one call: `obs (n, 6, k, k)`, `hidden (n, D)` -> `(n, D)`."""
+        e = self.net.encode(torch.from_numpy(np.asarray(obs, dtype=np.float32)), torch.from_numpy(_f32(hidden)))
+        return e.numpy()
+
+    @torch.inference_mode()
+    def comm_round_many(self, owns: np.ndarray, neighbour_messages: list[np.ndarray]) -> np.ndarray:
+        """`comm_round` of n agents in one call: `owns (n, D)`, agent i's neighbours' messages
+        `neighbour_messages[i] (k_i, D)` -> `(n, D)`; an agent with k_i = 0 keeps its message."""
+        owns = _f32(owns)
+        keys, allowed = group_keys(owns, neighbour_messages)
+        own = torch.from_numpy(owns)
+        comm = self.net.comm
+        info = comm.self_attn(own[:, None], torch.from_numpy(keys), torch.from_numpy(allowed[:, None, :]))[:, 0]
+        has_neighbour = torch.from_numpy(allowed[:, 1:].any(1, keepdims=True))
+        return torch.where(has_neighbour, comm.update_cell(info, own), own).numpy()
+
     @torch.inference_mode()
     def q_values(self, message: np.ndarray) -> np.ndarray:
-        """Q `(5,)` from the final message `e''`."""
+        """Q `(5,)` (or `(n, 5)`) from the final message(s) `e''`."""
         return self.net.q_values(torch.from_numpy(np.asarray(message, dtype=np.float32))).numpy()

@@ -31,7 +31,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from dhc_ros.policy.action_selection import SelectionConfig, greedy
-from dhc_ros.policy.contract import MASKED_SCORE, NUM_ACTIONS, CheckpointError, NetConfig, StepOutput
+from dhc_ros.policy.contract import MASKED_SCORE, NUM_ACTIONS, CheckpointError, NetConfig, StepOutput, group_keys
 from sim_world.sensing import neighbour_mask
 
 FORMAT = "dhc_ros.numpy_policy/1"
@@ -293,6 +293,29 @@ class NumpyPolicy:
         context = (scores / scores.sum(-1, keepdims=True)) @ v  # (heads, 1, hd)
         info = context.reshape(1, -1) @ self._w_o
         return self._update(info, own[None])[0]
+
+    # ------------------------------------------------------------------ many agents, each with its own neighbours
+
+    def encode_many(self, obs: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+        """`encode` of n agents in one call: `obs (n, 6, k, k)`, `hidden (n, D)` -> `(n, D)`."""
+        return self._encode(np.asarray(obs, dtype=np.float32), _f32(hidden))
+
+    def comm_round_many(self, owns: np.ndarray, neighbour_messages: list[np.ndarray]) -> np.ndarray:
+        """`comm_round` of n agents in one call: `owns (n, D)`, agent i's neighbours' messages
+        `neighbour_messages[i] (k_i, D)` -> `(n, D)`; an agent with k_i = 0 keeps its message."""
+        owns = _f32(owns)
+        keys, allowed = group_keys(owns, neighbour_messages)
+        n, width, d = keys.shape
+        heads, hd = self.config.num_heads, self.config.head_dim
+        qkv = (keys.reshape(n * width, d) @ self._w_qkv + self._b_qkv).reshape(n, width, 3, heads, hd)
+        q = qkv[:, :1, 0].transpose(0, 2, 1, 3)  # (n, heads, 1, hd): the agent's own query
+        k = qkv[:, :, 1].transpose(0, 2, 3, 1)  # (n, heads, hd, width)
+        v = qkv[:, :, 2].transpose(0, 2, 1, 3)  # (n, heads, width, hd)
+        scores = np.where(allowed[:, None, None, :], q @ k / self._scale, np.float32(MASKED_SCORE))
+        scores = np.exp(scores - scores.max(-1, keepdims=True))
+        context = (scores / scores.sum(-1, keepdims=True)) @ v  # (n, heads, 1, hd)
+        info = context.reshape(n, heads * hd) @ self._w_o
+        return np.where(allowed[:, 1:].any(1, keepdims=True), self._update(info, owns), owns)
 
     def q_values(self, message: np.ndarray) -> np.ndarray:
         """Q `(..., 5)` from the final message(s) `e''`: the dueling head `Q = V + A - mean(A)`."""
