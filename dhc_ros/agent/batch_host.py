@@ -24,12 +24,15 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dhc_ros.agent.core import AgentCore
-from dhc_ros.agent.node import AgentNode
 from sim_world.sensing import assemble
+
+if TYPE_CHECKING:
+    from dhc_ros.agent.node import AgentNode
 
 LINGER_S = 0.002  # how long an idle executor may still bring events of the phase being gathered
 IDLE_SPIN_S = 0.5  # the wait with nothing queued (bounded: a signal ends the host promptly)
@@ -116,14 +119,15 @@ class QueuingCore(AgentCore):
         return self.message, np.stack([got[j] for j in sorted(self.neighbours)])
 
 
-class BatchedAgentNode(AgentNode):
-    core_class = QueuingCore
+def node_class(base: type[AgentNode]) -> type[AgentNode]:
+    """`base` (AgentNode or a subclass of it) with the queuing core."""
+    return type(f"Batched{base.__name__}", (base,), {"core_class": QueuingCore})
 
 
 class BatchHost:
     """The executor loop of one-process hosting, with the batched phases."""
 
-    def __init__(self, nodes: list[BatchedAgentNode], executor):
+    def __init__(self, nodes: list[AgentNode], executor):
         self.nodes = {node.core: node for node in nodes}
         self.executor = executor
         self.sensings: list[tuple[QueuingCore, object]] = []
@@ -223,7 +227,7 @@ def _by_policy(todo: list) -> list:
     return list(groups.values())
 
 
-def host(nodes: list[BatchedAgentNode], executor) -> BatchHost:
+def host(nodes: list[AgentNode], executor) -> BatchHost:
     """Wrap every node's network and return the host; `spin_once` it while rclpy is ok."""
     for node in nodes:
         node.core.policy = Prepared(node.core.policy)

@@ -335,12 +335,15 @@ def main(args=None) -> int:
     nodes: list[AgentNode] = []
     code = 0
     batched = None
+    node_class = AgentNode
     if ids_text:  # several agents in this process: their network calls batched per phase
         from dhc_ros.agent import batch_host as batched
+
+        node_class = batched.node_class(AgentNode)
     try:
         try:
             for i in ids:
-                nodes.append(batched.BatchedAgentNode(i) if batched else AgentNode(i))
+                nodes.append(node_class(i))
         except (CheckpointError, ValueError) as err:
             who = f"agent {ids[len(nodes)]}" if ids_text else "agent"
             print(f"dhc-agent: {who}: {err}", file=sys.stderr)
