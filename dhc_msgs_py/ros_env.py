@@ -21,7 +21,13 @@ a run of 33 or more agent processes never joined (agent 32 onwards never saw the
 `setup_ros_env` therefore gives Fast DDS a default profile (FASTRTPS_DEFAULT_PROFILES_FILE,
 unless the user set one) listing the discovery ports of every participant id of the domain,
 0..PARTICIPANT_IDS - 1, as initial peers; the ports of one domain hold no more ids than that
-without reaching into the next domain's.
+without reaching into the next domain's. A participant takes the first free slot (Fast DDS
+tries `mutation_tries` ports, 100 by default: the 102nd process of a domain got no discovery
+port at all, so a 128-agent run never joined); the profile lets it try MUTATION_TRIES, so
+participants past the 120th take slots of the next domain's ports, where the world (started
+first, a low id) still hears them and answers. Fast DDS 2.14 does not check a participant's
+domain in discovery, so a launch of more than PARTICIPANT_IDS processes claims the next
+domain as well (`claim_free_domain(span=2)`), keeping other runs off those ports.
 
 The same profile carries the data over loopback UDP instead of Fast DDS's shared memory
 (the participants announce a 127.0.0.1 UDP locator only, so no peer pushes into their
@@ -45,44 +51,61 @@ CLAIMABLE = range(1, 102)
 LOCK_DIR = "/tmp/dhc_ros_domains"
 PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 RMW_ENV = "RMW_IMPLEMENTATION"
-PEERS_PREFIX = "fastdds_localhost_v2_"  # + domain + ".xml", in LOCK_DIR
+PEERS_PREFIX = "fastdds_localhost_v3_"  # + domain + ".xml", in LOCK_DIR
 # RTPS's port mapping (spec 9.6.1.1, Fast DDS's defaults): discovery unicast port of participant p
 # in domain d = PORT_BASE + DOMAIN_GAIN * d + UNICAST_OFFSET + PARTICIPANT_GAIN * p.
 PORT_BASE, DOMAIN_GAIN, UNICAST_OFFSET, PARTICIPANT_GAIN = 7400, 250, 10, 2
 PARTICIPANT_IDS = (DOMAIN_GAIN - UNICAST_OFFSET) // PARTICIPANT_GAIN  # 120: ids 0..119 stay in their domain
+MUTATION_TRIES = 2 * PARTICIPANT_IDS  # ports a participant tries for its discovery slot
 
 _held_locks: dict[int, int] = {}
 _held_simulations: list[int] = []  # lock fds, held until the process exits
 
 
-def claim_free_domain(rng: random.Random | None = None) -> int:
-    """Lock and return a domain id no other dhc_ros process on this host holds."""
+def claim_free_domain(rng: random.Random | None = None, span: int = 1) -> int:
+    """Lock and return a domain id no other dhc_ros process on this host holds; with `span` > 1 the
+    `span - 1` domains after it are locked too (a run whose participants fill more than one domain's
+    ports, module docstring)."""
     os.makedirs(LOCK_DIR, exist_ok=True)
-    ids = [d for d in CLAIMABLE if d != DEFAULT_DOMAIN_ID]
+    ids = [d for d in CLAIMABLE if d != DEFAULT_DOMAIN_ID and DEFAULT_DOMAIN_ID not in range(d, d + span)]
+    ids = [d for d in ids if d + span - 1 in CLAIMABLE]
     (rng or random.Random(os.getpid() ^ int.from_bytes(os.urandom(4), "little"))).shuffle(ids)
     for domain in ids:
-        if domain in _held_locks:
-            continue
-        fd = os.open(os.path.join(LOCK_DIR, f"{domain}.lock"), os.O_CREAT | os.O_RDWR, 0o666)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            continue
-        _held_locks[domain] = fd
-        return domain
+        got = []
+        for d in range(domain, domain + span):
+            fd = _lock(d) if d not in _held_locks else None
+            if fd is None:
+                break
+            got.append((d, fd))
+        if len(got) == span:
+            _held_locks.update(got)
+            return domain
+        for _, fd in got:
+            os.close(fd)  # closing the descriptor releases its lock
     raise RuntimeError(f"no free ROS domain id in {CLAIMABLE.start}..{CLAIMABLE.stop - 1} (locks in {LOCK_DIR})")
 
 
-def setup_ros_env(fresh_domain: bool = False, env: dict | None = None) -> dict:
+def _lock(domain: int) -> int | None:
+    fd = os.open(os.path.join(LOCK_DIR, f"{domain}.lock"), os.O_CREAT | os.O_RDWR, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def setup_ros_env(fresh_domain: bool = False, env: dict | None = None, participants: int = 1) -> dict:
     """Set the two variables in `env` (default `os.environ`) unless already set; return it.
 
-    `fresh_domain`: a domain claimed for this process instead of DEFAULT_DOMAIN_ID.
+    `fresh_domain`: a domain claimed for this process instead of DEFAULT_DOMAIN_ID; `participants`
+    (processes of the run) beyond PARTICIPANT_IDS claim the next domain too.
     """
     env = os.environ if env is None else env
     env.setdefault(RANGE_ENV, "LOCALHOST")
     if not env.get(DOMAIN_ENV):
-        env[DOMAIN_ENV] = str(claim_free_domain() if fresh_domain else DEFAULT_DOMAIN_ID)
+        span = 1 + (participants - 1) // PARTICIPANT_IDS
+        env[DOMAIN_ENV] = str(claim_free_domain(span=span) if fresh_domain else DEFAULT_DOMAIN_ID)
     _set_localhost_peers(env)
     return env
 
@@ -120,7 +143,8 @@ def localhost_peers_profile(domain: int) -> str:
         '<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">\n'
         f'<participant profile_name="dhc_ros_localhost_peers_{domain}" is_default_profile="true">'
         "<rtps><defaultUnicastLocatorList><locator><udpv4><address>127.0.0.1</address></udpv4></locator>"
-        f"</defaultUnicastLocatorList><builtin><initialPeersList>{locators}</initialPeersList></builtin></rtps>"
+        f"</defaultUnicastLocatorList><builtin><initialPeersList>{locators}</initialPeersList>"
+        f"<mutation_tries>{MUTATION_TRIES}</mutation_tries></builtin></rtps>"
         "</participant>\n"
         "</profiles>\n"
     )

@@ -44,3 +44,13 @@ def test_the_profile_follows_the_domain_and_leaves_other_setups_alone(tmp_path):
     for other in ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}, {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}):
         assert PROFILES_ENV not in setup_ros_env(env={"ROS_DOMAIN_ID": "17", **other})
     assert ros_env.PARTICIPANT_IDS == 120
+
+
+def test_participants_past_one_domains_ports_may_take_the_next_domains_which_their_launch_claims():
+    # Fast DDS's default of 100 port tries left the 102nd process of a domain without a discovery port.
+    builtin = _profile(setup_ros_env(env={"ROS_DOMAIN_ID": "17"})).find("p:participant/p:rtps/p:builtin", NS)
+    assert int(builtin.find("p:mutation_tries", NS).text) == 2 * ros_env.PARTICIPANT_IDS
+    env = setup_ros_env(fresh_domain=True, env={}, participants=130)
+    domain = int(env["ROS_DOMAIN_ID"])
+    assert ros_env._lock(domain) is None and ros_env._lock(domain + 1) is None  # both held by this process
+    assert domain + 1 in ros_env.CLAIMABLE and ros_env.DEFAULT_DOMAIN_ID not in (domain, domain + 1)

@@ -89,7 +89,11 @@ class Launch:
         self.on_result = on_result
         # Library use (tests, benchmarks, dhc-eval --runtime ros) without a domain: a free one of its own;
         # the dhc-launch command resolves the domain first (ROS_DOMAIN_ID, else 42) and passes it in `env`.
-        self.env = setup_ros_env(fresh_domain=True, env=dict(os.environ if env is None else env))
+        # Its DDS participants (world, agent processes, an observer) decide whether it needs the next
+        # domain's ports too (dhc_msgs_py.ros_env).
+        participants = 2 + (1 if single_process else self.num_agents)
+        env = dict(os.environ if env is None else env)
+        self.env = setup_ros_env(fresh_domain=True, env=env, participants=participants)
         self.env.setdefault("PYTHONUNBUFFERED", "1")
         # One BLAS/OpenMP thread per process: many agents share few cores, and a numpy agent reads
         # these as it imports numpy, before any code of its own could set them.
