@@ -312,7 +312,7 @@ def run_ros(  # noqa: PLR0913, PLR0915, PLR0917
             if time.monotonic() - started > args.timeout:
                 raise RunFailed(f"no result within --timeout {args.timeout} s (ticks resolved: {len(ticks_done)})")
             time.sleep(0.01 if snaps else 0.05)
-        code = launch.wait(timeout=60)
+        code = launch.wait(timeout=60 + 2 * case.agents)  # a world of many agents takes a while to write up
         if code != 0 or not os.path.exists(result_path):
             raise RunFailed(f"the world ended with code {code}{_tail(launch, None)}")
         with open(result_path) as f:
