@@ -91,6 +91,12 @@ class QueuingCore(AgentCore):
         self.host.awaited.discard(self)
         return []
 
+    def on_timer(self, now: float) -> list:
+        # A wait that runs out while this agent's bundles sit in the host's queue: messages that came
+        # before the deadline count, as they would have without the batching.
+        self.host.take_queued(self)
+        return AgentCore.on_timer(self, now)
+
     def run_sensing(self, s, now: float) -> list:
         return AgentCore.on_sensing(self, s, now)
 
@@ -162,6 +168,14 @@ class BatchHost:
             return {core for core in self.nodes if core.ready_episode >= 0}
         return {core for core in self.nodes if core.waiting and core.neighbours and core._missing()}
 
+    def take_queued(self, core: QueuingCore) -> None:
+        """Hand `core` its queued inbox bundles now (its round's wait ran out)."""
+        mine = [messages for c, messages in self.inboxes if c is core]
+        if mine:
+            self.inboxes = [(c, messages) for c, messages in self.inboxes if c is not core]
+            for messages in mine:
+                core.take(messages)
+
     def run_queued(self) -> None:
         while self.sensings or self.inboxes:
             sensings, self.sensings = self.sensings, []
@@ -199,7 +213,8 @@ class BatchHost:
             for k, (core, own, msgs) in enumerate(group):
                 core.policy._round = (own, msgs, updated[k])
             for row, k in enumerate(last):
-                core.policy._q = (group[k][0].policy._round[2], q[row])
+                prepared = group[k][0].policy
+                prepared._q = (prepared._round[2], q[row])
         now = time.monotonic()
         for core in cores:
             self.nodes[core]._publish(core.on_timer(now))
