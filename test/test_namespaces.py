@@ -48,9 +48,12 @@ def test_two_simulations_share_a_domain_without_seeing_each_other(tmp_path, ros_
     seen: set[str] = set()
     try:
         end = time.monotonic() + 120
+        # Every topic asserted below: the world starts before its agents, so its status can show up
+        # before the agents' topics have been discovered.
+        wanted = {"/a/dhc/status", "/b/dhc/status", "/a/dhc/agent_2/sensing", "/b/dhc/agent_3/sensing"}
         while time.monotonic() < end and any(p.poll() is None for p in procs.values()):
             seen |= {name for name, _ in node.get_topic_names_and_types()}
-            if {"/a/dhc/status", "/b/dhc/status"} <= seen:
+            if wanted <= seen:
                 break
             time.sleep(0.2)
         # A second launch of a simulation that runs is refused at once, naming what to change.
@@ -70,7 +73,7 @@ def test_two_simulations_share_a_domain_without_seeing_each_other(tmp_path, ros_
     for ns, p in procs.items():
         assert p.returncode == 0, f"{ns}:\n{outputs[ns]}"
         assert f"ROS_DOMAIN_ID={ros_domain} dhc-echo --namespace /{ns} /{ns}/dhc/status" in outputs[ns]
-    assert {"/a/dhc/status", "/b/dhc/status", "/a/dhc/agent_2/sensing", "/b/dhc/agent_3/sensing"} <= seen, seen
+    assert wanted <= seen, seen
     assert not any(name.startswith("/dhc/") for name in seen), sorted(n for n in seen if n.startswith("/dhc/"))
     assert "/a/dhc/agent_3/sensing" not in seen, "simulation a has 3 agents: b's agent 3 must not show up there"
     for ns, (_, n) in runs.items():
