@@ -103,7 +103,11 @@ class Launch:
         self.on_result = on_result
         # Library use (tests, benchmarks, dhc-eval --runtime ros) without a domain: a free one of its own;
         # the dhc-launch command resolves the domain first (ROS_DOMAIN_ID, else 42) and passes it in `env`.
-        self.env = setup_ros_env(fresh_domain=True, env=dict(os.environ if env is None else env))
+        # Its DDS participants (world, agent processes, an observer) decide whether it needs the next
+        # domain's ports too (dhc_msgs_py.ros_env).
+        participants = 2 + (1 if single_process else self.num_agents)
+        env = dict(os.environ if env is None else env)
+        self.env = setup_ros_env(fresh_domain=True, env=env, participants=participants)
         self.env.setdefault("PYTHONUNBUFFERED", "1")
         # One BLAS/OpenMP thread per process: many agents share few cores, and a numpy agent reads
         # these as it imports numpy, before any code of its own could set them.
@@ -201,6 +205,11 @@ class Launch:
 
     def start(self) -> None:
         self._start_observers()
+        if not self.record:
+            # First, so it holds a low DDS participant id: every agent's discovery reaches ids
+            # 0..119 of the domain, so a run of more than 119 agent processes joins only if the
+            # world is among them (dhc_msgs_py.ros_env). The world waits for its agents anyway.
+            self._start_world()
         py = sys.executable
         agent_args = [
             *self._ns_ros_args(),
@@ -223,7 +232,10 @@ class Launch:
             # recorder sees every agent, and (observers, recorder) holding tick 0 until the recorder and the
             # view listen to the world on every topic, the recording has every tick from 0.
             self._wait_for_line("record", LINKED_LINE, 60.0, required=False)
-        world_cmd = [py, "-m", "sim_world.node.world_node", "--ros-args", *self._ns_ros_args()]
+            self._start_world()
+
+    def _start_world(self) -> None:
+        world_cmd = [sys.executable, "-m", "sim_world.node.world_node", "--ros-args", *self._ns_ros_args()]
         world_cmd += params.to_ros_args(self.world_config) + self._key_ros_args()
         if self.observers:
             world_cmd += ["-p", f"observers:={len(self.observers)}"]
