@@ -222,7 +222,8 @@ def test_world_ends_episodes_without_agents_and_launch_stops_when_every_agent_ex
 )
 def test_results_survive_every_end_of_the_launch(tmp_path, how, code):
     result = str(tmp_path / "r.jsonl")
-    cmd = [*LAUNCH, "--random-seed", "1", "--agents", "3", "--size", "10", "--count", "40", "--max-steps", "6"]
+    # 200 episodes of about 1.5 s each: every end below comes well before the last one.
+    cmd = [*LAUNCH, "--random-seed", "1", "--agents", "3", "--size", "10", "--count", "200", "--max-steps", "6"]
     cmd += ["--tick-rate", "4", "--result-path", result, "--log-dir", str(tmp_path / "logs")]
     if how == "--timeout":
         cmd += ["--timeout", "60"]
@@ -248,7 +249,7 @@ def test_results_survive_every_end_of_the_launch(tmp_path, how, code):
     if how == "SIGINT":
         assert "dhc-launch: SIGINT, stopping every process" in out and "stopping at once" in out
     episodes = read_results(result)["episodes"]
-    assert 1 <= len(episodes) < 40, "the run must have been cut short after an episode ended"
+    assert 1 <= len(episodes) < 200, "the run must have been cut short after an episode ended"
     launched = [int(m) for m in re.findall(r"^dhc-launch: (\d+) episode\(s\) ran", out, re.M)]
     assert launched and len(episodes) >= launched[0]  # nothing the launcher saw finish is missing
     for ep in episodes:
