@@ -25,12 +25,16 @@ class InstanceError(ValueError):
 
 @dataclasses.dataclass
 class Instance:
-    """One MAPF problem. `grid` is `(H, W)` uint8 (1 = obstacle), `starts`/`goals` `(n, 2)` int64."""
+    """One MAPF problem. `grid` is `(H, W)` uint8 (1 = obstacle), `starts`/`goals` `(n, 2)` int64.
+
+    `goal_cells` `(m, 2)`: where a map names them (POGEMA's `$` cells), the cells lifelong goals
+    are drawn from; None: from each agent's free component."""
 
     grid: np.ndarray
     starts: np.ndarray
     goals: np.ndarray
     name: str = "instance"
+    goal_cells: np.ndarray | None = None
 
     @property
     def num_agents(self) -> int:
@@ -121,8 +125,8 @@ def make_instance(grid, starts, goals, name: str = "instance") -> Instance:
 # --------------------------------------------------------------------------- random generation
 
 
-def _components(free: np.ndarray) -> np.ndarray:
-    """Label 4-connected free components (-1 on obstacles)."""
+def free_components(free: np.ndarray) -> np.ndarray:
+    """Label 4-connected free components (-1 on obstacles), numbered in row-major order of their first cell."""
     h, w = free.shape
     labels = np.full((h, w), -1, dtype=np.int64)
     current = 0
@@ -165,7 +169,7 @@ def random_instance(  # noqa: PLR0913, PLR0917
         raise InstanceError(f"num_agents must be >= 1, got {num_agents}")
     for _ in range(max_tries):
         grid = (rng.random((h, w)) < density).astype(np.uint8)
-        labels = _components(grid == 0)
+        labels = free_components(grid == 0)
         used = np.zeros((h, w), dtype=bool)
         starts, goals = [], []
         for _agent in range(num_agents):

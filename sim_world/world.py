@@ -1,4 +1,10 @@
-"""`World`: a map, agents' positions and goals, and the tick counter."""
+"""`World`: a map, agents' positions and goals, and the tick counter.
+
+One-shot (the paper's episodes): the goals stay, the episode ends when every agent stands on its
+goal or at the step limit. Lifelong (a goal seed given): an agent that stands on its goal after a
+tick has arrived (counted) and gets its next goal at once (`sim_world.lifelong`), its heuristic
+channels are recomputed, and the episode ends only at the step limit.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +12,8 @@ import numpy as np
 
 from sim_world.collisions import TickResult, tick
 from sim_world.instances import Instance
-from sim_world.sensing import FOV_RADIUS, heuristic_channels, local_sensing, observe
+from sim_world.lifelong import GoalSequences
+from sim_world.sensing import FOV_RADIUS, heuristic_channels, heuristic_maps, local_sensing, observe
 
 # The spec's step limit on 40x40 maps, the authors' test sets' size; every default in the stack
 # takes it from here (80x80 maps use 386 in the paper, passed explicitly).
@@ -14,9 +21,10 @@ STEP_LIMIT = 256
 
 
 class World:
-    """State of one episode. Heuristic channels are computed once, on first use."""
+    """State of one episode. Heuristic channels are computed once, on first use, and again for
+    an agent whose goal changed. `goal_seed` (None: one-shot) makes it lifelong."""
 
-    def __init__(self, instance: Instance, max_steps: int = STEP_LIMIT):
+    def __init__(self, instance: Instance, max_steps: int = STEP_LIMIT, goal_seed: int | None = None):
         self.instance = instance
         self.grid = instance.grid
         self.goals = instance.goals.copy()
@@ -24,6 +32,14 @@ class World:
         self.max_steps = max_steps
         self.tick = 0
         self._heuristic: np.ndarray | None = None
+        self.goal_seed = goal_seed
+        self._sequences = GoalSequences(instance, goal_seed) if goal_seed is not None else None
+        self.arrivals = np.zeros(instance.num_agents, dtype=np.int64)  # goals reached, per agent
+        self.changed = np.zeros(instance.num_agents, dtype=bool)  # got a new goal in the last tick
+
+    @property
+    def lifelong(self) -> bool:
+        return self._sequences is not None
 
     @property
     def num_agents(self) -> int:
@@ -32,15 +48,23 @@ class World:
     @property
     def heuristic(self) -> np.ndarray:
         if self._heuristic is None:
-            self._heuristic = heuristic_channels(self.instance.distances())
+            if np.array_equal(self.goals, self.instance.goals):
+                self._heuristic = heuristic_channels(self.instance.distances())  # the instance's cached BFS
+            else:
+                self._heuristic = heuristic_maps(self.grid, self.goals)
         return self._heuristic
+
+    def throughput(self) -> float:
+        """Goals reached by all agents per tick so far (POGEMA's avg_throughput at the step limit)."""
+        return float(self.arrivals.sum()) / self.tick if self.tick else 0.0
 
     def on_goal(self) -> np.ndarray:
         return (self.positions == self.goals).all(axis=1)
 
     @property
     def solved(self) -> bool:
-        return bool(self.on_goal().all())
+        """Every agent on its goal at once; never in lifelong mode, where an arrival moves the goal."""
+        return not self.lifelong and bool(self.on_goal().all())
 
     @property
     def finished(self) -> bool:
@@ -56,8 +80,23 @@ class World:
         return local_sensing(self.grid, self.positions, radius)
 
     def step(self, actions) -> TickResult:
-        """Apply one tick of actions; the result's positions become the world's."""
+        """Apply one tick of actions; the result's positions become the world's. In lifelong mode
+        the agents now on their goals count an arrival and get their next goals."""
         result = tick(self.grid, self.positions, actions, self.goals)
         self.positions = result.positions
         self.tick += 1
+        if self._sequences is not None:
+            self._next_goals()
         return result
+
+    def _next_goals(self) -> None:
+        assert self._sequences is not None
+        self.changed = self.on_goal()
+        arrived = np.flatnonzero(self.changed)
+        if not len(arrived):
+            return
+        self.arrivals[arrived] += 1
+        for i in arrived:
+            self.goals[i] = self._sequences.next_goal(int(i), self.positions[i])
+        if self._heuristic is not None:  # else computed from the current goals on first use
+            self._heuristic[arrived] = heuristic_maps(self.grid, self.goals[arrived])
