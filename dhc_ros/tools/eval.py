@@ -4,10 +4,16 @@
              [--limit K] [--max-steps 256] [--workers W] [--json OUT] [--trace OUT.npz]
              [--actions IN.npz] [--runtime centralized|ros] [--plot OUT.png]
     dhc-eval --map M.map --scen S1.scen [S2.scen ...] [--agents N]   # MovingAI: one instance per scenario
+    dhc-eval --lifelong --goal-seed S ...                             # lifelong MAPF: throughput
 
 Each instance starts from a fresh (zero) hidden state. Failures count as the step limit,
-as in the paper. `--actions` replays recorded `actions_{i}` through the world instead of a
-policy (no checkpoint needed), to debug a recorded run or cross-check the world.
+as in the paper. `--lifelong`: an agent on its goal gets its next goal at once (POGEMA's
+on_target='restart', goals drawn by generators seeded from --goal-seed, the same for every
+instance), each episode runs to the step limit, and the table gives the throughput (goals
+reached by all agents per tick), per agent and the goals each agent reached.
+
+`--actions` replays recorded `actions_{i}` through the world instead of a policy (no checkpoint
+needed), to debug a recorded run or cross-check the world.
 
 A mistake on the command line (a missing or damaged file, a bad value) is one line on stderr,
 exit code 2. `--runtime ros` runs in a ROS domain of its own unless ROS_DOMAIN_ID is set.
@@ -45,18 +51,18 @@ def _init_worker(checkpoint: str, selection: str | None, backend: str) -> None:
     _worker_policy.selection = _worker_policy.selection.with_mode(selection)
 
 
-def _run_one(args: tuple[Instance, int, int, int]):
+def _run_one(args: tuple[Instance, int, int, int, int | None]):
     from dhc_ros.runtime.centralized import run_episode
 
-    instance, max_steps, seed, episode = args
-    return run_episode(_worker_policy, instance, max_steps, seed, episode)
+    instance, max_steps, seed, episode, goal_seed = args
+    return run_episode(_worker_policy, instance, max_steps, seed, episode, goal_seed)
 
 
-def _replay_one(args: tuple[Instance, np.ndarray, int]):
+def _replay_one(args: tuple[Instance, np.ndarray, int, int | None]):
     from dhc_ros.runtime.centralized import replay_episode
 
-    instance, actions, max_steps = args
-    return replay_episode(instance, actions, max_steps)
+    instance, actions, max_steps, goal_seed = args
+    return replay_episode(instance, actions, max_steps, goal_seed)
 
 
 def _progress(total: int, label: str):
@@ -69,19 +75,21 @@ def _progress(total: int, label: str):
 
 
 # Many parameters on purpose: the instance set, its limits and the policy, as the CLI gathers them.
-def run_centralized(instances, max_steps, workers, label, *, policy=None, seed=0, recorded=None):  # noqa: PLR0913
+def run_centralized(instances, max_steps, workers, label, *, policy=None, seed=0, recorded=None, goal_seed=None):  # noqa: PLR0913
     """Results in instance order, run in `workers` processes (1 = in this process).
 
     `policy` is (checkpoint value, action-selection override); instance k is episode k of the run,
-    as the ROS world numbers it, so `seed` gives both runtimes the same draws."""
+    as the ROS world numbers it, so `seed` gives both runtimes the same draws. `goal_seed`
+    (None: one-shot) makes every episode lifelong."""
     if recorded is not None:
         fn, jobs, init = (
             _replay_one,
-            [(inst, acts, max_steps) for inst, acts in zip(instances, recorded, strict=True)],
+            [(inst, acts, max_steps, goal_seed) for inst, acts in zip(instances, recorded, strict=True)],
             None,
         )
     else:
-        fn, jobs, init = _run_one, [(inst, max_steps, seed, k) for k, inst in enumerate(instances)], policy
+        jobs = [(inst, max_steps, seed, k, goal_seed) for k, inst in enumerate(instances)]
+        fn, init = _run_one, policy
     bar = _progress(len(jobs), label)
     results = []
     try:
@@ -130,6 +138,47 @@ def load_recorded_actions(path: str, instances: list[Instance]) -> list[np.ndarr
     return out
 
 
+def summarize_lifelong(path: str, instances: list[Instance], results, max_steps: int, extra: dict) -> dict:
+    """A lifelong set: throughput (goals reached by all agents per tick) per instance and on average,
+    per agent, and the goals each agent reached (mean over instances)."""
+    agents = instances[0].num_agents
+    arrivals = np.array([r.arrivals for r in results], dtype=np.float64)  # (instances, n)
+    throughput = float(np.mean([r.throughput for r in results]))
+    return {
+        "set": os.path.basename(path),
+        "agents": agents,
+        "map_size": list(instances[0].grid.shape),
+        "max_steps": max_steps,
+        "lifelong": True,
+        "instances": [
+            {
+                "index": i,
+                "throughput": float(r.throughput),
+                "arrivals": list(r.arrivals),
+                "steps": int(r.steps),
+                "escapes": r.escapes,
+            }
+            for i, r in enumerate(results)
+        ],
+        "avg_throughput": throughput,
+        "throughput_per_agent": throughput / agents,
+        "goals_per_agent": arrivals.mean(axis=0).tolist(),
+        **extra,
+    }
+
+
+def format_lifelong_table(summaries: list[dict]) -> str:
+    head = "| set | agents | instances | throughput | per agent | goals per agent: min / mean / max |"
+    rows = [head, "|---|---:|---:|---:|---:|---|"]
+    for s in summaries:
+        g = s["goals_per_agent"]
+        rows.append(
+            f"| {s['set']} | {s['agents']} | {len(s['instances'])} | {s['avg_throughput']:.3f} | "
+            f"{s['throughput_per_agent']:.4f} | {min(g):.2f} / {float(np.mean(g)):.2f} / {max(g):.2f} |"
+        )
+    return "\n".join(rows)
+
+
 def summarize(path: str, instances: list[Instance], results, max_steps: int, extra: dict) -> dict:
     from dhc_ros.tools.paper import paper_dhc
 
@@ -170,6 +219,8 @@ def write_trace(path: str, results, offset: int = 0) -> None:
     for i, r in enumerate(results):
         arrays[f"positions_{offset + i}"] = r.positions.astype(np.int32)
         arrays[f"actions_{offset + i}"] = r.actions.astype(np.int8)
+        if r.goals is not None:
+            arrays[f"goals_{offset + i}"] = r.goals.astype(np.int32)
         if r.escapes is not None:
             arrays[f"escapes_{offset + i}"] = np.asarray(r.escapes, dtype=np.int32)
     np.savez_compressed(path, **arrays)
@@ -192,6 +243,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0, help="run seed of the action-selection draws (default 0)")
     p.add_argument(
+        "--lifelong",
+        action="store_true",
+        help="lifelong MAPF: an agent on its goal gets its next one; measures throughput to the step limit",
+    )
+    p.add_argument(
+        "--goal-seed",
+        type=int,
+        default=0,
+        metavar="S",
+        help="with --lifelong: seed of the agents' goal generators, the same for every instance (default 0)",
+    )
+    p.add_argument(
         "--backend",
         choices=BACKENDS,
         default=AUTO,
@@ -209,7 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel processes (default: cores)")
     p.add_argument("--json", metavar="OUT", help="write per-instance results and the summary as JSON")
     p.add_argument(
-        "--trace", metavar="OUT.npz", help="write positions_{i} (T+1,n,2) and actions_{i} (T,n) per instance"
+        "--trace",
+        metavar="OUT.npz",
+        help="write positions_{i} (T+1,n,2) and actions_{i} (T,n) per instance (--lifelong: goals_{i} (T+1,n,2))",
     )
     p.add_argument(
         "--plot", metavar="OUT.png", help="plot success rate and average step vs agents, with paper DHC and lower bound"
@@ -256,6 +321,12 @@ def check_args(args: argparse.Namespace) -> None:
         (args.agents is not None and args.agents < 1, f"--agents must be >= 1, got {args.agents}"),
         (bool(args.actions) and len(args.instances) > 1, "--actions replays one set at a time"),
         (args.runtime == "ros" and bool(args.actions), "--actions replays through the world alone; use centralized"),
+        (not 0 <= args.goal_seed < 2**32, f"--goal-seed must be in 0..2^32-1, got {args.goal_seed}"),
+        (args.lifelong and args.runtime == "ros", "--lifelong runs on the centralized runtime only (for now)"),
+        (
+            args.lifelong and bool(args.plot),
+            "--plot draws the one-shot figures (success, average step); not --lifelong",
+        ),
     ]
     for bad, message in checks:
         if bad:
@@ -286,6 +357,7 @@ def main(argv: list[str] | None = None) -> int:
 
         setup_ros_env(fresh_domain=True)  # a run nobody watches: a free domain of its own unless one is set
 
+    goal_seed = args.goal_seed if args.lifelong else None
     summaries, all_results = [], []
     for path, instances in sets:
         recorded = load_recorded_actions(args.actions, instances) if args.actions else None
@@ -312,15 +384,20 @@ def main(argv: list[str] | None = None) -> int:
                 policy=(checkpoint, args.action_selection, args.backend),
                 seed=args.seed,
                 recorded=recorded,
+                goal_seed=goal_seed,
             )
         source = args.actions or describe(checkpoint)
         extra = {"runtime": args.runtime, "policy": source, "wall_s": round(time.perf_counter() - t0, 3)}
         if selection is not None:
             extra |= {"action_selection": selection.to_dict(), "seed": args.seed, "backend": args.backend}
-        summaries.append(summarize(path, instances, results, args.max_steps, extra))
+        if args.lifelong:
+            extra["goal_seed"] = goal_seed
+            summaries.append(summarize_lifelong(path, instances, results, args.max_steps, extra))
+        else:
+            summaries.append(summarize(path, instances, results, args.max_steps, extra))
         all_results.append(results)
 
-    print(format_table(summaries))
+    print(format_lifelong_table(summaries) if args.lifelong else format_table(summaries))
     if args.plot:
         from dhc_ros.tools.eval_plot import plot_summaries
 
