@@ -122,3 +122,25 @@ def test_dhc_eval_lifelong_refusals(tmp_path):
     ):
         proc = dhc_eval("--instances", sets, "--lifelong", *extra, check=False)
         assert proc.returncode == 2 and says in proc.stderr, proc.stderr
+
+
+def test_dhc_eval_places_pogema_maps_with_each_seed(tmp_path):
+    maps = tmp_path / "maps.yaml"
+    maps.write_text("one: |-\n  ......\n  .#..#.\n  ......\ntwo: |-\n  .....\n  ..#..\n  .....\n")
+    out = tmp_path / "out.json"
+    args = ("--pogema-maps", maps, "--agents", 3, "--lifelong", "--max-steps", 30, "--workers", 1)
+    dhc_eval(*args, "--seeds", 2, "--goal-seed", 5, "--backend", "numpy", "--json", out)
+    data = json.loads(out.read_text())
+    assert data["set"] == "maps.yaml, 3 agents" and data["goal_seed"] == [5, 6, 5, 6]
+    assert len(data["instances"]) == 4 and data["agents"] == 3
+    only = tmp_path / "only.json"
+    dhc_eval(*args, "--map-names", "two", "--backend", "numpy", "--json", only)
+    assert json.loads(only.read_text())["map_size"] == [3, 5]
+    for extra, says in (
+        (("--map-names", "three"), "--map-names ['three'] not in"),
+        (("--agents", 40), "map 'one': room for"),
+    ):
+        proc = dhc_eval(*args, *extra, check=False)
+        assert proc.returncode == 2 and says in proc.stderr, proc.stderr
+    proc = dhc_eval("--pogema-maps", maps, "--lifelong", check=False)
+    assert proc.returncode == 2 and "--pogema-maps needs --agents N" in proc.stderr

@@ -79,16 +79,17 @@ def run_centralized(instances, max_steps, workers, label, *, policy=None, seed=0
     """Results in instance order, run in `workers` processes (1 = in this process).
 
     `policy` is (checkpoint value, action-selection override); instance k is episode k of the run,
-    as the ROS world numbers it, so `seed` gives both runtimes the same draws. `goal_seed`
-    (None: one-shot) makes every episode lifelong."""
+    as the ROS world numbers it, so `seed` gives both runtimes the same draws. `goal_seed`, one
+    per instance (None: one-shot), makes every episode lifelong."""
+    goal_seeds = goal_seed if goal_seed is not None else [None] * len(instances)
     if recorded is not None:
         fn, jobs, init = (
             _replay_one,
-            [(inst, acts, max_steps, goal_seed) for inst, acts in zip(instances, recorded, strict=True)],
+            [(*job, max_steps, g) for *job, g in zip(instances, recorded, goal_seeds, strict=True)],
             None,
         )
     else:
-        jobs = [(inst, max_steps, seed, k, goal_seed) for k, inst in enumerate(instances)]
+        jobs = [(inst, max_steps, seed, k, g) for k, (inst, g) in enumerate(zip(instances, goal_seeds, strict=True))]
         fn, init = _run_one, policy
     bar = _progress(len(jobs), label)
     results = []
@@ -267,6 +268,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--agents", type=int, metavar="N", help="with --map: the first N agents of each scenario (default: all)"
     )
+    p.add_argument(
+        "--pogema-maps",
+        metavar="MAPS.yaml",
+        help="POGEMA text maps (name: rows), agents placed as POGEMA 1.4 places them (with --agents)",
+    )
+    p.add_argument("--map-names", nargs="+", metavar="NAME", help="with --pogema-maps: these maps (default: all)")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        metavar="K",
+        help="with --pogema-maps: place each map with the POGEMA seeds S..S+K-1, S = --goal-seed (default 1)",
+    )
     p.add_argument("--limit", type=int, metavar="K", help="only the first K instances of each set (K >= 1)")
     p.add_argument("--max-steps", type=int, default=STEP_LIMIT, help=f"step limit per instance (default {STEP_LIMIT})")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel processes (default: cores)")
@@ -314,10 +328,21 @@ def check_args(args: argparse.Namespace) -> None:
         (not 0 <= args.seed < 2**32, f"--seed must be in 0..2^32-1, got {args.seed}"),
         (args.limit is not None and args.limit < 1, f"--limit must be >= 1, got {args.limit}"),
         (args.workers < 1, f"--workers must be >= 1, got {args.workers}"),
-        (not args.instances and not args.map, "give --instances SET.npz ... or --map FILE.map --scen FILE.scen ..."),
-        (bool(args.instances) and bool(args.map), "give either --instances or --map/--scen, not both"),
+        (
+            sum(map(bool, (args.instances, args.map or args.scen, args.pogema_maps))) != 1,
+            "give one of --instances SET.npz ..., --map FILE.map --scen FILE.scen ..., --pogema-maps MAPS.yaml",
+        ),
         (bool(args.map) != bool(args.scen), "a MovingAI set needs both --map and --scen"),
-        (args.agents is not None and not args.map, "--agents goes with --map/--scen (a .npz set says how many)"),
+        (
+            args.agents is not None and not (args.map or args.pogema_maps),
+            "--agents goes with --map/--scen or --pogema-maps (a .npz set says how many)",
+        ),
+        (bool(args.pogema_maps) and args.agents is None, "--pogema-maps needs --agents N"),
+        (args.seeds < 1, f"--seeds must be >= 1, got {args.seeds}"),
+        (
+            (args.map_names is not None or args.seeds != 1) and not args.pogema_maps,
+            "--map-names and --seeds go with --pogema-maps",
+        ),
         (args.agents is not None and args.agents < 1, f"--agents must be >= 1, got {args.agents}"),
         (bool(args.actions) and len(args.instances) > 1, "--actions replays one set at a time"),
         (args.runtime == "ros" and bool(args.actions), "--actions replays through the world alone; use centralized"),
@@ -333,18 +358,39 @@ def check_args(args: argparse.Namespace) -> None:
             raise UsageExit(f"dhc-eval: {message}")
 
 
-def load_sets(args: argparse.Namespace) -> list[tuple[str, list[Instance]]]:
-    """`(label, instances)` per set: each .npz, or the MovingAI scenarios of --map as one set."""
+def load_sets(args: argparse.Namespace) -> list[tuple[str, list[Instance], list[int]]]:
+    """`(label, instances, goal seeds)` per set: each .npz, the MovingAI scenarios of --map as one
+    set, or the maps of --pogema-maps, each placed with every seed of --seeds (as POGEMA places
+    them), as one set. An instance's goal seed is --goal-seed, or its POGEMA seed."""
     try:
         if args.map:
             insts = [load_movingai(args.map, scen, args.agents) for scen in args.scen]
             if len({i.num_agents for i in insts}) > 1:
                 counts = ", ".join(f"{s}: {i.num_agents}" for s, i in zip(args.scen, insts, strict=True))
                 raise UsageExit(f"dhc-eval: the scenarios differ in agent count ({counts}); give --agents N")
-            return [(args.map, insts[: args.limit] if args.limit else insts)]
-        return [(path, load_npz(path, args.limit)) for path in args.instances]
+            insts = insts[: args.limit] if args.limit else insts
+            return [(args.map, insts, [args.goal_seed] * len(insts))]
+        if args.pogema_maps:
+            return [load_pogema_set(args)]
+        sets = [(path, load_npz(path, args.limit)) for path in args.instances]
+        return [(path, insts, [args.goal_seed] * len(insts)) for path, insts in sets]
     except InstanceError as exc:
         raise UsageExit(f"dhc-eval: {exc}") from None
+
+
+def load_pogema_set(args: argparse.Namespace) -> tuple[str, list[Instance], list[int]]:
+    from sim_world.pogema_maps import load_pogema_maps
+
+    maps = load_pogema_maps(args.pogema_maps)
+    names = args.map_names or list(maps)
+    unknown = [n for n in names if n not in maps]
+    if unknown:
+        raise UsageExit(f"dhc-eval: --map-names {unknown} not in {args.pogema_maps} (it has {len(maps)} maps)")
+    seeds = [args.goal_seed + k for k in range(args.seeds)]
+    pairs = [(name, s) for name in names for s in seeds][: args.limit]
+    insts = [maps[name].instance(args.agents, s) for name, s in pairs]
+    label = f"{os.path.basename(args.pogema_maps)}, {args.agents} agents"
+    return label, insts, [s for _, s in pairs]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -357,9 +403,9 @@ def main(argv: list[str] | None = None) -> int:
 
         setup_ros_env(fresh_domain=True)  # a run nobody watches: a free domain of its own unless one is set
 
-    goal_seed = args.goal_seed if args.lifelong else None
     summaries, all_results = [], []
-    for path, instances in sets:
+    for path, instances, goal_seeds in sets:
+        goal_seed = goal_seeds if args.lifelong else None
         recorded = load_recorded_actions(args.actions, instances) if args.actions else None
         label = os.path.basename(path)
         t0 = time.perf_counter()
@@ -391,7 +437,7 @@ def main(argv: list[str] | None = None) -> int:
         if selection is not None:
             extra |= {"action_selection": selection.to_dict(), "seed": args.seed, "backend": args.backend}
         if args.lifelong:
-            extra["goal_seed"] = goal_seed
+            extra["goal_seed"] = goal_seeds[0] if len(set(goal_seeds)) == 1 else goal_seeds
             summaries.append(summarize_lifelong(path, instances, results, args.max_steps, extra))
         else:
             summaries.append(summarize(path, instances, results, args.max_steps, extra))
@@ -409,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.trace:
         if len(all_results) > 1:
             base, ext = os.path.splitext(args.trace)
-            for (path, _), results in zip(sets, all_results, strict=True):
+            for (path, _, _), results in zip(sets, all_results, strict=True):
                 write_trace(f"{base}_{os.path.splitext(os.path.basename(path))[0]}{ext}", results)
         else:
             write_trace(args.trace, all_results[0])
