@@ -22,3 +22,5 @@ dhc_world:
     drop_seed: 0
     progress: true
     seed: 0                # run seed, announced with each episode: keys the agents' action-selection draws
+    lifelong: false        # true: an agent on its goal gets its next one (in its sensing); throughput to max_steps
+    goal_seed: 0           # lifelong: seed of the agents' goal generators

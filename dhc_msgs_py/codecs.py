@@ -12,7 +12,8 @@ Layouts (type: layout.dim header ; body dims -> data):
   messages m, message D -> m x D floats, row k from the k-th sender. The relay bundles the round-r
   messages of the agents in range of one receiver into one sample. A single message in the comm
   layout is accepted on an inbox too.
-- sensing: Int32MultiArray: episode, tick, agent, row, col ; window 2, row k, col k, others m, field 3
+- sensing: Int32MultiArray: episode, tick, agent, row, col, goal_row, goal_col (2^32-1 both: not told) ;
+  window 2, row k, col k, others m, field 3
   -> 2*k*k window cells (channel 0 other agents, 1 obstacles; 0/1), then m rows (id, d_row, d_col).
 - action: Int32MultiArray: episode, tick, agent ; report 5 -> action, neighbour messages skipped,
   messages received, malformed messages received (this tick), escaped (1: an escape draw, not the argmax).
@@ -244,16 +245,22 @@ def decode_inbox(
 # --------------------------------------------------------------------------- sensing
 
 
+NO_GOAL = 2**32 - 1  # a sensing's goal_row and goal_col when it does not say the goal (header sizes are uint32)
+
+
 def _sensing_layout(s: Sensing) -> tuple[list[Triple], np.ndarray]:
     window = np.asarray(s.window).astype(np.int32)
     c, k, k2 = window.shape
     others = np.asarray(s.others, dtype=np.int32).reshape(-1, 3)
+    goal = (NO_GOAL, NO_GOAL) if s.goal is None else (int(s.goal[0]), int(s.goal[1]))
     header = [
         ("episode", s.episode),
         ("tick", s.tick),
         ("agent", s.agent),
         ("row", s.position[0]),
         ("col", s.position[1]),
+        ("goal_row", goal[0]),
+        ("goal_col", goal[1]),
     ]
     triples = [
         *header_triples(header),
@@ -287,8 +294,11 @@ def decode_sensing(  # noqa: PLR0913, PLR0917
 ) -> Sensing:
     """Validate and decode. `radius` bounds the others' relative positions (Chebyshev)."""
     kind = "sensing"
-    (episode, tick, who, row, col), (c, k, k2, m, f) = _read_layout(
-        kind, msg, ("episode", "tick", "agent", "row", "col"), ("window", "row", "col", "others", "field")
+    (episode, tick, who, row, col, goal_row, goal_col), (c, k, k2, m, f) = _read_layout(
+        kind,
+        msg,
+        ("episode", "tick", "agent", "row", "col", "goal_row", "goal_col"),
+        ("window", "row", "col", "others", "field"),
     )
     _check_expected(kind, "agent", who, agent)
     _check_id(kind, "agent", who, num_agents)
@@ -298,6 +308,10 @@ def decode_sensing(  # noqa: PLR0913, PLR0917
         raise MessageError(kind, "field", f"others rows have {f} fields, expected 3 (id, d_row, d_col)")
     if map_shape is not None and not (row < map_shape[0] and col < map_shape[1]):
         raise MessageError(kind, "row/col", f"position ({row}, {col}) is off the {map_shape[0]}x{map_shape[1]} map")
+    goal = None if (goal_row, goal_col) == (NO_GOAL, NO_GOAL) else np.array([goal_row, goal_col], dtype=np.int64)
+    if goal is not None and map_shape is not None and not (goal_row < map_shape[0] and goal_col < map_shape[1]):
+        where = f"goal ({goal_row}, {goal_col})"
+        raise MessageError(kind, "goal_row/goal_col", f"{where} is off the {map_shape[0]}x{map_shape[1]} map")
     data = np.asarray(msg.data, dtype=np.int64)
     n_win = c * k * k
     if data.size != n_win + 3 * m:
@@ -323,6 +337,7 @@ def decode_sensing(  # noqa: PLR0913, PLR0917
         np.array([row, col], dtype=np.int64),
         win.astype(np.uint8),
         [tuple(o) for o in others.tolist()],
+        goal,
     )
 
 

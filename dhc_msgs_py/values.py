@@ -81,6 +81,9 @@ class Sensing:
     position: np.ndarray  # (2,) int64 (row, col)
     window: np.ndarray  # (2, k, k) uint8: channel 0 other agents, 1 obstacles
     others: list[tuple[int, int, int]]  # (id, d_row, d_col) within Chebyshev sensing radius
+    # The agent's goal for this tick (row, col); it moves in lifelong mode, with no new announcement.
+    # None: not told (the announced goal holds).
+    goal: np.ndarray | None = None
 
 
 @dataclasses.dataclass

@@ -54,6 +54,16 @@ def test_sensing_round_trip():
     assert out.others == [(0, 0, 2), (6, -5, 5)]
 
 
+def test_sensing_carries_the_goal_of_its_tick():
+    assert codecs.decode_sensing(codecs.encode_sensing(_sensing())).goal is None  # not told
+    told = codecs.encode_sensing(_sensing(goal=np.array([9, 0])))
+    np.testing.assert_array_equal(codecs.decode_sensing(told, map_shape=(10, 10)).goal, [9, 0])
+    raw = cdr.parse_multiarray(codecs.encode_sensing_raw(_sensing(goal=np.array([9, 0]))), np.int32)
+    np.testing.assert_array_equal(codecs.decode_sensing(raw).goal, [9, 0])
+    err = _err(codecs.decode_sensing, told, map_shape=(9, 10))
+    assert err.field == "goal_row/goal_col" and "goal (9, 0) is off the 9x10 map" in str(err)
+
+
 def test_sensing_without_others():
     out = codecs.decode_sensing(codecs.encode_sensing(_sensing(others=[])))
     assert out.others == []

@@ -153,3 +153,29 @@ def test_80x80_with_64_agents(tmp_path):
     assert anim.n_frames == 61
     assert 700 <= anim.size[0] <= 900 and 700 <= anim.size[1] <= 950
     assert gif.stat().st_size < 5_000_000
+
+
+def test_a_lifelong_trace_draws_the_current_goals(tmp_path):
+    from dhc_ros.policy.loader import load_policy
+    from dhc_ros.runtime.centralized import run_episode
+
+    inst = random_instance(13, 10, 3, 0.1)
+    res = run_episode(load_policy(backend="numpy"), inst, 40, goal_seed=2)
+    set_path, trace_path = tmp_path / "set.npz", tmp_path / "trace.npz"
+    save_npz(set_path, [inst])
+    write_trace(str(trace_path), [res])
+    run = load_trace(str(trace_path), str(set_path), 0)
+    np.testing.assert_array_equal(run.goal_trace, res.goals)
+    moved = [(t, i) for t in range(1, 41) for i in range(3) if (res.goals[t, i] != res.goals[t - 1, i]).any()]
+    assert moved  # precondition: a goal moved
+    t, i = moved[0]
+    renderer = Renderer(run, 12)
+    colour = tuple(int(v) for v in agent_colours(3)[i])
+
+    def outline(frame: int, goal) -> tuple[int, ...]:
+        x0, y0, _, _ = renderer._goal_box(goal)
+        return tuple(int(v) for v in np.asarray(renderer.frame(frame))[int(y0), int(x0) + 3])
+
+    new, old = res.goals[t, i], res.goals[t - 1, i]
+    assert outline(t, new) == colour and outline(t - 1, old) == colour
+    assert outline(t - 1, new) != colour  # not drawn before it was drawn

@@ -14,6 +14,10 @@ run many cores against each other in memory. Per tick:
    (`dhc_ros.policy.action_selection`: the argmax, or an escape draw keyed by the run seed,
    episode, agent and tick). The final message is the hidden state of the next tick.
 
+Lifelong mode needs no announcement of its own: each sensing carries the agent's goal for that
+tick; when it differs from the one the agent holds, the agent recomputes its own heuristic
+channels before it encodes, and its hidden state carries on (as in the centralized runner).
+
 Hidden state resets to zero with each new episode (and on a restart, since a fresh
 process starts at zero). A newer sensing abandons a tick still waiting (counted): the
 world has moved on. A neighbour that timed out is "suspect": later ticks wait for it
@@ -79,6 +83,8 @@ class AgentCore:
         self.pending_policy: DHCPolicy | None = None  # swapped in at the next episode
         self.episode: EpisodeInfo | None = None
         self._heuristic: np.ndarray | None = None  # (4, H, W) for this agent's goal
+        self._grid: np.ndarray | None = None  # the episode's map, for a goal that moves
+        self.goal: np.ndarray | None = None  # the goal the heuristic is for
         self._padded: tuple[int, np.ndarray] | None = None  # (radius, the heuristic zero-padded by it)
         self._waiting_sensing: Sensing | None = None  # a sensing that came before its announcement
         self.hidden = policy.initial_hidden(1)[0]
@@ -126,18 +132,26 @@ class AgentCore:
         if self._heuristic is not None and _same_episode(self.episode, info):
             return []
         self.episode = info
-        self._heuristic = heuristic_maps(grid, info.goals[self.agent_id][None])[0]
-        self._padded = None
+        self._grid = grid
+        self._set_goal(info.goals[self.agent_id])
         self._start_episode()
         pending, self._waiting_sensing = self._waiting_sensing, None
         if pending is not None and pending.episode == info.episode:
             return self.on_sensing(pending, now)
         return []
 
+    def _set_goal(self, goal: np.ndarray) -> None:
+        assert self._grid is not None
+        self.goal = np.array(goal, dtype=np.int64)
+        self._heuristic = heuristic_maps(self._grid, self.goal[None])[0]
+        self._padded = None
+
     def forget_episode(self) -> None:
         """The world went away: no episode until the next `set_episode` (which starts afresh)."""
         self.episode = None
         self._heuristic = None
+        self._grid = None
+        self.goal = None
         self._padded = None
         self._waiting_sensing = None
         self.tick = None
@@ -198,6 +212,8 @@ class AgentCore:
         self._early = {t: c for t, c in self._early.items() if t > s.tick}
         self._drop_old_buffers()
         self._sensing = s
+        if s.goal is not None and not np.array_equal(s.goal, self.goal):
+            self._set_goal(s.goal)  # lifelong: a new goal for this tick on
         heuristic = self._heuristic_window(s.position)
         obs = assemble(s.window, heuristic)
         self.message = self.policy.encode(obs, self.hidden)
@@ -302,7 +318,7 @@ class AgentCore:
             escapes = self.selector.escapes
             s = self._sensing
             assert s is not None
-            on_goal = bool((np.asarray(s.position) == self.episode.goals[self.agent_id]).all())
+            on_goal = bool((np.asarray(s.position) == self.goal).all())
             action = self.selector.choose(q, s.position, on_goal, self.tick, s.window, self.episode.map_shape)
             self.hidden = self.message
             self.phase = IDLE

@@ -22,6 +22,8 @@ from dhc_ros.tools.launch import Launch
 from sim_world.instances import Instance, save_npz
 from sim_world.node.world_core import WorldConfig
 
+TRACE_KEYS = ("positions", "actions", "goals")  # an episode's trace in the world's result file
+
 
 class RosRuntimeError(RuntimeError):
     """The ROS run did not complete; the message says where its logs are."""
@@ -63,6 +65,7 @@ def evaluate(  # noqa: PLR0913
     seed: int = 0,
     action_selection: str = "",
     backend: str = "auto",
+    goal_seed: int | None = None,
 ) -> list[EpisodeResult]:
     """One `EpisodeResult` per instance, in order, from a ROS run of the instances.
 
@@ -74,6 +77,7 @@ def evaluate(  # noqa: PLR0913
     `counters`, a list, receives each instance's counters (timeouts, malformed, relay, timing).
     `seed` and `action_selection` set the world's run seed and override the agents' selection;
     episodes are numbered from 0 within each group, as `dhc-eval` numbers the instances of a set.
+    `goal_seed` (None: one-shot) runs every episode lifelong with that goal seed.
     """
     if not instances:
         return []
@@ -102,6 +106,8 @@ def evaluate(  # noqa: PLR0913
                 trace=True,
                 progress=False,
                 seed=seed,
+                lifelong=goal_seed is not None,
+                goal_seed=goal_seed or 0,
             )
 
             def on_result(summary: dict, group=group) -> None:
@@ -126,9 +132,7 @@ def evaluate(  # noqa: PLR0913
             with open(result_path) as f:
                 data = json.load(f)
             if counters is not None:
-                counters.extend(
-                    {k: v for k, v in ep.items() if k not in ("positions", "actions")} for ep in data["episodes"]
-                )
+                counters.extend({k: v for k, v in ep.items() if k not in TRACE_KEYS} for ep in data["episodes"])
             for k, ep in enumerate(data["episodes"]):
                 n = instances[group[k]].num_agents
                 results[group[k]] = EpisodeResult(
@@ -137,6 +141,8 @@ def evaluate(  # noqa: PLR0913
                     positions=np.asarray(ep["positions"], dtype=np.int64).reshape(-1, n, 2),
                     actions=np.asarray(ep["actions"], dtype=np.int64).reshape(-1, n),
                     escapes=ep["escapes"],
+                    goals=np.asarray(ep["goals"], dtype=np.int64).reshape(-1, n, 2) if "goals" in ep else None,
+                    arrivals=ep.get("arrivals"),
                 )
     missing = [i for i, r in enumerate(results) if r is None]
     if missing:
@@ -148,4 +154,4 @@ def episode_counters(result_path: str) -> list[dict]:
     """The per-episode counters of a world result file (everything but the trace)."""
     with open(result_path) as f:
         data = json.load(f)
-    return [{k: v for k, v in ep.items() if k not in ("positions", "actions")} for ep in data["episodes"]]
+    return [{k: v for k, v in ep.items() if k not in TRACE_KEYS} for ep in data["episodes"]]

@@ -61,6 +61,8 @@ def format_sensing(s: values.Sensing, map_shape: tuple[int, int] | None = None) 
         rows.append("  " + row)
     others = ", ".join(f"{aid}@({dr:+d},{dc:+d})" for aid, dr, dc in s.others) or "none"
     head = f"episode {s.episode} tick {s.tick} agent {s.agent} at (row {s.position[0]}, col {s.position[1]})"
+    if s.goal is not None:
+        head += f", goal (row {s.goal[0]}, col {s.goal[1]})"
     legend = "  (# obstacle, A agent, @ self, . free" + (", ~ off the map)" if map_shape is not None else ")")
     return "\n".join([head, *rows, legend, f"  sensed agents (id@(d_row,d_col)): {others}"])
 

@@ -347,7 +347,6 @@ def check_args(args: argparse.Namespace) -> None:
         (bool(args.actions) and len(args.instances) > 1, "--actions replays one set at a time"),
         (args.runtime == "ros" and bool(args.actions), "--actions replays through the world alone; use centralized"),
         (not 0 <= args.goal_seed < 2**32, f"--goal-seed must be in 0..2^32-1, got {args.goal_seed}"),
-        (args.lifelong and args.runtime == "ros", "--lifelong runs on the centralized runtime only (for now)"),
         (
             args.lifelong and bool(args.plot),
             "--plot draws the one-shot figures (success, average step); not --lifelong",
@@ -393,6 +392,15 @@ def load_pogema_set(args: argparse.Namespace) -> tuple[str, list[Instance], list
     return label, insts, [s for _, s in pairs]
 
 
+def ros_goal_seed(goal_seeds: list[int] | None) -> int | None:
+    """The one goal seed a ROS world takes for all its episodes (None: one-shot)."""
+    if goal_seeds is None:
+        return None
+    if len(set(goal_seeds)) > 1:
+        raise UsageExit("dhc-eval: --runtime ros runs one goal seed for every instance; give --seeds 1")
+    return goal_seeds[0]
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     check_args(args)
@@ -420,6 +428,7 @@ def main(argv: list[str] | None = None) -> int:
                 seed=args.seed,
                 action_selection=args.action_selection or "",
                 backend=args.backend,
+                goal_seed=ros_goal_seed(goal_seed),
             )
         else:
             results = run_centralized(

@@ -443,7 +443,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dhc-launch: recording in {launch.record}", flush=True)
     if not launch.cleanup(code) and launch.temp_logs:
         print(f"dhc-launch: the run failed; its logs stay in {launch.log_dir}", flush=True)
-    print(f"dhc-launch: {len(launch.results)} episode(s) ran, {solved} solved; exit {code}", flush=True)
+    if any(r.get("lifelong") for r in launch.results):
+        mean = sum(r["throughput"] for r in launch.results) / len(launch.results)
+        print(
+            f"dhc-launch: {len(launch.results)} lifelong episode(s) ran, throughput {mean:.3f}; exit {code}", flush=True
+        )
+    else:
+        print(f"dhc-launch: {len(launch.results)} episode(s) ran, {solved} solved; exit {code}", flush=True)
     return code
 
 

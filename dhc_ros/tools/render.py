@@ -60,6 +60,7 @@ class Run:
 
     `grid (H, W)` 1 = obstacle; `goals (n, 2)` and `positions (T+1, n, 2)` as (row, col);
     `links[t]` is an `(m, 2)` int array of agent pairs joined by a message line in frame t.
+    `goal_trace (T+1, n, 2)`: a lifelong run's goals as each tick began (None: `goals` throughout).
     """
 
     grid: np.ndarray
@@ -67,6 +68,10 @@ class Run:
     positions: np.ndarray
     links: list[np.ndarray]
     name: str = "run"
+    goal_trace: np.ndarray | None = None
+
+    def goals_at(self, t: int) -> np.ndarray:
+        return self.goals if self.goal_trace is None else self.goal_trace[t]
 
     @property
     def ticks(self) -> int:
@@ -93,6 +98,12 @@ class Run:
                 raise RenderError(f"{self.name}: {label} fall outside the {h}x{w} map")
         if len(self.links) != pos.shape[0]:
             raise RenderError(f"{self.name}: {len(self.links)} link lists for {pos.shape[0]} frames")
+        if self.goal_trace is not None:
+            trace = np.asarray(self.goal_trace)
+            if trace.shape != pos.shape:
+                raise RenderError(f"{self.name}: goal trace must be {pos.shape} like the positions, got {trace.shape}")
+            if trace.min() < 0 or (trace[..., 0] >= h).any() or (trace[..., 1] >= w).any():
+                raise RenderError(f"{self.name}: goal trace falls outside the {h}x{w} map")
         for t, links in enumerate(self.links):
             pairs = np.asarray(links)
             if pairs.size and (pairs.ndim != 2 or pairs.shape[1] != 2 or pairs.min() < 0 or pairs.max() >= n):
@@ -132,6 +143,8 @@ def load_trace(trace_path: str, instances_path: str, index: int = 0) -> Run:
                 f"{trace_path}: no key '{key}'; trace holds {found[:8]}{' ...' if len(found) > 8 else ''}"
             )
         positions = data[key]
+        goal_key = f"goals_{index}"  # a lifelong run's goals per tick
+        goal_trace = data[goal_key].astype(np.int64) if goal_key in data.files else None
     n = inst.num_agents
     if positions.ndim != 3 or positions.shape[1:] != (n, 2) or positions.shape[0] < 1:
         raise RenderError(f"{trace_path}: '{key}' has shape {positions.shape}, expected (T+1, {n}, 2) for {inst.name}")
@@ -142,7 +155,9 @@ def load_trace(trace_path: str, instances_path: str, index: int = 0) -> Run:
             f"{trace_path}: '{key}' does not start at the starts of {inst.name}; wrong --instances or --index?"
         )
     positions = positions.astype(np.int64)
-    return Run(inst.grid, inst.goals, positions, neighbour_links(positions), inst.name).validate()
+    if goal_trace is not None and goal_trace.shape != positions.shape:
+        raise RenderError(f"{trace_path}: '{goal_key}' has shape {goal_trace.shape}, expected {positions.shape}")
+    return Run(inst.grid, inst.goals, positions, neighbour_links(positions), inst.name, goal_trace).validate()
 
 
 def agent_colours(n: int) -> np.ndarray:
@@ -156,7 +171,10 @@ def load_recording(path: str, episode: int | None = None) -> Run:  # noqa: PLR09
     """A `Run` of one episode (default: the first) of an MCAP recording of the world's topics.
 
     Needs /dhc/map, /dhc/episode and /dhc/status; every tick 0..T of the episode must have a
-    status (a recorder that joined late or dropped one is refused, naming the missing ticks)."""
+    status (a recorder that joined late or dropped one is refused, naming the missing ticks).
+    The goals of a tick are the last /dhc/viz/goals before its status (the world sends them
+    first), so a lifelong run's moving goals are drawn where they were."""
+    from geometry_msgs.msg import PoseArray
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
     from nav_msgs.msg import OccupancyGrid
@@ -164,9 +182,11 @@ def load_recording(path: str, episode: int | None = None) -> Run:  # noqa: PLR09
     from std_msgs.msg import Int32MultiArray, String
 
     from dhc_msgs_py import codecs, topics, values
+    from sim_world.node.visualization import decode_pose_array
 
     wanted = {topics.MAP: OccupancyGrid, topics.EPISODE: Int32MultiArray, topics.STATUS: Int32MultiArray}
     wanted[topics.RESULT] = String
+    wanted[topics.VIZ_GOALS] = PoseArray
 
     def project_name(name: str) -> str | None:
         # `/dhc/map`, or `/sim2/dhc/map` from a run under a namespace: the relative name it was published as.
@@ -175,6 +195,8 @@ def load_recording(path: str, episode: int | None = None) -> Run:  # noqa: PLR09
     maps: dict[int, np.ndarray] = {}
     episodes: dict[int, values.EpisodeInfo] = {}
     positions: dict[int, dict[int, np.ndarray]] = {}  # episode -> tick -> (n, 2)
+    goals_at: dict[int, dict[int, np.ndarray]] = {}  # episode -> tick -> (n, 2), from the viz goals
+    latest_goals: np.ndarray | None = None
     names: dict[int, str] = {}
     try:
         with open(path, "rb") as f:
@@ -193,6 +215,10 @@ def load_recording(path: str, episode: int | None = None) -> Run:  # noqa: PLR09
                     elif name == topics.STATUS:
                         s = codecs.decode_status(msg)
                         positions.setdefault(s.episode, {})[s.tick] = s.positions
+                        if latest_goals is not None:
+                            goals_at.setdefault(s.episode, {})[s.tick] = latest_goals
+                    elif name == topics.VIZ_GOALS:
+                        latest_goals = decode_pose_array(msg)
                     else:
                         r = codecs.decode_result(msg)
                         names[int(r.get("episode", -1))] = str(r.get("instance", ""))
@@ -225,7 +251,13 @@ def load_recording(path: str, episode: int | None = None) -> Run:  # noqa: PLR09
     if pos.shape[1] != info.num_agents:
         raise RenderError(f"{path}: episode {e} status has {pos.shape[1]} agents, its announcement {info.num_agents}")
     name = names.get(e) or f"{os.path.basename(path)} episode {e}"
-    return Run(grid, info.goals.astype(np.int64), pos, neighbour_links(pos), name).validate()
+    seen = goals_at.get(e, {})
+    trace = None
+    if len(seen) == len(ticks) and all(g.shape == info.goals.shape for g in seen.values()):
+        trace = np.stack([seen[t] for t in range(last + 1)]).astype(np.int64)
+        if (trace == info.goals).all():
+            trace = None  # goals that never moved: a one-shot episode
+    return Run(grid, info.goals.astype(np.int64), pos, neighbour_links(pos), name, trace).validate()
 
 
 def auto_cell(shape: tuple[int, int]) -> int:
@@ -295,8 +327,9 @@ class Renderer:
         img[self.title_h : self.title_h + h * c, : w * c] = body
         image = Image.fromarray(img, "RGB")
         draw = ImageDraw.Draw(image)
-        for i, goal in enumerate(self.run.goals):
-            draw.rectangle(self._goal_box(goal), outline=self.colours[i], width=self.goal_w)
+        if self.run.goal_trace is None:  # a lifelong run's goals move: drawn per frame
+            for i, goal in enumerate(self.run.goals):
+                draw.rectangle(self._goal_box(goal), outline=self.colours[i], width=self.goal_w)
         return image
 
     def _palette(self) -> Image.Image | None:
@@ -323,9 +356,15 @@ class Renderer:
         image = self.background.copy()
         draw = ImageDraw.Draw(image)
         pos = run.positions[t]
-        on_goal = (pos == run.goals).all(axis=1)
+        if run.goal_trace is None:
+            reached = run.goals
+        else:  # lifelong: the current goals, and filled, the ones reached this tick (already replaced)
+            for i, goal in enumerate(run.goal_trace[t]):
+                draw.rectangle(self._goal_box(goal), outline=self.colours[i], width=self.goal_w)
+            reached = run.goal_trace[max(t - 1, 0)]
+        on_goal = (pos == reached).all(axis=1) if run.goal_trace is None or t > 0 else np.zeros(len(pos), bool)
         for i in np.flatnonzero(on_goal):
-            box = self._goal_box(run.goals[i])
+            box = self._goal_box(reached[i])
             draw.rectangle(box, fill=self.tints[i], outline=self.colours[i], width=self.goal_w)
         start = 0 if self.tail is None else max(0, t - self.tail)
         if t > start:
@@ -348,8 +387,12 @@ class Renderer:
             if self.id_font is not None:
                 draw.text((x, y), str(i), fill=self.id_text[i], font=self.id_font, anchor="mm")
         done = int(on_goal.sum())
-        title = f"{run.name}   tick {t}/{run.ticks}   on goal {done}/{run.num_agents}"
-        if done == run.num_agents:
+        if run.goal_trace is not None:
+            arrived = (run.positions[1 : t + 1] == run.goal_trace[:t]).all(axis=-1).sum()
+            title = f"{run.name}   tick {t}/{run.ticks}   goals reached {int(arrived)}"
+        else:
+            title = f"{run.name}   tick {t}/{run.ticks}   on goal {done}/{run.num_agents}"
+        if done == run.num_agents and run.goal_trace is None:
             title += "   solved"
         draw.text((6, self.title_h // 2), title, fill=TEXT, font=self.font, anchor="lm")
         return image

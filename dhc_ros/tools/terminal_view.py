@@ -132,6 +132,7 @@ class TerminalView:
     PROGRESS_EVERY = 0.5  # seconds between plain progress lines
 
     def __init__(self, node, out=None, colour: bool | None = None, terminal: tuple[int, int] | None = None):
+        from geometry_msgs.msg import PoseArray
         from nav_msgs.msg import OccupancyGrid
         from std_msgs.msg import Int32MultiArray, String
 
@@ -149,7 +150,9 @@ class TerminalView:
         self._backlog: list[values.Status] = []
         self._told_too_big = False
         self._cleared = False
+        self.goals: np.ndarray | None = None  # the world's current goals (/dhc/viz/goals; lifelong: they move)
         node.create_subscription(OccupancyGrid, topics.MAP, self._on_map, qos.LATCHED)
+        node.create_subscription(PoseArray, topics.VIZ_GOALS, self._on_goals, qos.LATCHED)
         node.create_subscription(Int32MultiArray, topics.EPISODE, self._on_episode, qos.LATCHED)
         node.create_subscription(Int32MultiArray, topics.STATUS, self._on_status, qos.STATUS)
         node.create_subscription(String, topics.RESULT, self._on_result, qos.LATCHED)
@@ -161,12 +164,18 @@ class TerminalView:
             return
         self.maps[values.map_crc32(grid)] = grid
 
+    def _on_goals(self, msg) -> None:
+        from sim_world.node.visualization import decode_pose_array
+
+        self.goals = decode_pose_array(msg)
+
     def _on_episode(self, msg) -> None:
         try:
             info = codecs.decode_episode(msg)
         except values.MessageError:
             return
         self.episodes[info.episode] = info
+        self.goals = None  # the announced goals, until the world says where they moved
 
     def _on_result(self, msg) -> None:
         try:
@@ -231,7 +240,8 @@ class TerminalView:
                 self._write(status_line(s) + "\n")
             return True
         self._last_draw = now
-        frame = render_frame(grid, info.goals, s.positions, self.colour, status_line(s))
+        goals = self.goals if self.goals is not None and len(self.goals) == len(info.goals) else info.goals
+        frame = render_frame(grid, goals, s.positions, self.colour, status_line(s))
         footer = legend(len(s.positions)) + ("\n" + self.results[-1] if self.results else "")
         if self.tty:
             head = "\x1b[?25l" + ("" if self._cleared else "\x1b[2J")  # hide the cursor; clear once

@@ -204,7 +204,8 @@ def decode_links(msg: MarkerArray) -> np.ndarray:
 
 class VizPublisher:
     """The three visualisation topics of a node. A message is built only while someone
-    listens, so an unwatched run pays for the latched goals once per episode and nothing else."""
+    listens, so an unwatched run pays for the latched goals once per episode (and per goal change in
+    lifelong mode) and nothing else."""
 
     GOALS_EVERY = 10  # ticks between re-sent goal cubes (a player seeking into a recording finds them)
 
@@ -220,13 +221,17 @@ class VizPublisher:
         self._marker_episode: int | None = None
         self._marker_readers = 0
         self._goals_sent_at = 0
+        self._goals: np.ndarray | None = None  # the goals last published (lifelong: they move)
 
     def publish(self, episode: int, tick: int, positions: np.ndarray, goals: np.ndarray, exchanged: bool) -> None:
         """One world status: `exchanged` when the agents message each other at these positions."""
         stamp = self.node.get_clock().now().to_msg()
-        if self._episode != episode:
-            self.pub_goals.publish(pose_array(goals, stamp))  # latched: once per episode, even unwatched
+        moved = self._goals is None or not np.array_equal(self._goals, goals)
+        if self._episode != episode or moved:
+            # Latched: once per episode and whenever a goal moves (lifelong), even unwatched.
+            self.pub_goals.publish(pose_array(goals, stamp))
             self._episode = episode
+            self._goals = np.array(goals, copy=True)
         if self.pub_agents.get_subscription_count():
             self.pub_agents.publish(pose_array(positions, stamp))
         readers = self.pub_markers.get_subscription_count()
@@ -235,7 +240,9 @@ class VizPublisher:
             if self._markers is None or self._markers.num_agents != n:
                 self._markers = MarkerSet(n)
             clear = self._marker_episode != episode
-            with_goals = clear or readers > self._marker_readers or tick - self._goals_sent_at >= self.GOALS_EVERY
+            with_goals = (
+                clear or moved or readers > self._marker_readers or tick - self._goals_sent_at >= self.GOALS_EVERY
+            )
             if with_goals:
                 self._goals_sent_at = tick
             self._marker_episode = episode

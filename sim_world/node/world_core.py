@@ -39,6 +39,7 @@ from dhc_msgs_py.values import (
     map_crc32,
 )
 from sim_world.instances import Instance, InstanceError, load_movingai, load_npz, random_instance
+from sim_world.lifelong import GoalSequences
 from sim_world.node.comm_relay import CommRelay
 from sim_world.sensing import FOV_RADIUS, SENSING_RADIUS, sensed_agents
 from sim_world.world import STEP_LIMIT, World
@@ -86,6 +87,16 @@ class WorldConfig:
     seed: int = dataclasses.field(
         default=0, metadata={"help": "run seed, announced with each episode: keys the agents' action-selection draws"}
     )
+    lifelong: bool = dataclasses.field(
+        default=False,
+        metadata={
+            "help": "lifelong MAPF: an agent on its goal gets its next one (told in its sensing); "
+            "every episode runs to max_steps and reports throughput"
+        },
+    )
+    goal_seed: int = dataclasses.field(
+        default=0, metadata={"help": "lifelong: seed of the agents' goal generators, the same for every episode"}
+    )
 
     def validate(self) -> WorldConfig:
         sources = [bool(self.instances), bool(self.map or self.scen), self.random_seed >= 0]
@@ -99,8 +110,9 @@ class WorldConfig:
         for name in ("action_timeout", "join_timeout"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if not 0 <= self.seed < 2**32:
-            raise ValueError(f"seed must be in 0..2^32-1, got {self.seed}")
+        for name in ("seed", "goal_seed"):
+            if not 0 <= getattr(self, name) < 2**32:
+                raise ValueError(f"{name} must be in 0..2^32-1, got {getattr(self, name)}")
         for name in ("tick_rate", "bundle_wait"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -124,6 +136,9 @@ def load_instances(config: WorldConfig) -> list[Instance]:
         ]
     if len({inst.num_agents for inst in chosen}) != 1:
         raise InstanceError("all instances of one run must have the same number of agents")
+    if config.lifelong:
+        for inst in chosen:
+            GoalSequences(inst, config.goal_seed)  # refuses a map where an agent can get no next goal
     return chosen
 
 
@@ -138,6 +153,7 @@ def sensings(world: World, episode: int) -> list[Sensing]:
             world.positions[i].copy(),
             windows[i],
             sensed_agents(world.positions, i, SENSING_RADIUS),
+            world.goals[i].copy(),
         )
         for i in range(world.num_agents)
     ]
@@ -188,6 +204,8 @@ class WorldCore:
         self.done = False
         self._stats = EpisodeStats(self.num_agents)
         self._trace_positions: list[np.ndarray] = []
+        self._trace_goals: list[np.ndarray] = []
+        self._ended_goals: dict[int, np.ndarray] = {}  # the last episode's final goals, for its last status
         self._trace_actions: list[np.ndarray] = []
         self._actions: dict[int, int] = {}
         self._phase_start = 0.0
@@ -260,6 +278,12 @@ class WorldCore:
             return [("inbox", j, b) for j, b in self.relay.flush(now)]
         return []
 
+    def goals_of(self, episode: int) -> np.ndarray:
+        """The goals agents have in `episode` now (lifelong: they move), or had when it ended."""
+        if self.world is not None and episode == self.episode:
+            return self.world.goals
+        return self._ended_goals.get(episode, self.instances[episode].goals)
+
     def waiting_on(self) -> list[int]:
         """Agents whose action of the current tick is still awaited."""
         return [i for i in range(self.num_agents) if i not in self._actions and not self.lost[i]]
@@ -278,7 +302,7 @@ class WorldCore:
     def _announce(self, episode: int, now: float) -> list:
         self.episode = episode
         inst = self.instances[episode]
-        self.world = World(inst, self.config.max_steps)
+        self.world = World(inst, self.config.max_steps, self.config.goal_seed if self.config.lifelong else None)
         self.state = STATE_JOINING
         self._phase_start = now
         self._next_tick_at = None
@@ -286,6 +310,7 @@ class WorldCore:
         self._stats.start = now  # the caller's clock, as every other time of the core
         self._stats.relay_start = dataclasses.asdict(self.relay.counters)
         self._trace_positions = [self.world.positions.copy()]
+        self._trace_goals = [self.world.goals.copy()]
         self._trace_actions = []
         info = EpisodeInfo(
             episode, self.config.max_steps, map_crc32(inst.grid), inst.shape, inst.goals, self.config.seed
@@ -335,6 +360,7 @@ class WorldCore:
         self._stats.tick_times.append(now - self._phase_start)
         self._trace_actions.append(actions)
         self._trace_positions.append(self.world.positions.copy())
+        self._trace_goals.append(self.world.goals.copy())
         if self.world.finished:
             return self._finish(now)
         if self.config.tick_rate > 0 and self._last_tick_start is not None:
@@ -347,6 +373,7 @@ class WorldCore:
     def _finish(self, now: float) -> list:
         assert self.world is not None
         self.state = STATE_EPISODE_DONE
+        self._ended_goals = {self.episode: self.world.goals.copy()}
         summary = self._summary(now)
         self.results.append(summary)
         out: list = [("status", self._status()), ("result", summary)]
@@ -396,9 +423,18 @@ class WorldCore:
                 round(max(r / max(k, 1) for r, k in zip(st.received, st.reports, strict=True)), 3) if reports else None
             ),
         }
+        if self.world.lifelong:
+            summary |= {
+                "lifelong": True,
+                "goal_seed": self.config.goal_seed,
+                "arrivals": self.world.arrivals.tolist(),
+                "throughput": round(self.world.throughput(), 6),
+            }
         if self.config.trace:
             summary["positions"] = np.stack(self._trace_positions).tolist()
             summary["actions"] = np.stack(self._trace_actions).tolist() if self._trace_actions else []
+            if self.world.lifelong:
+                summary["goals"] = np.stack(self._trace_goals).tolist()
         return summary
 
 

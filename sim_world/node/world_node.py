@@ -206,8 +206,8 @@ class WorldNode(Node):
                 encode = codecs.encode_sensing_raw if self.raw else codecs.encode_sensing
                 self.pub_sensing[out[1]].publish(encode(out[2]))
             elif kind == "status":
+                self._publish_viz(out[1])  # first: a viewer then has a tick's (lifelong: moved) goals by its status
                 self.pub_status.publish(codecs.encode_status(out[1]))
-                self._publish_viz(out[1])
                 self._progress(out[1])
             elif kind == "map":
                 self.pub_map.publish(codecs.encode_map(out[1], self.get_clock().now().to_msg()))
@@ -222,7 +222,7 @@ class WorldNode(Node):
 
     def _publish_viz(self, s: values.Status) -> None:
         # Goals by the status's own episode: when one episode ends, the core is already on the next.
-        goals = self.core.instances[s.episode].goals
+        goals = self.core.goals_of(s.episode)
         self.viz.publish(s.episode, s.tick, s.positions, goals, exchanged=s.state == values.STATE_RUNNING)
 
     def _progress(self, s: values.Status) -> None:
@@ -236,11 +236,17 @@ class WorldNode(Node):
         print(f"episode {s.episode} tick {s.tick}/{s.max_steps} on goal {s.on_goal}/{n} [{s.state_name}]", flush=True)
 
     def _report(self, summary: dict) -> None:
-        brief = {k: v for k, v in summary.items() if k not in ("positions", "actions")}
+        brief = {k: v for k, v in summary.items() if k not in ("positions", "actions", "goals")}
         self.pub_result.publish(codecs.encode_result(brief))
-        outcome = (
-            f"solved in {summary['steps']} steps" if summary["success"] else f"not solved ({summary['steps']} steps)"
-        )
+        if summary.get("lifelong"):
+            reached = sum(summary["arrivals"])
+            outcome = f"{reached} goals reached in {summary['steps']} steps, throughput {summary['throughput']}"
+        else:
+            outcome = (
+                f"solved in {summary['steps']} steps"
+                if summary["success"]
+                else f"not solved ({summary['steps']} steps)"
+            )
         print(
             f"episode {summary['episode']} ({summary['instance']}): {outcome}, {summary['ticks_per_s']} ticks/s; "
             f"action timeouts {sum(summary['action_timeouts'])}, message timeouts {sum(summary['msg_timeouts'])}, "
