@@ -18,6 +18,10 @@ dependency) and talks to it as a subprocess, one JSON request per map, agent cou
    ticks where several movers proposed one free cell, the lowest index took it and the rest
    stayed (DHC's rule 4; POGEMA's soft rule reverts the higher indices first, to the same end).
 
+On a map with goal cells (`$`) POGEMA 1.4 may give an agent its own cell as its next goal (its
+draw compares padded and unpadded coordinates, so the exclusion never matches); the check names
+the tick where that parts the two goal traces.
+
 Prints the fuzz count and one table row per case; exit 1 when a check fails.
 """
 
@@ -176,9 +180,16 @@ def check_case(python, pmap, rows, agents, seed, steps, policy) -> tuple[dict, l
         failures.append("placement differs")
     if not np.array_equal(agreed["positions"], run.positions):
         failures.append("positions differ on agreeing moves")
-    if not np.array_equal(agreed["goals"], run.goals):
-        failures.append("goal trace differs on agreeing moves")
-    if agreed["arrivals"].tolist() != run.arrivals or not np.isclose(agreed["throughput"], run.throughput):
+    split = np.argwhere((agreed["goals"] != run.goals).any(axis=2))
+    if len(split):
+        t, i = split[0]
+        if inst.goal_cells is not None and (agreed["goals"][t, i] == run.positions[t, i]).all():
+            # POGEMA 1.4's draw from a map's goal cells compares the padded position with unpadded
+            # cells, so it never excludes the agent's own cell; this world redraws it, as the issue asks.
+            failures.append(f"from tick {t} on: POGEMA gave agent {i} its own cell as its next goal")
+        else:
+            failures.append(f"goal trace differs on agreeing moves from tick {t} (agent {i})")
+    elif agreed["arrivals"].tolist() != run.arrivals or not np.isclose(agreed["throughput"], run.throughput):
         failures.append("arrivals or throughput differ")
     differ = contests = unexplained = 0
     for t in range(steps):
