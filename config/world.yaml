@@ -24,3 +24,4 @@ dhc_world:
     seed: 0                # run seed, announced with each episode: keys the agents' action-selection draws
     lifelong: false        # true: an agent on its goal gets its next one (in its sensing); throughput to max_steps
     goal_seed: 0           # lifelong: seed of the agents' goal generators
+    key_file: ""           # shared key file: every message signed (HMAC-SHA256), unsigned ones dropped; same file for the agents

@@ -303,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--single-process", action="store_true", help="with --runtime ros: host all agent nodes in one process"
     )
+    p.add_argument(
+        "--key-file", default="", metavar="KEY", help="with --runtime ros: sign every message with this shared key"
+    )
     return p
 
 
@@ -351,10 +354,18 @@ def check_args(args: argparse.Namespace) -> None:
             args.lifelong and bool(args.plot),
             "--plot draws the one-shot figures (success, average step); not --lifelong",
         ),
+        (bool(args.key_file) and args.runtime != "ros", "--key-file signs ROS messages; it goes with --runtime ros"),
     ]
     for bad, message in checks:
         if bad:
             raise UsageExit(f"dhc-eval: {message}")
+    if args.key_file:
+        from dhc_msgs_py.auth import load_key
+
+        try:
+            load_key(args.key_file)
+        except ValueError as exc:
+            raise UsageExit(f"dhc-eval: --key-file: {exc}") from None
 
 
 def load_sets(args: argparse.Namespace) -> list[tuple[str, list[Instance], list[int]]]:
@@ -429,6 +440,7 @@ def main(argv: list[str] | None = None) -> int:
                 action_selection=args.action_selection or "",
                 backend=args.backend,
                 goal_seed=ros_goal_seed(goal_seed),
+                key_file=args.key_file,
             )
         else:
             results = run_centralized(
