@@ -253,12 +253,16 @@ def load_recording(path: str, episode: int | None = None) -> Run:  # noqa: PLR09
     if pos.shape[1] != info.num_agents:
         raise RenderError(f"{path}: episode {e} status has {pos.shape[1]} agents, its announcement {info.num_agents}")
     name = names.get(e) or f"{os.path.basename(path)} episode {e}"
-    seen = goals_at.get(e, {})
-    trace = None
-    if len(seen) == len(ticks) and all(g.shape == info.goals.shape for g in seen.values()):
-        trace = np.stack([seen[t] for t in range(last + 1)]).astype(np.int64)
-        if (trace == info.goals).all():
-            trace = None  # goals that never moved: a one-shot episode
+    # A tick with no viz goals before its status (a recorder's latched copy can come after the first
+    # status) keeps the goals it had: the announced ones at the start.
+    seen, held, rows = goals_at.get(e, {}), info.goals.astype(np.int64), []
+    for t in range(last + 1):
+        g = seen.get(t)
+        held = g if g is not None and g.shape == info.goals.shape else held
+        rows.append(held)
+    trace = np.stack(rows).astype(np.int64)
+    if (trace == info.goals).all():
+        trace = None  # goals that never moved: a one-shot episode
     return Run(grid, info.goals.astype(np.int64), pos, neighbour_links(pos), name, trace).validate()
 
 
