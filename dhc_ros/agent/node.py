@@ -5,7 +5,9 @@
 
 The tick logic is `dhc_ros.agent.core.AgentCore`; this node adapts it to its topics:
 the map and episode announcement (latched), its own sensing and inbox in, its comm
-messages and action out, and its readiness (latched) for the world's start barrier. The
+messages and action out, and its readiness (latched) for the world's start barrier.
+With `comm:=direct` (the world's mode too) it has no inbox: it subscribes to the comm
+topics of the agents its sensing names, and drops those it no longer senses. The
 checkpoint is loaded and validated before the node creates any topic, so a bad file
 makes the process exit (code 2) with the file and problem named before it can take part.
 Setting the `checkpoint` parameter of a running node loads and validates the new file
@@ -16,9 +18,11 @@ episode.
 
 from __future__ import annotations
 
+import collections
 import os
 import sys
 import time
+from functools import partial
 
 import numpy as np
 import rclpy
@@ -34,6 +38,7 @@ from dhc_msgs_py import auth, cdr, codecs, params, qos, topics, values
 from dhc_msgs_py.auth import AuthError
 from dhc_msgs_py.intake import Intake
 from dhc_msgs_py.ros_env import make_executor, setup_ros_env
+from dhc_msgs_py.values import MessageError
 from dhc_ros.agent.core import AgentConfig, AgentCore
 from dhc_ros.policy.contract import CheckpointError
 from dhc_ros.policy.loader import UNTRAINED, describe, load_policy
@@ -41,6 +46,9 @@ from sim_world.sensing import SENSING_RADIUS
 
 LINK_CHECK_S = 0.1  # readiness / discovery check while not linked for the announced episode
 LINK_IDLE_S = 1.0  # ... once linked: only a lost link (a world gone) is left to notice
+# Direct mode: how long readiness waits to see every other agent's node (then it goes ready without
+# the missing ones: an agent that never started must not hold the others back; the world counts it).
+PEER_WAIT_S = 10.0
 # Tick topics: no default QoS event handlers (each would be one more entity for the executor).
 QUIET_PUB = PublisherEventCallbacks(use_default_callbacks=False)
 QUIET_SUB = SubscriptionEventCallbacks(use_default_callbacks=False)
@@ -64,6 +72,43 @@ def cached_policy(spec: str, backend: str):
     return _policy_cache[spec, backend]
 
 
+class PeerFeed:
+    """Direct mode: the subscription to one agent's comm topic, shared by the agents of this process
+    that sense it, so that a process hosting many agents decodes each message once and does not make
+    and drop a subscription each time one of its agents starts or stops sensing that sender. It keeps
+    the sender's last two messages for an agent that joins an existing feed: what the topic's
+    transient-local history gives a new subscription."""
+
+    def __init__(self, owner: AgentNode, key: tuple, sender: int):
+        self.key = key
+        self.owner = owner  # the node the subscription belongs to, until no agent listens
+        self.listeners: list[AgentNode] = []
+        self.recent: collections.deque = collections.deque(maxlen=2)
+        self.subscription = owner.create_subscription(
+            Float32MultiArray,
+            topics.comm(sender),
+            owner.intake.guard(topics.comm(sender), partial(owner._on_peer_comm, sender)),
+            qos.COMM_DIRECT,
+            event_callbacks=QUIET_SUB,
+            raw=owner.raw,
+        )
+
+    def join(self, node: AgentNode) -> list:
+        """Add a listener; the recent messages it has not seen."""
+        self.listeners.append(node)
+        return list(self.recent)
+
+    def leave(self, node: AgentNode) -> None:
+        if node in self.listeners:
+            self.listeners.remove(node)
+        if not self.listeners:
+            self.owner.destroy_subscription(self.subscription)
+            _feeds.pop(self.key, None)
+
+
+_feeds: dict[tuple, PeerFeed] = {}  # (context, namespace, sender) -> its feed in this process
+
+
 class AgentNode(Node):
     def __init__(self, agent_id: int | None = None, **node_kwargs):
         overrides = [Parameter("agent_id", value=agent_id)] if agent_id is not None else None
@@ -83,7 +128,9 @@ class AgentNode(Node):
         i = self.agent_id
         # Tick traffic travels serialized (the codecs' CDR fast path) where this middleware allows.
         self.raw = codecs.raw_supported()
-        self.pub_comm = self.create_publisher(Float32MultiArray, topics.comm(i), qos.TICK, event_callbacks=QUIET_PUB)
+        self.direct = config.comm == "direct"
+        comm_qos = qos.COMM_DIRECT if self.direct else qos.TICK
+        self.pub_comm = self.create_publisher(Float32MultiArray, topics.comm(i), comm_qos, event_callbacks=QUIET_PUB)
         self.pub_action = self.create_publisher(Int32MultiArray, topics.action(i), qos.TICK, event_callbacks=QUIET_PUB)
         self.pub_ready = self.create_publisher(Int32MultiArray, topics.READY, qos.LATCHED)
         # Every callback guarded: a message it cannot use is counted (reported with the next action) and dropped.
@@ -101,21 +148,30 @@ class AgentNode(Node):
             event_callbacks=QUIET_SUB,
             raw=self.raw,
         )
-        self.sub_inbox = self.create_subscription(
-            Float32MultiArray,
-            topics.inbox(i),
-            guard(topics.inbox(i), self._on_inbox),
-            qos.INBOX,
-            event_callbacks=QUIET_SUB,
-            raw=self.raw,
+        # Relay: every neighbour message comes on this agent's inbox. Direct: on the comm topics of the
+        # agents it senses, subscribed to as they come into sensing range (`_follow`).
+        self.sub_inbox = (
+            None
+            if self.direct
+            else self.create_subscription(
+                Float32MultiArray,
+                topics.inbox(i),
+                guard(topics.inbox(i), self._on_inbox),
+                qos.INBOX,
+                event_callbacks=QUIET_SUB,
+                raw=self.raw,
+            )
         )
+        self.followed: set[int] = set()  # direct mode: the sensed agents whose comm messages it takes
         self._maps: dict[bytes, tuple[int, np.ndarray]] = {}  # map_context -> (crc32, grid), the last few
         self._announcement: tuple | None = None  # (message, EpisodeInfo, tag) not yet matched with its map
         self._accepted: tuple[values.EpisodeInfo, np.ndarray] | None = None  # the announcement followed
         self._contexts: list[bytes] = []  # key mode: the tick contexts of the last two announcements followed
         self._was_linked = False
         self._ready_sent: tuple | None = None
-        self.wrong_id = ""  # set when the world has no agent of this id
+        self._announced_at = time.monotonic()  # when the current announcement arrived (PEER_WAIT_S)
+        self._peers_missing_logged = False
+        self.wrong_id = ""  # set when this agent cannot take part: no agent of its id, another comm mode
         # One-shot, armed for the moment a round would give up on a missing neighbour: in a normal
         # tick every message comes first and it never fires (64 polling timers would cost a core).
         self.wait_timer = self.create_timer(1.0, self._on_wait_timer)
@@ -168,6 +224,8 @@ class AgentNode(Node):
             return
         if self._accepted is None:
             return
+        if self.core.ready_key != values.episode_key(self._accepted[0]):
+            self._announced_at = time.monotonic()
         self._publish(self.core.set_episode(*self._accepted, time.monotonic()))
         self._publish_ready()
 
@@ -198,6 +256,12 @@ class AgentNode(Node):
                 "start this agent with an id below that"
             )
             return False
+        if info.comm != self.core.config.comm:
+            self.wrong_id = (
+                f"agent {self.agent_id}: the world runs comm {info.comm}, this agent comm {self.core.config.comm}; "
+                f"start it with -p comm:={info.comm}"
+            )
+            return False
         self._accepted = (info, grid)
         context = auth.episode_context(values.episode_key(info))
         if context not in self._contexts:
@@ -223,7 +287,64 @@ class AgentNode(Node):
             radius=SENSING_RADIUS,
             map_shape=info.map_shape if info else None,
         )
+        if self.direct:
+            self._follow([other[0] for other in s.others])
         self._publish(self.core.on_sensing(s, time.monotonic()))
+
+    def _follow(self, sensed: list[int]) -> None:
+        """Direct mode: listen to the comm topic of exactly the agents sensed this tick. A neighbour is
+        always a sensed agent, and one at sensing range 5 may be a neighbour (range 4) next tick, so
+        the subscription usually exists a tick early. When it does not (two agents closing in from 6),
+        the writer's transient-local history hands the new subscription this tick's messages as it
+        matches (benchmarks/bench_comm_subscribe.py: about 12 ms on this host), inside `msg_timeout`.
+        The agents hosted in one process share one subscription per sender (`PeerFeed`)."""
+        now = time.monotonic()
+        for j in [j for j in self.followed if j not in sensed]:
+            self.followed.discard(j)
+            feed = _feeds.get(self._feed_key(j))
+            if feed is not None:
+                feed.leave(self)
+        for j in sensed:
+            key = self._feed_key(j)
+            feed = _feeds.get(key)
+            if feed is None:
+                feed = _feeds[key] = PeerFeed(self, key, j)
+            if self not in feed.listeners:
+                self.followed.add(j)
+                self._publish(self.core.on_comms(feed.join(self), now))
+
+    def _feed_key(self, j: int) -> tuple:
+        return (id(self.context), self.get_namespace(), j)
+
+    def _on_peer_comm(self, j: int, msg) -> None:
+        """A message on agent j's comm topic, for every agent of this process that listens to j."""
+        feed = _feeds.get(self._feed_key(j))
+        if feed is None or feed.owner is not self:
+            return  # a sample the executor had queued before the subscription went
+        info = self.core.episode
+        try:
+            if self.raw:
+                msg = cdr.parse_multiarray(msg, np.float32, "comm")
+            body = self._verified("comm", feed.subscription, msg)
+            m = codecs.decode_comm(body, num_agents=info.num_agents if info else None, sender=j)
+        except (MessageError, AuthError) as err:
+            for node in list(feed.listeners):
+                node.intake.drop(topics.comm(j), msg, err)
+            return
+        feed.recent.append(m)
+        now = time.monotonic()
+        for node in list(feed.listeners):
+            node._publish(node.core.on_comm(m, now))
+
+    def destroy_node(self) -> None:
+        for j in list(self.followed):
+            feed = _feeds.get(self._feed_key(j))
+            if feed is not None:
+                feed.leave(self)
+        self.followed.clear()
+        for key in [k for k, feed in _feeds.items() if feed.owner is self]:
+            del _feeds[key]  # its subscription goes with this node; a listener left makes a new one
+        super().destroy_node()
 
     def _on_inbox(self, msg) -> None:
         info = self.core.episode
@@ -266,15 +387,39 @@ class AgentNode(Node):
             self.link_timer.reset()
 
     def _linked(self) -> bool:
+        """It sees the world on its topics (with the relay also on its comm and inbox; in direct mode a
+        comm topic may rightly have no reader: no agent senses this one)."""
         return (
             self.sub_sensing.get_publisher_count() > 0
-            and self.sub_inbox.get_publisher_count() > 0
-            and self.pub_comm.get_subscription_count() > 0
             and self.pub_action.get_subscription_count() > 0
+            and (
+                self.direct or (self.sub_inbox.get_publisher_count() > 0 and self.pub_comm.get_subscription_count() > 0)
+            )
         )
 
+    def _peers_seen(self) -> bool:
+        """Direct mode, for readiness: this agent sees every other agent's node (or PEER_WAIT_S has
+        passed). At tick 0 every subscription is new; seeing a peer's node means the two processes
+        have discovered each other, so a subscription made then matches in milliseconds."""
+        info = self.core.episode
+        if not self.direct:
+            return True
+        if info is None:
+            return False
+        ns = self.get_namespace()
+        seen = {name for name, space in self.get_node_names_and_namespaces() if space == ns}
+        missing = [j for j in range(info.num_agents) if j != self.agent_id and f"dhc_agent_{j}" not in seen]
+        if not missing:
+            return True
+        if time.monotonic() - self._announced_at < PEER_WAIT_S:
+            return False
+        if not self._peers_missing_logged:
+            self._peers_missing_logged = True
+            self.get_logger().warning(f"agents {missing} not seen after {PEER_WAIT_S:.0f} s; ready without them")
+        return True
+
     def _publish_ready(self) -> None:
-        state = (self.core.ready_episode, self._linked(), self.core.ready_key)
+        state = (self.core.ready_episode, self._linked() and self._peers_seen(), self.core.ready_key)
         if state != self._ready_sent:
             self._ready_sent = state
             net = self.core.policy.config

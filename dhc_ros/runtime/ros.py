@@ -67,6 +67,7 @@ def evaluate(  # noqa: PLR0913
     backend: str = "auto",
     goal_seed: int | None = None,
     key_file: str = "",
+    comm: str = "relay",
 ) -> list[EpisodeResult]:
     """One `EpisodeResult` per instance, in order, from a ROS run of the instances.
 
@@ -76,6 +77,7 @@ def evaluate(  # noqa: PLR0913
     object (`update(1)`) or a callable `(index, result)`, called per finished instance.
     `log_dir` keeps the children's logs and each group's result JSON (`group<g>/result.json`);
     `counters`, a list, receives each instance's counters (timeouts, malformed, relay, timing).
+    `comm` is the world's and the agents' comm mode (relay | direct).
     `seed` and `action_selection` set the world's run seed and override the agents' selection;
     episodes are numbered from 0 within each group, as `dhc-eval` numbers the instances of a set.
     `goal_seed` (None: one-shot) runs every episode lifelong with that goal seed.
@@ -110,6 +112,7 @@ def evaluate(  # noqa: PLR0913
                 seed=seed,
                 lifelong=goal_seed is not None,
                 goal_seed=goal_seed or 0,
+                comm=comm,
             )
 
             def on_result(summary: dict, group=group) -> None:

@@ -32,6 +32,7 @@ import time
 import numpy as np
 
 from dhc_msgs_py.params import UsageExit
+from dhc_msgs_py.values import COMM_MODES
 from dhc_ros.policy.action_selection import MODES
 from dhc_ros.policy.loader import AUTO, BACKENDS, describe
 from sim_world.instances import Instance, InstanceError, load_movingai, load_npz, open_npz
@@ -304,6 +305,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--single-process", action="store_true", help="with --runtime ros: host all agent nodes in one process"
     )
     p.add_argument(
+        "--comm",
+        choices=COMM_MODES,
+        default=COMM_MODES[0],
+        help="with --runtime ros: agents' messages through the world's relay, or direct between the agents",
+    )
+    p.add_argument(
         "--key-file", default="", metavar="KEY", help="with --runtime ros: sign every message with this shared key"
     )
     return p
@@ -354,6 +361,7 @@ def check_args(args: argparse.Namespace) -> None:
             args.lifelong and bool(args.plot),
             "--plot draws the one-shot figures (success, average step); not --lifelong",
         ),
+        (args.runtime != "ros" and args.comm != COMM_MODES[0], f"--comm {args.comm} goes with --runtime ros"),
         (bool(args.key_file) and args.runtime != "ros", "--key-file signs ROS messages; it goes with --runtime ros"),
     ]
     for bad, message in checks:
@@ -440,6 +448,7 @@ def main(argv: list[str] | None = None) -> int:
                 action_selection=args.action_selection or "",
                 backend=args.backend,
                 goal_seed=ros_goal_seed(goal_seed),
+                comm=args.comm,
                 key_file=args.key_file,
             )
         else:
@@ -455,6 +464,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         source = args.actions or describe(checkpoint)
         extra = {"runtime": args.runtime, "policy": source, "wall_s": round(time.perf_counter() - t0, 3)}
+        if args.runtime == "ros":
+            extra["comm"] = args.comm
         if selection is not None:
             extra |= {"action_selection": selection.to_dict(), "seed": args.seed, "backend": args.backend}
         if args.lifelong:
