@@ -136,6 +136,10 @@ class StampedLaunch(Launch):
 
     def start(self) -> None:
         py = sys.executable
+        world_cmd = [py, HELPERS, "world", "--ros-args", *params.to_ros_args(self.world_config), *self._key_ros_args()]
+        self.world = self._spawn(world_cmd, None, stdout=subprocess.PIPE)  # first, as dhc-launch: a low DDS id
+        self._reader = threading.Thread(target=self._read_world, daemon=True)
+        self._reader.start()
         agent_args = ["-p", f"checkpoint:={self._quote(self.checkpoint)}", *params.to_ros_args(self.agent_config)]
         agent_args += self._key_ros_args()
         if self.single_process:
@@ -147,10 +151,6 @@ class StampedLaunch(Launch):
             for i in range(self.num_agents):
                 cmd = [py, HELPERS, "agent", "--ros-args", "-p", f"agent_id:={i}", *agent_args]
                 self.agents[f"agent_{i}"] = self._spawn(cmd, f"agent_{i}")
-        world_cmd = [py, HELPERS, "world", "--ros-args", *params.to_ros_args(self.world_config), *self._key_ros_args()]
-        self.world = self._spawn(world_cmd, None, stdout=subprocess.PIPE)
-        self._reader = threading.Thread(target=self._read_world, daemon=True)
-        self._reader.start()
 
 
 class Processes:
@@ -325,7 +325,7 @@ def run_ros(  # noqa: PLR0913, PLR0915, PLR0917
             if time.monotonic() - started > args.timeout:
                 raise RunFailed(f"no result within --timeout {args.timeout} s (ticks resolved: {len(ticks_done)})")
             time.sleep(0.01 if snaps else 0.05)
-        code = launch.wait(timeout=60)
+        code = launch.wait(timeout=60 + 2 * case.agents)  # a world of many agents takes a while to write up
         if code != 0 or not os.path.exists(result_path):
             raise RunFailed(f"the world ended with code {code}{_tail(launch, None)}")
         with open(result_path) as f:
