@@ -110,6 +110,8 @@ class QueuingCore(AgentCore):
             hidden = self.message  # the tick in progress is abandoned: its message is the state
         else:
             hidden = self.hidden
+        if s.goal is not None and not np.array_equal(s.goal, self.goal):
+            self._set_goal(s.goal)  # lifelong: on_sensing would move it first; the batch encodes the new one
         return assemble(s.window, self._heuristic_window(s.position)), hidden
 
     def take(self, messages) -> None:
