@@ -1,4 +1,5 @@
-"""Shared helpers for the core tests: ASCII worlds, a plain BFS, hypothesis strategies."""
+"""Shared helpers for the core tests: ASCII worlds, a plain BFS, hypothesis strategies, what a run
+exercised, and the centralized runner fed the relay's losses."""
 
 from __future__ import annotations
 
@@ -8,6 +9,9 @@ import numpy as np
 from hypothesis import strategies as st
 
 from dhc_ros.policy.network import NetConfig
+from sim_world.node.comm_relay import delivery_kept
+from sim_world.sensing import neighbour_mask
+from sim_world.world import World
 
 # A network small enough for fast tests but with every part of the paper's one (2 heads, 2 rounds).
 SMALL_CONFIG = NetConfig(cnn_channels=8, res_blocks=1, latent_channels=2, hidden_dim=16, head_dim=8)
@@ -86,8 +90,6 @@ def exercised(results, instances, radius: int = 4, k: int = 2) -> dict[str, int]
     """What a set of episodes actually exercised, for a test to assert as its precondition: distinct
     actions taken, collisions (a move that left its agent in place), agent-ticks where the 2-nearest
     cap dropped an agent in radio range, solved episodes, and escape draws."""
-    from sim_world.sensing import neighbour_mask
-
     actions: set[int] = set()
     collisions = capped = solved = escapes = 0
     for res, inst in zip(results, instances, strict=True):
@@ -102,3 +104,33 @@ def exercised(results, instances, radius: int = 4, k: int = 2) -> dict[str, int]
         esc = res["escapes"] if isinstance(res, dict) else res.escapes
         escapes += int(sum(esc or []))
     return {"actions": len(actions), "collisions": collisions, "capped": capped, "solved": solved, "escapes": escapes}
+
+
+def lossy_reference(policy, instance, max_steps: int, p: float, drop_seed: int):
+    """The centralized runner fed the relay's own losses: each round leaves out exactly the messages
+    the relay drops (`delivery_kept`), as an agent leaves out one that misses its timeout. Returns the
+    actions (T, n) and, per agent, how many of its chosen neighbours' messages were lost."""
+    import torch
+
+    net, world = policy.net, World(instance, max_steps)
+    n, hidden, actions = instance.num_agents, torch.zeros(instance.num_agents, policy.config.hidden_dim), []
+    lost = np.zeros(n, dtype=np.int64)
+    with torch.inference_mode():
+        while not world.finished:
+            nbr = neighbour_mask(world.positions, policy.config.max_neighbours, policy.config.fov_radius)
+            rounds = iter(range(1, policy.config.comm_rounds + 1))
+
+            def keep(tick=world.tick, nbr=nbr, rounds=rounds):
+                r = next(rounds)
+                kept = np.stack([delivery_kept(drop_seed, 0, tick, r, s, n, p) for s in range(n)]).T  # [to, from]
+                lost[:] += (nbr & ~kept).sum(1)
+                return torch.from_numpy(kept)
+
+            obs = torch.from_numpy(world.observe(policy.config.fov_radius))
+            comm = torch.from_numpy(nbr | np.eye(n, dtype=bool))
+            e = net.communicate(net.encode(obs, hidden), comm, keep)
+            hidden = e
+            act = net.q_values(e).numpy().argmax(-1)
+            world.step(act)
+            actions.append(act)
+    return np.stack(actions), lost

@@ -10,7 +10,7 @@ from collections import deque
 
 import numpy as np
 import pytest
-from core_helpers import exercised
+from core_helpers import exercised, lossy_reference
 
 from dhc_msgs_py import values
 from dhc_ros.agent.core import AgentConfig, AgentCore
@@ -124,16 +124,37 @@ def test_memory_loop_equals_centralized(policy, mode):
     assert (seen["escapes"] > 0) == (mode == "escape"), seen
 
 
-def test_dropped_messages_are_skipped_and_counted(policy):
-    instances = _instances(6, count=1, size=8)
-    world = WorldCore(instances, WorldConfig(random_seed=0, max_steps=10, drop_probability=0.3, drop_seed=1))
-    agents = [AgentCore(i, policy, AgentConfig(msg_timeout=1.0)) for i in range(6)]
-    MemoryBus(world, agents).run()
-    res = world.results[0]
-    assert res["steps"] == 10 or res["success"]
-    assert res["relay"]["dropped"] > 0
-    assert sum(res["msg_timeouts"]) > 0
+class OneTimeoutFromRoundStart(AgentCore):
+    """The agent core's earlier patience: one timeout from each round's start (a suspect: its grace)."""
+
+    def _deadline(self, j: int) -> float:
+        grace = self.config.suspect_grace if j in self.suspects else self.config.msg_timeout
+        return self._round_start + grace
+
+
+def test_dropped_messages_equal_the_reference_fed_the_same_losses(policy):
+    """The relay's seeded drops are skipped, each lost message once and nothing else: the trace equals
+    the centralized network fed the same losses. The timeout (0.7 s) is no multiple of the bus's 0.5 s
+    steps, so an agent that waits out a lost round-1 message sends round 2 (at 1.0 s) after its
+    neighbours' round 2 began (at 0 s): the case where giving up one timeout after the round's start
+    skipped that neighbour too."""
+    (inst,) = _instances(8, count=1, size=8, seed=4, density=0.1)
+    config = AgentConfig(msg_timeout=0.7, suspect_grace=0.7)  # a suspect waited for as long: no shorter grace
+
+    def run(core):
+        world = WorldCore([inst], WorldConfig(random_seed=0, max_steps=10, drop_probability=0.3, drop_seed=2))
+        MemoryBus(world, [core(i, policy, config) for i in range(8)]).run()
+        return world.results[0]
+
+    res = run(AgentCore)
+    ref, lost = lossy_reference(policy, inst, 10, 0.3, 2)
+    np.testing.assert_array_equal(np.array(res["actions"]), ref)
+    assert res["msg_timeouts"] == lost.tolist()
     assert sum(res["action_timeouts"]) == 0  # agents still answer every tick
+    # Preconditions: losses happen and change the actions, and the earlier patience skips more here.
+    assert lost.sum() > 0 and not np.array_equal(run_episode(policy, inst, 10).actions, ref)
+    before = run(OneTimeoutFromRoundStart)
+    assert sum(before["msg_timeouts"]) > lost.sum(), (before["msg_timeouts"], lost.tolist())
 
 
 def test_dead_agent_stays_and_is_waited_for_once(policy):

@@ -114,36 +114,6 @@ def test_kill_one_agent_mid_episode_then_restart(tmp_path):
     assert res["missing_actions"][1] < 60
 
 
-def lossy_reference(policy, instance, max_steps: int, p: float, drop_seed: int):
-    """The centralized runner fed the relay's own losses: each round leaves out exactly the messages
-    the relay drops (`delivery_kept`), as an agent leaves out one that misses its timeout. Returns the
-    actions (T, n) and, per agent, how many of its chosen neighbours' messages were lost."""
-    import torch
-
-    net, world = policy.net, World(instance, max_steps)
-    n, hidden, actions = instance.num_agents, torch.zeros(instance.num_agents, policy.config.hidden_dim), []
-    lost = np.zeros(n, dtype=np.int64)
-    with torch.inference_mode():
-        while not world.finished:
-            nbr = neighbour_mask(world.positions, policy.config.max_neighbours, policy.config.fov_radius)
-            rounds = iter(range(1, policy.config.comm_rounds + 1))
-
-            def keep(tick=world.tick, nbr=nbr, rounds=rounds):
-                r = next(rounds)
-                kept = np.stack([delivery_kept(drop_seed, 0, tick, r, s, n, p) for s in range(n)]).T  # [to, from]
-                lost[:] += (nbr & ~kept).sum(1)
-                return torch.from_numpy(kept)
-
-            obs = torch.from_numpy(world.observe(policy.config.fov_radius))
-            comm = torch.from_numpy(nbr | np.eye(n, dtype=bool))
-            e = net.communicate(net.encode(obs, hidden), comm, keep)
-            hidden = e
-            act = net.q_values(e).numpy().argmax(-1)
-            world.step(act)
-            actions.append(act)
-    return np.stack(actions), lost
-
-
 def test_dropped_messages_equal_the_reference_fed_the_same_losses(tmp_path):
     world = WorldConfig(
         random_seed=4, agents=8, size=8, density=0.1, max_steps=10, drop_probability=0.3, drop_seed=2, progress=False

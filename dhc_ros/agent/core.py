@@ -9,7 +9,10 @@ run many cores against each other in memory. Per tick:
 2. for each round r: wait for the round-r messages of the neighbours chosen by the
    spec's rule from the sensed agents; a neighbour whose message has not come within
    `msg_timeout` is skipped (counted); update the message with the ones present;
-   publish round r + 1 (every agent publishes every round, neighbours or not).
+   publish round r + 1 (every agent publishes every round, neighbours or not). Round r
+   waits until r timeouts after the tick began, at least one after the round began: a
+   neighbour that waited out a lost message in round r - 1 sends its round-r message up
+   to a timeout late, and is not given up for that (only the lost message is).
 3. Q from the final message; publish the action chosen by the policy's action selection
    (`dhc_ros.policy.action_selection`: the argmax, or an escape draw keyed by the run seed,
    episode, agent and tick). The final message is the hidden state of the next tick.
@@ -89,6 +92,7 @@ class AgentCore:
         self.message: np.ndarray | None = None
         self.neighbours: list[int] = []
         self._round_start = 0.0
+        self._tick_start = 0.0
         self._buffer: OrderedDict[tuple[int, int, int], dict[int, np.ndarray]] = OrderedDict()
         self.suspects: set[int] = set()
         self._tick_counts = {"skipped": 0, "received": 0}
@@ -198,6 +202,7 @@ class AgentCore:
         self._early = {t: c for t, c in self._early.items() if t > s.tick}
         self._drop_old_buffers()
         self._sensing = s
+        self._tick_start = now
         heuristic = self._heuristic_window(s.position)
         obs = assemble(s.window, heuristic)
         self.message = self.policy.encode(obs, self.hidden)
@@ -254,7 +259,7 @@ class AgentCore:
         missing = self._missing()
         if not missing:
             return None
-        return self._round_start + max(self._patience(j) for j in missing)
+        return max(self._deadline(j) for j in missing)
 
     # ------------------------------------------------------------------ internals
 
@@ -267,8 +272,18 @@ class AgentCore:
         row, col = int(position[0]), int(position[1])
         return self._padded[1][:, row : row + 2 * r + 1, col : col + 2 * r + 1]
 
-    def _patience(self, j: int) -> float:
-        return self.config.suspect_grace if j in self.suspects else self.config.msg_timeout
+    def _deadline(self, j: int) -> float:
+        """When the current round gives up on neighbour j's message."""
+        if j in self.suspects:
+            return self._round_start + self.config.suspect_grace
+        # The receiver cannot know whether j is still waiting for a message of round r - 1 (j learns
+        # that only when its own wait ends, the moment it sends round r). So allow for it: j's round-r
+        # message may come up to one timeout per earlier round after the tick began. Waiting one
+        # timeout from this round's start only, a neighbour that skipped a lost message in round r - 1
+        # was sometimes skipped too: a second skip no lost message explains (seen 1 in ~80 skips).
+        # Its cost: a round-r message lost after a prompt round r - 1 is given up up to a timeout later.
+        latest_entry = self._tick_start + (self.phase - 1) * self.config.msg_timeout
+        return max(self._round_start, latest_entry) + self.config.msg_timeout
 
     def _missing(self) -> list[int]:
         got = self._buffer.get((self.episode.episode, self.tick, self.phase), {})  # type: ignore[union-attr]
@@ -285,7 +300,7 @@ class AgentCore:
         assert self.episode is not None and self.tick is not None
         while self.phase != IDLE:
             missing = self._missing()
-            if missing and any(now < self._round_start + self._patience(j) for j in missing):
+            if missing and any(now < self._deadline(j) for j in missing):
                 return out
             got = self._buffer.get((self.episode.episode, self.tick, self.phase), {})
             present = sorted(j for j in self.neighbours if j in got)
