@@ -15,16 +15,14 @@ import time
 import numpy as np
 import psutil
 import pytest
+from core_helpers import exercised, lossy_reference
 
 from dhc_ros.agent.core import AgentConfig
 from dhc_ros.policy.action_selection import SelectionConfig
-from dhc_ros.policy.inference import DHCPolicy
-from dhc_ros.policy.loader import UNTRAINED, load_policy
+from dhc_ros.policy.loader import load_policy
 from dhc_ros.runtime.centralized import run_episode
 from dhc_ros.tools.launch import Launch
-from sim_world.node.comm_relay import delivery_kept
 from sim_world.node.world_core import WorldConfig, load_instances
-from sim_world.sensing import neighbour_mask
 from sim_world.world import World
 
 pytestmark = pytest.mark.timeout(240)
@@ -79,9 +77,20 @@ def test_launch_with_bad_checkpoint_stops_before_any_episode(tmp_path):
         assert "no such checkpoint file" in f.read()
 
 
+def _near_others(positions, i: int, radius: int = 4) -> int:
+    """Ticks of a trace where agent i had another agent within radio range (Chebyshev `radius`)."""
+    pos = np.asarray(positions)[:-1]
+    gap = np.abs(pos - pos[:, i : i + 1]).max(-1)
+    gap[:, i] = radius + 1
+    return int((gap <= radius).any(1).sum())
+
+
 def test_kill_one_agent_mid_episode_then_restart(tmp_path):
+    """Agent 1, killed at tick 4 and started again with the same command: the world waits for it once
+    (then counts its stays), its neighbours skip its messages without the world timing them out, and
+    the restarted process takes up the episode from its next sensing and brings agent 1 to its goal."""
     world = WorldConfig(
-        random_seed=3,
+        random_seed=0,  # agent 1 needs about 22 ticks to its goal: it is far from it when killed
         agents=4,
         size=12,
         max_steps=60,
@@ -89,8 +98,8 @@ def test_kill_one_agent_mid_episode_then_restart(tmp_path):
         action_timeout=3.0,
         result_path=str(tmp_path / "r.json"),
     )
-    launch = Launch(
-        world, UNTRAINED, single_process=False, agent=AgentConfig(msg_timeout=1.0), log_dir=str(tmp_path), echo=False
+    launch = Launch(  # the shipped model: agents that move, meet and reach their goals
+        world, "", single_process=False, agent=AgentConfig(msg_timeout=1.0), log_dir=str(tmp_path), echo=False
     )
     try:
         launch.start()
@@ -105,13 +114,22 @@ def test_kill_one_agent_mid_episode_then_restart(tmp_path):
         assert launch.wait(timeout=200) == 0
     finally:
         launch.stop()
-    (res,) = launch.results
-    assert res["steps"] == 60 or res["success"]
+    with open(world.result_path) as f:
+        (res,) = json.load(f)["episodes"]
     assert res["action_timeouts"][1] == 1  # waited for once, then not until it spoke again
-    assert res["missing_actions"][1] >= 1
+    assert 1 <= res["missing_actions"][1] < 60
     assert res["rejoins"][1] == 1  # the restarted process acted again
     assert res["action_timeouts"][0] == res["action_timeouts"][2] == res["action_timeouts"][3] == 0
-    assert res["missing_actions"][1] < 60
+    assert res["success"], "the restarted agent 1 must reach its goal (and the others theirs)"
+    # Preconditions. Agent 1 reached its goal only well after its dead ticks (the kill comes at tick 4,
+    # or up to ~3 ticks later as the progress output is read), so the restarted process moved it there;
+    # while dead it was a neighbour of another agent, whose skipped messages the world did not wait for.
+    inst = load_instances(world)[0]
+    off_goal = np.flatnonzero((np.array(res["positions"])[:, 1] != inst.goals[1]).any(-1))
+    assert off_goal.max() + 1 > 4 + 3 + res["missing_actions"][1], (off_goal.max(), res["missing_actions"])
+    assert sum(res["msg_timeouts"][j] for j in (0, 2, 3)) > 0, res["msg_timeouts"]
+    seen = exercised([res], [inst])
+    assert seen["actions"] >= 3, seen
 
 
 def test_dropped_messages_equal_the_reference_fed_the_same_losses(tmp_path):
@@ -131,11 +149,9 @@ def test_dropped_messages_equal_the_reference_fed_the_same_losses(tmp_path):
     ref, lost = lossy_reference(policy, load_instances(world)[0], 10, 0.3, 2)
     np.testing.assert_array_equal(np.array(res["actions"]), ref)
     assert res["relay"]["dropped"] > 0 and lost.sum() > 0
-    # Every lost neighbour message is skipped and counted. A skip in round 1 delays that agent's round-2
-    # message by its timeout, so a neighbour waiting for it may give up just before it comes: an extra
-    # skip now and then (seen: 1 in about 80), which the reference does not model.
-    skipped = np.array(res["msg_timeouts"])
-    assert (skipped >= lost).all() and skipped.sum() - lost.sum() <= 3, (skipped.tolist(), lost.tolist())
+    # Every lost neighbour message is skipped and counted, and nothing else is: a neighbour that waited
+    # out a lost round-1 message is still waited for in round 2 (AgentCore._deadline).
+    assert res["msg_timeouts"] == lost.tolist()
     assert sum(res["action_timeouts"]) == 0
     no_loss = run_episode(policy, load_instances(world)[0], 10)
     assert not np.array_equal(no_loss.actions, ref), "the losses change nothing here: the test would test nothing"
@@ -147,7 +163,8 @@ def test_garbage_on_topics_is_dropped_counted_and_harmless(tmp_path, ros_context
 
     from dhc_msgs_py import qos, topics
 
-    world = WorldConfig(random_seed=7, agents=4, size=12, max_steps=16, tick_rate=5.0, progress=True)
+    # About 27 ticks of the shipped model, with collisions: time for the garbage to come, agents that meet.
+    world = WorldConfig(random_seed=14, agents=4, size=12, max_steps=40, tick_rate=5.0, progress=True)
     world.result_path = str(tmp_path / "r.json")
     node = rclpy.create_node("garbage", context=ros_context)
     pubs = {
@@ -167,7 +184,7 @@ def test_garbage_on_topics_is_dropped_counted_and_harmless(tmp_path, ros_context
             pubs["action"].publish(bad_action)
             time.sleep(0.05)
 
-    launch = Launch(world, UNTRAINED, single_process=True, log_dir=str(tmp_path), echo=False)
+    launch = Launch(world, "", single_process=True, log_dir=str(tmp_path), echo=False)  # the shipped model
     spammer = threading.Thread(target=spam, daemon=True)
     try:
         launch.start()
@@ -181,18 +198,24 @@ def test_garbage_on_topics_is_dropped_counted_and_harmless(tmp_path, ros_context
     assert res["malformed"].get(topics.comm(1), 0) > 0
     assert res["malformed"].get(topics.action(0), 0) > 0
     assert res["agent_malformed"][2] > 0
-    import json
-
     with open(world.result_path) as f:
         ep = json.load(f)["episodes"][0]
-    ref = run_episode(DHCPolicy.untrained(0), load_instances(world)[0], 16)
+    inst = load_instances(world)[0]
+    ref = run_episode(load_policy(), inst, 40)
     np.testing.assert_array_equal(np.array(ep["actions"]), ref.actions)
     np.testing.assert_array_equal(np.array(ep["positions"]), ref.positions)
     assert sum(res["action_timeouts"]) == 0
+    # Preconditions: the agents act (a network stuck on one action would equal its reference whatever
+    # the garbage did), and the spammed agents talk with real neighbours: agent 1's comm topic carries
+    # real messages beside the garbage, agent 2's inbox real bundles.
+    seen = exercised([ep], [inst])
+    assert seen["actions"] >= 3 and seen["collisions"] > 0, seen
+    assert _near_others(ep["positions"], 1) > 0 and _near_others(ep["positions"], 2) > 0
 
 
 def test_sigint_of_launch_leaves_no_process(tmp_path):
-    cmd = [PY, "-m", "dhc_ros.tools.launch", "--untrained", "0", "--random-seed", "1", "--agents", "3", "--size", "12"]
+    # The shipped model, with more episodes than the test can see end: the signal comes mid-run.
+    cmd = [PY, "-m", "dhc_ros.tools.launch", "--random-seed", "1", "--agents", "3", "--size", "12", "--count", "50"]
     cmd += ["--max-steps", "500", "--tick-rate", "5", "--log-dir", str(tmp_path)]
     # As from a script's background job (bash `cmd &`), which starts with SIGINT ignored: dhc-launch
     # still stops on it, as `ros2 launch` does.
@@ -254,8 +277,6 @@ def test_agents_outlive_their_world_take_a_restarted_one_with_another_instance_a
         for p in (host, world2):
             if p is not None and p.poll() is None:
                 p.kill()
-    import json
-
     with open(tmp_path / "again.json") as f:
         (ep,) = json.load(f)["episodes"]
     assert load_instances(again)[0].goals.tolist() != load_instances(world)[0].goals.tolist()
