@@ -134,3 +134,22 @@ def lossy_reference(policy, instance, max_steps: int, p: float, drop_seed: int):
             world.step(act)
             actions.append(act)
     return np.stack(actions), lost
+
+
+def perturbed_shipped_checkpoint(path, seed: int = 1, scale: float = 1.0) -> None:
+    """Write the shipped model with every weight tensor moved by Gaussian noise of `scale` times its
+    own spread: a network of the same architecture and action selection that still acts (moves, meets)
+    but differently, for tests that must tell two networks apart by their traces."""
+    import torch
+
+    from dhc_ros.policy.checkpoint import load_checkpoint, save_checkpoint
+    from dhc_ros.policy.loader import default_checkpoint
+
+    shipped = load_checkpoint(default_checkpoint())
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in shipped.net.parameters():
+            spread = p.std() if p.numel() > 1 else p.abs()
+            p.add_(torch.randn(p.shape, generator=gen) * spread * scale)
+    source = f"the shipped model, noise {scale} (seed {seed})"
+    save_checkpoint(path, shipped.net, {**shipped.metadata, "source": source})

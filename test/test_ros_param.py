@@ -7,11 +7,9 @@ import time
 
 import numpy as np
 import pytest
+from core_helpers import exercised, perturbed_shipped_checkpoint
 
-from dhc_ros.policy.checkpoint import save_checkpoint
-from dhc_ros.policy.inference import DHCPolicy
-from dhc_ros.policy.loader import UNTRAINED, load_policy
-from dhc_ros.policy.network import DHCNet
+from dhc_ros.policy.loader import load_policy
 from dhc_ros.runtime.centralized import run_episode
 from dhc_ros.tools.launch import Launch
 from sim_world.node.world_core import WorldConfig, load_instances
@@ -21,7 +19,6 @@ pytestmark = pytest.mark.timeout(240)
 
 def test_checkpoint_parameter_swap(tmp_path, ros_context):
     import rclpy
-    import torch
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
@@ -29,14 +26,16 @@ def test_checkpoint_parameter_swap(tmp_path, ros_context):
 
     from dhc_msgs_py import codecs, qos, topics, values
 
-    torch.manual_seed(1)
-    good = tmp_path / "seed1.pt"
-    save_checkpoint(good, DHCNet(), {"source": "untrained, seed 1 (test)"})
+    # The agents start on the shipped model and are swapped to a noisy copy of it: both act (turn, meet),
+    # and their traces tell them apart.
+    good = tmp_path / "noisy.pt"
+    perturbed_shipped_checkpoint(good)
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(good.read_bytes()[:1000])
     n = 3
+    # Episode 0 runs its 30 ticks (the shipped model does not solve it), time enough for the swap to land in it.
     world = WorldConfig(
-        random_seed=4, agents=n, size=12, count=2, max_steps=20, tick_rate=4.0, result_path=str(tmp_path / "r.json")
+        random_seed=8, agents=n, size=16, count=2, max_steps=30, tick_rate=5.0, result_path=str(tmp_path / "r.json")
     )
     node = rclpy.create_node("swapper", context=ros_context)
     executor = SingleThreadedExecutor(context=ros_context)
@@ -58,7 +57,7 @@ def test_checkpoint_parameter_swap(tmp_path, ros_context):
         spin_until(lambda: all(f.done() for f in futures), 60)
         return [f.result().results[0] for f in futures]
 
-    launch = Launch(world, UNTRAINED, single_process=True, log_dir=str(tmp_path), echo=False)
+    launch = Launch(world, "", single_process=True, log_dir=str(tmp_path), echo=False)
     try:
         launch.start()
         spin_until(lambda: any(s.episode == 0 and s.tick >= 2 for s in status))
@@ -79,9 +78,13 @@ def test_checkpoint_parameter_swap(tmp_path, ros_context):
     with open(world.result_path) as f:
         episodes = json.load(f)["episodes"]
     instances = load_instances(world)
-    old, new = DHCPolicy.untrained(0), load_policy(str(good))
-    for ep, inst, policy in ((episodes[0], instances[0], old), (episodes[1], instances[1], new)):
-        ref = run_episode(policy, inst, 20)
-        np.testing.assert_array_equal(np.array(ep["actions"]), ref.actions)
-    # ...and the swap made a difference, so the comparison above tells old from new.
-    assert not np.array_equal(run_episode(old, instances[1], 20).actions, np.array(episodes[1]["actions"]))
+    old, new = load_policy(), load_policy(str(good))
+    for k, policy in ((0, old), (1, new)):
+        ref = run_episode(policy, instances[k], 30, episode=k)
+        np.testing.assert_array_equal(np.array(episodes[k]["actions"]), ref.actions)
+    # Preconditions: both networks act, and each episode's trace is one the other network would not
+    # have made, so the comparisons above tell old from new.
+    for k, other in ((0, new), (1, old)):
+        seen = exercised([episodes[k]], [instances[k]])
+        assert seen["actions"] >= 3 and seen["collisions"] > 0, (k, seen)
+        assert not np.array_equal(run_episode(other, instances[k], 30, episode=k).actions, episodes[k]["actions"])
