@@ -1,16 +1,21 @@
-"""dhc-swap-checkpoint against real agent processes: a good file is accepted, a bad one refused by name."""
+"""dhc-swap-checkpoint against real agent processes: a good file is accepted, a bad one refused by name,
+and the next episode runs the accepted network."""
 
+import json
 import os
 import signal
 import subprocess
 import sys
 import time
 
+import numpy as np
 import torch
+from core_helpers import exercised, perturbed_shipped_checkpoint
 
-from dhc_ros.policy.checkpoint import load_checkpoint, save_checkpoint
-from dhc_ros.policy.loader import default_checkpoint
-from dhc_ros.policy.network import DHCNet
+from dhc_msgs_py import params
+from dhc_ros.policy.loader import load_policy
+from dhc_ros.runtime.centralized import run_episode
+from sim_world.node.world_core import WorldConfig, load_instances
 
 
 def swap(path, agents="0-1", timeout=30):
@@ -34,14 +39,14 @@ def swap(path, agents="0-1", timeout=30):
 
 def test_swap_accepts_good_and_refuses_bad(tmp_path):
     # The agents run the shipped model (every command's default); a swap must keep its architecture.
-    shipped = load_checkpoint(default_checkpoint()).config
+    # The good file is a noisy copy of it: a network that acts, otherwise than the shipped one.
     good = tmp_path / "good.pt"
-    save_checkpoint(good, DHCNet(shipped))
+    perturbed_shipped_checkpoint(good)
     bad = tmp_path / "bad.pt"
-    save_checkpoint(bad, DHCNet(shipped))
-    payload = torch.load(bad, weights_only=True)
+    payload = torch.load(good, weights_only=True)
     del payload["state_dict"]["state.bias"]
     torch.save(payload, bad)
+    world = WorldConfig(random_seed=3, agents=2, size=10, max_steps=20, result_path=str(tmp_path / "r.json"))
     agents = subprocess.Popen(
         [sys.executable, "-m", "dhc_ros.agent.node", "--ids", "0-1"],
         stdout=subprocess.PIPE,
@@ -58,6 +63,15 @@ def test_swap_accepts_good_and_refuses_bad(tmp_path):
         assert refused.stdout.count("refused") == 2 and "state.bias" in refused.stdout
         absent = swap(good, agents="7", timeout=2)
         assert absent.returncode == 1 and "no answer" in absent.stdout
+        # An episode now: the agents run the accepted network (the refused file changed nothing).
+        run = subprocess.run(
+            [sys.executable, "-m", "sim_world.node.world_node", "--ros-args", *params.to_ros_args(world)],
+            capture_output=True,
+            text=True,
+            timeout=150,
+            check=False,
+        )
+        assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     finally:
         os.killpg(agents.pid, signal.SIGTERM)
         deadline = time.monotonic() + 20
@@ -66,3 +80,12 @@ def test_swap_accepts_good_and_refuses_bad(tmp_path):
         if agents.poll() is None:
             os.killpg(agents.pid, signal.SIGKILL)
         agents.wait()
+    with open(world.result_path) as f:
+        (ep,) = json.load(f)["episodes"]
+    inst = load_instances(world)[0]
+    ref = run_episode(load_policy(str(good)), inst, 20)
+    np.testing.assert_array_equal(np.array(ep["actions"]), ref.actions)
+    # Preconditions: the swapped-in network acts, and the shipped one would have acted otherwise.
+    seen = exercised([ep], [inst])
+    assert seen["actions"] >= 3 and seen["collisions"] > 0, seen
+    assert not np.array_equal(run_episode(load_policy(), inst, 20).actions, ref.actions)
