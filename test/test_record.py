@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from core_helpers import exercised
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from PIL import Image
@@ -30,7 +31,7 @@ from sim_world.node.visualization import links, marker_array, pose_array
 from sim_world.node.world_core import WorldConfig, load_instances
 from sim_world.node.world_node import RESULT_PREFIX
 
-AGENTS, SIZE, SEED, STEPS = 3, 10, 1, 8
+AGENTS, SIZE, SEED, STEPS = 3, 10, 5, 12  # the shipped model solves it in 10 ticks
 
 
 def _read(path: str):
@@ -153,15 +154,13 @@ def test_cli_refuses_bad_arguments(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def recorded_run(tmp_path_factory):
-    """`dhc-launch --record --view` on a seeded 10x10 run with 3 agents in one process."""
+    """`dhc-launch --record --view` on a seeded 10x10 run with 3 agents in one process (the shipped model)."""
     tmp = tmp_path_factory.mktemp("recorded")
     mcap, result = str(tmp / "run.mcap"), str(tmp / "result.json")
     cmd = [
         sys.executable,
         "-m",
         "dhc_ros.tools.launch",
-        "--untrained",
-        "0",
         "--random-seed",
         str(SEED),
         "--agents",
@@ -174,7 +173,17 @@ def recorded_run(tmp_path_factory):
     with open(result) as f:
         episode = json.load(f)["episodes"][0]
     (inst,) = load_instances(WorldConfig(random_seed=SEED, agents=AGENTS, size=SIZE))
-    return mcap, out.stdout, inst, np.asarray(episode["positions"], dtype=np.int64), tmp
+    trace = np.asarray(episode["positions"], dtype=np.int64)
+    # Preconditions of every check on this run: agents that move (each tick's frame and status differ
+    # from the last), an agent with radio neighbours at some ticks and none at others (so the inbox
+    # check tells a relay that forwards from one that sends every tick or never), a solved episode.
+    seen = exercised([episode], [inst])
+    assert seen["actions"] >= 3 and seen["solved"] == 1, seen
+    assert all((trace[t + 1] != trace[t]).any() for t in range(len(trace) - 1))
+    gap = np.abs(trace[:-1, :, None] - trace[:-1, None]).max(-1)
+    heard = ((gap <= 4).sum(-1) > 1).sum(0)  # per agent: ticks with another agent in range
+    assert ((heard > 0) & (heard < len(trace) - 1)).any(), heard
+    return mcap, out.stdout, inst, trace, tmp
 
 
 def test_recording_has_every_topic_and_tick(recorded_run):
