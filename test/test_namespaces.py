@@ -15,9 +15,14 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
+from core_helpers import exercised
 
 from dhc_msgs_py import topics
+from dhc_ros.policy.loader import load_policy
+from dhc_ros.runtime.centralized import run_episode
+from sim_world.node.world_core import WorldConfig, load_instances
 
 
 def test_topic_names_are_relative_and_resolve_under_a_namespace():
@@ -34,7 +39,7 @@ def test_topic_names_are_relative_and_resolve_under_a_namespace():
 
 def _launch(namespace: str, seed: int, agents: int, out, tick_rate: float = 10.0) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "dhc_ros.tools.launch", "--namespace", namespace, "--random-seed", str(seed)]
-    cmd += ["--agents", str(agents), "--size", "10", "--max-steps", "30", "--untrained", "0", "--single-process"]
+    cmd += ["--agents", str(agents), "--size", "10", "--max-steps", "30", "--single-process"]  # the shipped model
     cmd += ["--tick-rate", str(tick_rate), "--result-path", str(out), "--timeout", "150"]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -79,6 +84,13 @@ def test_two_simulations_share_a_domain_without_seeing_each_other(tmp_path, ros_
         assert len(episode["positions"][0]) == n
         totals = data["totals"]
         assert totals["malformed"] == {} and totals["action_timeouts"] == 0 and totals["msg_timeouts"] == 0, totals
+        # Each simulation decided as if alone (a message of the other one would change the actions), and
+        # its agents did act and talk: a network stuck on one action, or agents never in radio range,
+        # would hide a leak.
+        inst = load_instances(WorldConfig(random_seed=runs[ns][0], agents=n, size=10))[0]
+        np.testing.assert_array_equal(np.array(episode["actions"]), run_episode(load_policy(), inst, 30).actions)
+        seen = exercised([episode], [inst])
+        assert seen["actions"] >= 3 and episode["messages_received_per_agent_tick"] > 1, (seen, episode)
     assert again.returncode == 2, again.stdout + again.stderr
     assert f"another dhc-launch on this host runs the simulation under /a in ROS_DOMAIN_ID={ros_domain}" in (
         again.stderr
