@@ -90,7 +90,7 @@ def test_an_agent_the_world_lacks_exits_naming_the_worlds_agent_count(tmp_path):
     )
     try:
         time.sleep(0.5)
-        proc = run_tool("dhc-agent", "--ros-args", "-p", "agent_id:=5", "-p", "checkpoint:=untrained", timeout=90)
+        proc = run_tool("dhc-agent", "--ros-args", "-p", "agent_id:=5", timeout=90)  # the shipped model
     finally:
         world.terminate()
         world.wait(timeout=20)
@@ -109,7 +109,7 @@ def movingai(tmp_path):
 
 def test_dhc_launch_takes_the_agent_count_from_the_scenario_and_cleans_its_logs(movingai, tmp_path):
     map_path, scen_path = movingai
-    args = ["--map", map_path, "--scen", scen_path, "--untrained", "0", "--max-steps", "10", "--single-process"]
+    args = ["--map", map_path, "--scen", scen_path, "--max-steps", "10", "--single-process"]  # the shipped model
     proc = run_tool("dhc-launch", *args, "--timeout", "120", cwd=tmp_path, timeout=150)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "world + 2 agents" in proc.stdout and "1 episode(s) ran" in proc.stdout
