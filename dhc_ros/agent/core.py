@@ -46,7 +46,11 @@ class AgentConfig:
     node parameters of their own)."""
 
     msg_timeout: float = dataclasses.field(
-        default=2.0, metadata={"help": "seconds to wait for a neighbour's message of a round before skipping it"}
+        default=2.0,
+        metadata={
+            "help": "seconds to wait for a neighbour's message of a round before skipping it (round r waits until "
+            "r timeouts after the tick began: the neighbour may have waited as long in the rounds before)"
+        },
     )
     suspect_grace: float = dataclasses.field(
         default=0.05, metadata={"help": "seconds to wait for a neighbour that timed out before (until it speaks again)"}
