@@ -284,7 +284,7 @@ class AgentCore:
         # that only when its own wait ends, the moment it sends round r). So allow for it: j's round-r
         # message may come up to one timeout per earlier round after the tick began. Waiting one
         # timeout from this round's start only, a neighbour that skipped a lost message in round r - 1
-        # was sometimes skipped too: a second skip no lost message explains (seen 1 in ~80 skips).
+        # was now and then skipped too: a second skip that no lost message explains.
         # Its cost: a round-r message lost after a prompt round r - 1 is given up up to a timeout later.
         latest_entry = self._tick_start + (self.phase - 1) * self.config.msg_timeout
         return max(self._round_start, latest_entry) + self.config.msg_timeout
