@@ -32,8 +32,8 @@ def sensing(agent: int, tick: int, alone: bool = False) -> Sensing:
     return Sensing(INFO.episode, tick, agent, POS[agent].copy(), window, others)
 
 
-def core(policy, agent: int) -> AgentCore:
-    c = AgentCore(agent, policy, AgentConfig(msg_timeout=TIMEOUT, suspect_grace=TIMEOUT))
+def core(policy, agent: int, timeout: float = TIMEOUT) -> AgentCore:
+    c = AgentCore(agent, policy, AgentConfig(msg_timeout=timeout, suspect_grace=timeout))
     assert c.set_episode(INFO, GRID, 0.0) == []
     return c
 
@@ -85,6 +85,21 @@ def test_a_neighbour_is_given_up_exactly_at_the_timeout(policy):
     assert [m.round for m in comms(out)] == [2]
     out = a.on_timer(10.0 + 2 * TIMEOUT)  # now a suspect: at most suspect_grace, here == TIMEOUT
     assert len(actions(out)) == 1 and actions(out)[0].skipped == 2
+
+
+def test_round_two_waits_until_two_timeouts_after_the_tick_began(policy):
+    """A neighbour may itself wait out round 1 before it sends round 2: a round 2 that opened at once
+    waits until two timeouts after the tick began; one that opened late, a full timeout after that."""
+    t = 0.5  # not 1: a timeout multiplied and one divided would give the same deadlines
+    for heard_at, deadline in ((10.0, 10.0 + 2 * t), (10.0 + 1.5 * t, 10.0 + 2.5 * t)):
+        a, b = core(policy, 0, t), core(policy, 1, t)
+        b_round1 = comms(b.on_sensing(sensing(1, 0), 10.0))[:1]
+        a.on_sensing(sensing(0, 0), 10.0)
+        assert [m.round for m in comms(a.on_comms(b_round1, heard_at))] == [2]
+        assert a.next_deadline() == deadline
+        assert a.on_timer(deadline - 0.01) == []
+        (act,) = actions(a.on_timer(deadline))
+        assert act.skipped == 1
 
 
 def test_a_tick_without_messages_equals_a_lone_agent(policy):
