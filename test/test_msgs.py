@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -79,7 +80,8 @@ def test_episode_round_trip():
 
 
 def test_ready_round_trip():
-    for r in (values.Ready(3, -1, False, 1234), values.Ready(0, 12, True, 1, key=0x7FFFFFFF)):
+    net = {"fingerprint": 0x7FFFFFFF, "message_dim": 256, "rounds": 2}
+    for r in (values.Ready(3, -1, False, 1234, **net), values.Ready(0, 12, True, 1, key=0x7FFFFFFF, **net)):
         assert codecs.decode_ready(codecs.encode_ready(r), num_agents=4) == r
 
 
@@ -194,13 +196,15 @@ def test_episode_ready_status_map_result_errors():
     off = codecs.encode_episode(info)
     off.data = [4, 0]
     assert _err(codecs.decode_episode, off).field == "goals"
-    ready = codecs.encode_ready(values.Ready(1, 0, True))
-    ready.data = [0, 2, 0, 0]
+    ready = codecs.encode_ready(values.Ready(1, 0, True, message_dim=256, rounds=2))
+    ready.data = [0, 2, 0, 0, 0, 256, 2]
     assert _err(codecs.decode_ready, ready).field == "fields"
-    ready.data = [0, 1, 0, -5]  # a key is a 31-bit checksum
+    ready.data = [0, 1, 0, -5, 0, 256, 2]  # a key is a 31-bit checksum
     assert _err(codecs.decode_ready, ready).field == "fields"
-    ready.data = [0, 1, 0]  # the 3-field readiness of before episode keys
-    assert "expected 4 values" in str(_err(codecs.decode_ready, ready))
+    ready.data = [0, 1, 0, 5, 0, 0, 2]  # no network sends empty messages
+    assert _err(codecs.decode_ready, ready).field == "message_dim/rounds"
+    ready.data = [0, 1, 0, 0]  # the 4-field readiness of before network fingerprints
+    assert "expected 7 values" in str(_err(codecs.decode_ready, ready))
     assert _err(codecs.decode_ready, codecs.encode_ready(values.Ready(9, 0, True)), num_agents=4).field == "agent"
     status = codecs.encode_status(values.Status(0, 0, 1, 0, 9, np.zeros((1, 2))))
     assert _err(codecs.decode_status, status).field == "state"
@@ -238,7 +242,7 @@ def test_echo_formats_messages_readably():
 
 
 def _bundle(senders=(1, 4), dim=8) -> values.InboxBundle:
-    vectors = np.arange(len(senders) * dim, dtype=np.float32).reshape(len(senders), dim) / 3
+    vectors = np.arange(len(senders) * dim, dtype=np.float32).reshape(len(senders), dim) / (3 * len(senders) * dim)
     return values.InboxBundle(3, 17, 2, list(senders), vectors)
 
 
@@ -327,3 +331,23 @@ def test_unreadable_bytes_are_message_errors():
     bad_label = bytearray(raw)
     bad_label[12] = 0xFF  # inside the first label: not UTF-8
     assert _err(cdr.parse_multiarray, bytes(bad_label), np.float32).field == "encoding"
+
+
+def test_bounds_a_receiver_checks():
+    """Finite but impossible values: a message value no GRU state takes, counters beyond one tick, a shared goal."""
+    vec = np.zeros(8, np.float32)
+    vec[3] = 3e38
+    comm = codecs.encode_comm(values.CommMessage(0, 1, 1, 2, vec))
+    assert "magnitude 3e+38" in str(_err(codecs.decode_comm, comm, dim=8))
+    vec[3] = 1.0  # a GRU state's extreme is fine
+    assert codecs.decode_comm(codecs.encode_comm(values.CommMessage(0, 1, 1, 2, vec)), dim=8).vector[3] == 1.0
+    bounds = {"agent": 1, "num_agents": 4, "rounds": 2}
+    ok = values.ActionMessage(0, 1, 1, 2, skipped=6, received=7, malformed=values.MAX_REPORTED_MALFORMED)
+    assert codecs.decode_action(codecs.encode_action(ok), **bounds) == ok
+    for lie in ({"skipped": 7}, {"received": 8}, {"malformed": values.MAX_REPORTED_MALFORMED + 1}):
+        bad = dataclasses.replace(ok, **lie)
+        assert _err(codecs.decode_action, codecs.encode_action(bad), **bounds).field == "report"
+    shared = codecs.encode_episode(values.EpisodeInfo(0, 10, 1, (4, 4), np.array([[1, 1], [1, 1]])))
+    assert "share a goal" in str(_err(codecs.decode_episode, shared))
+    huge = codecs.encode_episode(values.EpisodeInfo(0, 10, 1, (5000, 4), np.array([[1, 1]])))
+    assert _err(codecs.decode_episode, huge).field == "map_rows/map_cols"

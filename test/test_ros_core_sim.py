@@ -58,7 +58,7 @@ class MemoryBus:
         self.emit_world(self.world.start(self.now))
         self.now += join_delay
         for a in self.agents:
-            self.world.on_ready(values.Ready(a.agent_id, -1, True), self.now)
+            self.world.on_ready(ready_of(a, episode=-1), self.now)
         for _ in range(max_events):
             if self.world.done:
                 return
@@ -275,9 +275,15 @@ def test_a_gone_world_ends_the_episode_and_a_new_announcement_wins(policy):
     assert agent.tick is None and agent.counters["episodes"] == 3
 
 
-def ready_of(agent: AgentCore) -> values.Ready:
-    """What the agent node publishes for this core."""
-    return values.Ready(agent.agent_id, agent.ready_episode, True, key=agent.ready_key)
+def ready_of(agent: AgentCore, episode: int | None = None) -> values.Ready:
+    """What the agent node publishes for this core (`episode` -1: ready for none yet)."""
+    net = agent.policy.config
+    if episode == -1:
+        ready = values.Ready(agent.agent_id, -1, True)
+    else:
+        ready = values.Ready(agent.agent_id, agent.ready_episode, True, key=agent.ready_key)
+    ready.fingerprint, ready.message_dim, ready.rounds = net.fingerprint(), net.hidden_dim, net.comm_rounds
+    return ready
 
 
 def test_readiness_for_another_announcement_under_the_same_id_does_not_start_it(policy):
@@ -344,3 +350,25 @@ def test_agents_start_over_with_a_world_that_restarted_the_same_episode(policy):
         kept.append(out.actions)
         world.step(out.actions)
     assert not np.array_equal(np.array(kept), ref.actions), "the hidden state does not matter here: test nothing"
+
+
+def test_the_world_takes_the_most_common_network_and_refuses_another_until_it_matches():
+    """The join's fingerprint check in the core alone: agents 0 and 1 run one network, agent 2 another."""
+    world = WorldCore(_instances(3, count=1), WorldConfig(random_seed=0, max_steps=5))
+    world.start(0.0)
+
+    def ready(agent: int, dim: int) -> values.Ready:
+        return values.Ready(agent, 0, True, key=world.key, fingerprint=dim, message_dim=dim, rounds=2)
+
+    for i in (2, 0):  # the odd one first: the majority still decides
+        world.on_ready(ready(i, 128 if i == 2 else 256), 0.1)
+    out = world.on_ready(ready(1, 256), 0.2)
+    assert world.refused == {2: (128, 128, 2)} and world.state == values.STATE_RUNNING
+    assert any(k == "log" and text.startswith("REFUSED agent 2: its network") for k, text, *_ in out)
+    assert sorted(o[1] for o in out if o[0] == "sensing") == [0, 1]  # nothing for the refused agent
+    stale = world.relay.counters.stale
+    world.on_comm(values.CommMessage(0, 0, 1, 2, np.zeros(256, np.float32)), 0.3)  # a refused sender's
+    world.on_comm(values.CommMessage(0, 0, 1, 0, np.zeros(128, np.float32)), 0.3)  # a wrong length
+    assert world.relay.counters.stale == stale + 2
+    world.on_ready(ready(2, 256), 0.4)  # restarted with the others' network
+    assert world.refused == {}
