@@ -107,10 +107,10 @@ def test_kill_one_agent_mid_episode_then_restart(tmp_path):
         victim = launch.agents["agent_1"]
         os.kill(victim.pid, signal.SIGKILL)
         victim.wait(timeout=10)
-        # Restarted with the same command: it must learn episode and tick from its next sensing. (The same
-        # network too: one of another architecture, such as the shipped model among these, is refused.)
+        # Restarted with the same command: it must learn episode and tick from its next sensing. (On the same
+        # network too, the shipped model: one of another architecture is refused.)
         cmd = [PY, "-m", "dhc_ros.agent.node", "--ros-args", "-p", "agent_id:=1", "-p", "msg_timeout:=1.0"]
-        launch.agents["agent_1_restarted"] = launch._spawn([*cmd, "-p", f"checkpoint:={UNTRAINED}"], "agent_1b")
+        launch.agents["agent_1_restarted"] = launch._spawn(cmd, "agent_1b")
         assert launch.wait(timeout=200) == 0
     finally:
         launch.stop()
