@@ -48,14 +48,16 @@ def test_two_simulations_share_a_domain_without_seeing_each_other(tmp_path, ros_
     import rclpy
 
     runs = {"a": (1, 3), "b": (2, 4)}
-    procs = {ns: _launch(ns, seed, n, tmp_path / f"{ns}.json") for ns, (seed, n) in runs.items()}
+    # 5 ticks/s: the shipped model solves these in 12 and 16 ticks; a must still run when the second launch comes.
+    procs = {ns: _launch(ns, seed, n, tmp_path / f"{ns}.json", 5.0) for ns, (seed, n) in runs.items()}
     node = rclpy.create_node("namespace_probe", context=ros_context)
     seen: set[str] = set()
+    expected = {"/a/dhc/status", "/b/dhc/status", "/a/dhc/agent_2/sensing", "/b/dhc/agent_3/sensing"}
     try:
         end = time.monotonic() + 120
         while time.monotonic() < end and any(p.poll() is None for p in procs.values()):
             seen |= {name for name, _ in node.get_topic_names_and_types()}
-            if {"/a/dhc/status", "/b/dhc/status"} <= seen:
+            if expected <= seen:  # (both statuses alone: a later agent's topic could still be undiscovered)
                 break
             time.sleep(0.2)
         # A second launch of a simulation that runs is refused at once, naming what to change.
@@ -75,7 +77,7 @@ def test_two_simulations_share_a_domain_without_seeing_each_other(tmp_path, ros_
     for ns, p in procs.items():
         assert p.returncode == 0, f"{ns}:\n{outputs[ns]}"
         assert f"ROS_DOMAIN_ID={ros_domain} dhc-echo --namespace /{ns} /{ns}/dhc/status" in outputs[ns]
-    assert {"/a/dhc/status", "/b/dhc/status", "/a/dhc/agent_2/sensing", "/b/dhc/agent_3/sensing"} <= seen, seen
+    assert expected <= seen, seen
     assert not any(name.startswith("/dhc/") for name in seen), sorted(n for n in seen if n.startswith("/dhc/"))
     assert "/a/dhc/agent_3/sensing" not in seen, "simulation a has 3 agents: b's agent 3 must not show up there"
     for ns, (_, n) in runs.items():
@@ -89,8 +91,8 @@ def test_two_simulations_share_a_domain_without_seeing_each_other(tmp_path, ros_
         # would hide a leak.
         inst = load_instances(WorldConfig(random_seed=runs[ns][0], agents=n, size=10))[0]
         np.testing.assert_array_equal(np.array(episode["actions"]), run_episode(load_policy(), inst, 30).actions)
-        seen = exercised([episode], [inst])
-        assert seen["actions"] >= 3 and episode["messages_received_per_agent_tick"] > 1, (seen, episode)
+        acted = exercised([episode], [inst])
+        assert acted["actions"] >= 3 and episode["messages_received_per_agent_tick"] > 1, (acted, episode)
     assert again.returncode == 2, again.stdout + again.stderr
     assert f"another dhc-launch on this host runs the simulation under /a in ROS_DOMAIN_ID={ros_domain}" in (
         again.stderr

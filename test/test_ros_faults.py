@@ -29,17 +29,24 @@ pytestmark = pytest.mark.timeout(240)
 PY = sys.executable
 
 
+def _logged_tick(log_path: str) -> int:
+    """The latest tick the world's progress output shows (-1: none yet)."""
+    latest = -1
+    if os.path.exists(log_path):
+        with open(log_path) as f:
+            for line in f:
+                parts = line.split()
+                if len(parts) > 3 and parts[0] == "episode" and parts[2] == "tick":
+                    latest = max(latest, int(parts[3].split("/")[0]))
+    return latest
+
+
 def _wait_for_tick(log_path: str, tick: int, timeout: float = 120.0) -> None:
     """Until the world's progress output shows a tick >= `tick` (it prints about twice a second)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        if os.path.exists(log_path):
-            with open(log_path) as f:
-                for line in f:
-                    parts = line.split()
-                    is_tick = len(parts) > 3 and parts[0] == "episode" and parts[2] == "tick"
-                    if is_tick and int(parts[3].split("/")[0]) >= tick:
-                        return
+        if _logged_tick(log_path) >= tick:
+            return
         time.sleep(0.2)
     raise AssertionError(f"world never reached tick {tick}; log {log_path}")
 
@@ -107,6 +114,9 @@ def test_kill_one_agent_mid_episode_then_restart(tmp_path):
         victim = launch.agents["agent_1"]
         os.kill(victim.pid, signal.SIGKILL)
         victim.wait(timeout=10)
+        # Ticks go on without it before it comes back (the output lags up to ~2 ticks): its neighbours
+        # must do without its messages, not only the world without its action.
+        _wait_for_tick(str(tmp_path / "world.log"), _logged_tick(str(tmp_path / "world.log")) + 3)
         # Restarted with the same command: it must learn episode and tick from its next sensing. (On the same
         # network too, the shipped model: one of another architecture is refused.)
         cmd = [PY, "-m", "dhc_ros.agent.node", "--ros-args", "-p", "agent_id:=1", "-p", "msg_timeout:=1.0"]
