@@ -16,8 +16,9 @@ Layouts (type: layout.dim header ; body dims -> data):
   -> 2*k*k window cells (channel 0 other agents, 1 obstacles; 0/1), then m rows (id, d_row, d_col).
 - action: Int32MultiArray: episode, tick, agent ; report 5 -> action, neighbour messages skipped,
   messages received, malformed messages received (this tick), escaped (1: an escape draw, not the argmax).
-- episode: Int32MultiArray: episode, max_steps, map_crc32, map_rows, map_cols, seed ; goals n, field 2
-  -> n rows (goal row, goal col). The seed keys the agents' action-selection draws.
+- episode: Int32MultiArray: episode, max_steps, map_crc32, map_rows, map_cols, seed, comm ; goals n, field 2
+  -> n rows (goal row, goal col). The seed keys the agents' action-selection draws; comm is the
+  index of the world's mode in `values.COMM_MODES` (0 relay, 1 direct).
 - ready: Int32MultiArray: agent ; fields 7 -> episode ready for (-1: none), linked (0/1: it sees a
   peer on each of its topics), pid, key (episode_key of that announcement), the network's fingerprint,
   message length and rounds (the world refuses an agent whose messages the others cannot read).
@@ -60,6 +61,7 @@ from dhc_msgs_py.cdr import (
     serialize_multiarray,
 )
 from dhc_msgs_py.values import (
+    COMM_MODES,
     MAX_MAP_SIDE,
     MAX_MESSAGE_DIM,
     MAX_REPORTED_MALFORMED,
@@ -429,6 +431,7 @@ def encode_episode(info: EpisodeInfo, sign: Signer | None = None) -> Int32MultiA
             ("map_rows", info.map_shape[0]),
             ("map_cols", info.map_shape[1]),
             ("seed", info.seed),
+            ("comm", COMM_MODES.index(info.comm)),
         ]
     ) + body_triples([("goals", len(goals)), ("field", 2)])
     msg = Int32MultiArray()
@@ -439,9 +442,11 @@ def encode_episode(info: EpisodeInfo, sign: Signer | None = None) -> Int32MultiA
 
 def decode_episode(msg: Int32MultiArray) -> EpisodeInfo:
     kind = "episode"
-    (episode, max_steps, crc, rows, cols, seed), (n, f) = _read_layout(
-        kind, msg, ("episode", "max_steps", "map_crc32", "map_rows", "map_cols", "seed"), ("goals", "field")
+    (episode, max_steps, crc, rows, cols, seed, comm), (n, f) = _read_layout(
+        kind, msg, ("episode", "max_steps", "map_crc32", "map_rows", "map_cols", "seed", "comm"), ("goals", "field")
     )
+    if comm >= len(COMM_MODES):
+        raise MessageError(kind, "comm", f"is {comm}, expected one of 0..{len(COMM_MODES) - 1} ({COMM_MODES})")
     if f != 2 or n < 1:
         raise MessageError(kind, "goals", f"shape ({n}, {f}), expected (n >= 1, 2)")
     if not (1 <= rows <= MAX_MAP_SIDE and 1 <= cols <= MAX_MAP_SIDE):
@@ -456,7 +461,7 @@ def decode_episode(msg: Int32MultiArray) -> EpisodeInfo:
         raise MessageError(kind, "goals", f"a goal is off the {rows}x{cols} map")
     if len(np.unique(goals[:, 0] * cols + goals[:, 1])) != n:
         raise MessageError(kind, "goals", "two agents share a goal")
-    return EpisodeInfo(episode, max_steps, crc, (rows, cols), goals, seed)
+    return EpisodeInfo(episode, max_steps, crc, (rows, cols), goals, seed, COMM_MODES[comm])
 
 
 # --------------------------------------------------------------------------- readiness
