@@ -24,4 +24,6 @@ dhc_world:
     comm: relay            # relay | direct (agents subscribe to each other; the agents' comm must match)
     progress: true
     seed: 0                # run seed, announced with each episode: keys the agents' action-selection draws
+    lifelong: false        # true: an agent on its goal gets its next one (in its sensing); throughput to max_steps
+    goal_seed: 0           # lifelong: seed of the agents' goal generators
     key_file: ""           # shared key file: every message signed (HMAC-SHA256), unsigned ones dropped; same file for the agents

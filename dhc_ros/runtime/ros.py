@@ -22,6 +22,8 @@ from sim_world.instances import Instance, save_npz
 from sim_world.node.results import read_results
 from sim_world.node.world_core import WorldConfig
 
+TRACE_KEYS = ("positions", "actions", "goals")  # an episode's trace in the world's result file
+
 
 class RosRuntimeError(RuntimeError):
     """The ROS run did not complete; the message says where its logs are."""
@@ -63,6 +65,7 @@ def evaluate(  # noqa: PLR0913
     seed: int = 0,
     action_selection: str = "",
     backend: str = "auto",
+    goal_seed: int | None = None,
     key_file: str = "",
     comm: str = "relay",
 ) -> list[EpisodeResult]:
@@ -77,6 +80,7 @@ def evaluate(  # noqa: PLR0913
     `comm` is the world's and the agents' comm mode (relay | direct).
     `seed` and `action_selection` set the world's run seed and override the agents' selection;
     episodes are numbered from 0 within each group, as `dhc-eval` numbers the instances of a set.
+    `goal_seed` (None: one-shot) runs every episode lifelong with that goal seed.
     `key_file`: sign every message with this shared key (`dhc_msgs_py.auth`).
     """
     if not instances:
@@ -106,6 +110,8 @@ def evaluate(  # noqa: PLR0913
                 trace=True,
                 progress=False,
                 seed=seed,
+                lifelong=goal_seed is not None,
+                goal_seed=goal_seed or 0,
                 comm=comm,
             )
 
@@ -131,9 +137,7 @@ def evaluate(  # noqa: PLR0913
                 raise RosRuntimeError(f"ROS run of group {g} ended with code {code}; logs in {launch.log_dir}")
             data = read_results(result_path)
             if counters is not None:
-                counters.extend(
-                    {k: v for k, v in ep.items() if k not in ("positions", "actions")} for ep in data["episodes"]
-                )
+                counters.extend({k: v for k, v in ep.items() if k not in TRACE_KEYS} for ep in data["episodes"])
             for k, ep in enumerate(data["episodes"]):
                 n = instances[group[k]].num_agents
                 results[group[k]] = EpisodeResult(
@@ -142,6 +146,8 @@ def evaluate(  # noqa: PLR0913
                     positions=np.asarray(ep["positions"], dtype=np.int64).reshape(-1, n, 2),
                     actions=np.asarray(ep["actions"], dtype=np.int64).reshape(-1, n),
                     escapes=ep["escapes"],
+                    goals=np.asarray(ep["goals"], dtype=np.int64).reshape(-1, n, 2) if "goals" in ep else None,
+                    arrivals=ep.get("arrivals"),
                 )
     missing = [i for i, r in enumerate(results) if r is None]
     if missing:
@@ -151,7 +157,4 @@ def evaluate(  # noqa: PLR0913
 
 def episode_counters(result_path: str) -> list[dict]:
     """The per-episode counters of a world result file (everything but the trace)."""
-    return [
-        {k: v for k, v in ep.items() if k not in ("positions", "actions")}
-        for ep in read_results(result_path)["episodes"]
-    ]
+    return [{k: v for k, v in ep.items() if k not in TRACE_KEYS} for ep in read_results(result_path)["episodes"]]

@@ -4,10 +4,16 @@
              [--limit K] [--max-steps 256] [--workers W] [--json OUT] [--trace OUT.npz]
              [--actions IN.npz] [--runtime centralized|ros] [--plot OUT.png]
     dhc-eval --map M.map --scen S1.scen [S2.scen ...] [--agents N]   # MovingAI: one instance per scenario
+    dhc-eval --lifelong --goal-seed S ...                             # lifelong MAPF: throughput
 
 Each instance starts from a fresh (zero) hidden state. Failures count as the step limit,
-as in the paper. `--actions` replays recorded `actions_{i}` through the world instead of a
-policy (no checkpoint needed), to debug a recorded run or cross-check the world.
+as in the paper. `--lifelong`: an agent on its goal gets its next goal at once (POGEMA's
+on_target='restart', goals drawn by generators seeded from --goal-seed, the same for every
+instance), each episode runs to the step limit, and the table gives the throughput (goals
+reached by all agents per tick), per agent and the goals each agent reached.
+
+`--actions` replays recorded `actions_{i}` through the world instead of a policy (no checkpoint
+needed), to debug a recorded run or cross-check the world.
 
 A mistake on the command line (a missing or damaged file, a bad value) is one line on stderr,
 exit code 2. `--runtime ros` runs in a ROS domain of its own unless ROS_DOMAIN_ID is set.
@@ -46,18 +52,18 @@ def _init_worker(checkpoint: str, selection: str | None, backend: str) -> None:
     _worker_policy.selection = _worker_policy.selection.with_mode(selection)
 
 
-def _run_one(args: tuple[Instance, int, int, int]):
+def _run_one(args: tuple[Instance, int, int, int, int | None]):
     from dhc_ros.runtime.centralized import run_episode
 
-    instance, max_steps, seed, episode = args
-    return run_episode(_worker_policy, instance, max_steps, seed, episode)
+    instance, max_steps, seed, episode, goal_seed = args
+    return run_episode(_worker_policy, instance, max_steps, seed, episode, goal_seed)
 
 
-def _replay_one(args: tuple[Instance, np.ndarray, int]):
+def _replay_one(args: tuple[Instance, np.ndarray, int, int | None]):
     from dhc_ros.runtime.centralized import replay_episode
 
-    instance, actions, max_steps = args
-    return replay_episode(instance, actions, max_steps)
+    instance, actions, max_steps, goal_seed = args
+    return replay_episode(instance, actions, max_steps, goal_seed)
 
 
 def _progress(total: int, label: str):
@@ -70,19 +76,22 @@ def _progress(total: int, label: str):
 
 
 # Many parameters on purpose: the instance set, its limits and the policy, as the CLI gathers them.
-def run_centralized(instances, max_steps, workers, label, *, policy=None, seed=0, recorded=None):  # noqa: PLR0913
+def run_centralized(instances, max_steps, workers, label, *, policy=None, seed=0, recorded=None, goal_seed=None):  # noqa: PLR0913
     """Results in instance order, run in `workers` processes (1 = in this process).
 
     `policy` is (checkpoint value, action-selection override); instance k is episode k of the run,
-    as the ROS world numbers it, so `seed` gives both runtimes the same draws."""
+    as the ROS world numbers it, so `seed` gives both runtimes the same draws. `goal_seed`, one
+    per instance (None: one-shot), makes every episode lifelong."""
+    goal_seeds = goal_seed if goal_seed is not None else [None] * len(instances)
     if recorded is not None:
         fn, jobs, init = (
             _replay_one,
-            [(inst, acts, max_steps) for inst, acts in zip(instances, recorded, strict=True)],
+            [(*job, max_steps, g) for *job, g in zip(instances, recorded, goal_seeds, strict=True)],
             None,
         )
     else:
-        fn, jobs, init = _run_one, [(inst, max_steps, seed, k) for k, inst in enumerate(instances)], policy
+        jobs = [(inst, max_steps, seed, k, g) for k, (inst, g) in enumerate(zip(instances, goal_seeds, strict=True))]
+        fn, init = _run_one, policy
     bar = _progress(len(jobs), label)
     results = []
     try:
@@ -131,6 +140,47 @@ def load_recorded_actions(path: str, instances: list[Instance]) -> list[np.ndarr
     return out
 
 
+def summarize_lifelong(path: str, instances: list[Instance], results, max_steps: int, extra: dict) -> dict:
+    """A lifelong set: throughput (goals reached by all agents per tick) per instance and on average,
+    per agent, and the goals each agent reached (mean over instances)."""
+    agents = instances[0].num_agents
+    arrivals = np.array([r.arrivals for r in results], dtype=np.float64)  # (instances, n)
+    throughput = float(np.mean([r.throughput for r in results]))
+    return {
+        "set": os.path.basename(path),
+        "agents": agents,
+        "map_size": list(instances[0].grid.shape),
+        "max_steps": max_steps,
+        "lifelong": True,
+        "instances": [
+            {
+                "index": i,
+                "throughput": float(r.throughput),
+                "arrivals": list(r.arrivals),
+                "steps": int(r.steps),
+                "escapes": r.escapes,
+            }
+            for i, r in enumerate(results)
+        ],
+        "avg_throughput": throughput,
+        "throughput_per_agent": throughput / agents,
+        "goals_per_agent": arrivals.mean(axis=0).tolist(),
+        **extra,
+    }
+
+
+def format_lifelong_table(summaries: list[dict]) -> str:
+    head = "| set | agents | instances | throughput | per agent | goals per agent: min / mean / max |"
+    rows = [head, "|---|---:|---:|---:|---:|---|"]
+    for s in summaries:
+        g = s["goals_per_agent"]
+        rows.append(
+            f"| {s['set']} | {s['agents']} | {len(s['instances'])} | {s['avg_throughput']:.3f} | "
+            f"{s['throughput_per_agent']:.4f} | {min(g):.2f} / {float(np.mean(g)):.2f} / {max(g):.2f} |"
+        )
+    return "\n".join(rows)
+
+
 def summarize(path: str, instances: list[Instance], results, max_steps: int, extra: dict) -> dict:
     from dhc_ros.tools.paper import paper_dhc
 
@@ -171,6 +221,8 @@ def write_trace(path: str, results, offset: int = 0) -> None:
     for i, r in enumerate(results):
         arrays[f"positions_{offset + i}"] = r.positions.astype(np.int32)
         arrays[f"actions_{offset + i}"] = r.actions.astype(np.int8)
+        if r.goals is not None:
+            arrays[f"goals_{offset + i}"] = r.goals.astype(np.int32)
         if r.escapes is not None:
             arrays[f"escapes_{offset + i}"] = np.asarray(r.escapes, dtype=np.int32)
     np.savez_compressed(path, **arrays)
@@ -193,6 +245,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0, help="run seed of the action-selection draws (default 0)")
     p.add_argument(
+        "--lifelong",
+        action="store_true",
+        help="lifelong MAPF: an agent on its goal gets its next one; measures throughput to the step limit",
+    )
+    p.add_argument(
+        "--goal-seed",
+        type=int,
+        default=0,
+        metavar="S",
+        help="with --lifelong: seed of the agents' goal generators, the same for every instance (default 0)",
+    )
+    p.add_argument(
         "--backend",
         choices=BACKENDS,
         default=AUTO,
@@ -205,12 +269,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--agents", type=int, metavar="N", help="with --map: the first N agents of each scenario (default: all)"
     )
+    p.add_argument(
+        "--pogema-maps",
+        metavar="MAPS.yaml",
+        help="POGEMA text maps (name: rows), agents placed as POGEMA 1.4 places them (with --agents)",
+    )
+    p.add_argument("--map-names", nargs="+", metavar="NAME", help="with --pogema-maps: these maps (default: all)")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        metavar="K",
+        help="with --pogema-maps: place each map with the POGEMA seeds S..S+K-1, S = --goal-seed (default 1)",
+    )
     p.add_argument("--limit", type=int, metavar="K", help="only the first K instances of each set (K >= 1)")
     p.add_argument("--max-steps", type=int, default=STEP_LIMIT, help=f"step limit per instance (default {STEP_LIMIT})")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel processes (default: cores)")
     p.add_argument("--json", metavar="OUT", help="write per-instance results and the summary as JSON")
     p.add_argument(
-        "--trace", metavar="OUT.npz", help="write positions_{i} (T+1,n,2) and actions_{i} (T,n) per instance"
+        "--trace",
+        metavar="OUT.npz",
+        help="write positions_{i} (T+1,n,2) and actions_{i} (T,n) per instance (--lifelong: goals_{i} (T+1,n,2))",
     )
     p.add_argument(
         "--plot", metavar="OUT.png", help="plot success rate and average step vs agents, with paper DHC and lower bound"
@@ -259,13 +338,29 @@ def check_args(args: argparse.Namespace) -> None:
         (not 0 <= args.seed < 2**32, f"--seed must be in 0..2^32-1, got {args.seed}"),
         (args.limit is not None and args.limit < 1, f"--limit must be >= 1, got {args.limit}"),
         (args.workers < 1, f"--workers must be >= 1, got {args.workers}"),
-        (not args.instances and not args.map, "give --instances SET.npz ... or --map FILE.map --scen FILE.scen ..."),
-        (bool(args.instances) and bool(args.map), "give either --instances or --map/--scen, not both"),
+        (
+            sum(map(bool, (args.instances, args.map or args.scen, args.pogema_maps))) != 1,
+            "give one of --instances SET.npz ..., --map FILE.map --scen FILE.scen ..., --pogema-maps MAPS.yaml",
+        ),
         (bool(args.map) != bool(args.scen), "a MovingAI set needs both --map and --scen"),
-        (args.agents is not None and not args.map, "--agents goes with --map/--scen (a .npz set says how many)"),
+        (
+            args.agents is not None and not (args.map or args.pogema_maps),
+            "--agents goes with --map/--scen or --pogema-maps (a .npz set says how many)",
+        ),
+        (bool(args.pogema_maps) and args.agents is None, "--pogema-maps needs --agents N"),
+        (args.seeds < 1, f"--seeds must be >= 1, got {args.seeds}"),
+        (
+            (args.map_names is not None or args.seeds != 1) and not args.pogema_maps,
+            "--map-names and --seeds go with --pogema-maps",
+        ),
         (args.agents is not None and args.agents < 1, f"--agents must be >= 1, got {args.agents}"),
         (bool(args.actions) and len(args.instances) > 1, "--actions replays one set at a time"),
         (args.runtime == "ros" and bool(args.actions), "--actions replays through the world alone; use centralized"),
+        (not 0 <= args.goal_seed < 2**32, f"--goal-seed must be in 0..2^32-1, got {args.goal_seed}"),
+        (
+            args.lifelong and bool(args.plot),
+            "--plot draws the one-shot figures (success, average step); not --lifelong",
+        ),
         (args.runtime != "ros" and args.comm != COMM_MODES[0], f"--comm {args.comm} goes with --runtime ros"),
         (bool(args.key_file) and args.runtime != "ros", "--key-file signs ROS messages; it goes with --runtime ros"),
     ]
@@ -281,18 +376,48 @@ def check_args(args: argparse.Namespace) -> None:
             raise UsageExit(f"dhc-eval: --key-file: {exc}") from None
 
 
-def load_sets(args: argparse.Namespace) -> list[tuple[str, list[Instance]]]:
-    """`(label, instances)` per set: each .npz, or the MovingAI scenarios of --map as one set."""
+def load_sets(args: argparse.Namespace) -> list[tuple[str, list[Instance], list[int]]]:
+    """`(label, instances, goal seeds)` per set: each .npz, the MovingAI scenarios of --map as one
+    set, or the maps of --pogema-maps, each placed with every seed of --seeds (as POGEMA places
+    them), as one set. An instance's goal seed is --goal-seed, or its POGEMA seed."""
     try:
         if args.map:
             insts = [load_movingai(args.map, scen, args.agents) for scen in args.scen]
             if len({i.num_agents for i in insts}) > 1:
                 counts = ", ".join(f"{s}: {i.num_agents}" for s, i in zip(args.scen, insts, strict=True))
                 raise UsageExit(f"dhc-eval: the scenarios differ in agent count ({counts}); give --agents N")
-            return [(args.map, insts[: args.limit] if args.limit else insts)]
-        return [(path, load_npz(path, args.limit)) for path in args.instances]
+            insts = insts[: args.limit] if args.limit else insts
+            return [(args.map, insts, [args.goal_seed] * len(insts))]
+        if args.pogema_maps:
+            return [load_pogema_set(args)]
+        sets = [(path, load_npz(path, args.limit)) for path in args.instances]
+        return [(path, insts, [args.goal_seed] * len(insts)) for path, insts in sets]
     except InstanceError as exc:
         raise UsageExit(f"dhc-eval: {exc}") from None
+
+
+def load_pogema_set(args: argparse.Namespace) -> tuple[str, list[Instance], list[int]]:
+    from sim_world.pogema_maps import load_pogema_maps
+
+    maps = load_pogema_maps(args.pogema_maps)
+    names = args.map_names or list(maps)
+    unknown = [n for n in names if n not in maps]
+    if unknown:
+        raise UsageExit(f"dhc-eval: --map-names {unknown} not in {args.pogema_maps} (it has {len(maps)} maps)")
+    seeds = [args.goal_seed + k for k in range(args.seeds)]
+    pairs = [(name, s) for name in names for s in seeds][: args.limit]
+    insts = [maps[name].instance(args.agents, s) for name, s in pairs]
+    label = f"{os.path.basename(args.pogema_maps)}, {args.agents} agents"
+    return label, insts, [s for _, s in pairs]
+
+
+def ros_goal_seed(goal_seeds: list[int] | None) -> int | None:
+    """The one goal seed a ROS world takes for all its episodes (None: one-shot)."""
+    if goal_seeds is None:
+        return None
+    if len(set(goal_seeds)) > 1:
+        raise UsageExit("dhc-eval: --runtime ros runs one goal seed for every instance; give --seeds 1")
+    return goal_seeds[0]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -306,7 +431,8 @@ def main(argv: list[str] | None = None) -> int:
         setup_ros_env(fresh_domain=True)  # a run nobody watches: a free domain of its own unless one is set
 
     summaries, all_results = [], []
-    for path, instances in sets:
+    for path, instances, goal_seeds in sets:
+        goal_seed = goal_seeds if args.lifelong else None
         recorded = load_recorded_actions(args.actions, instances) if args.actions else None
         label = os.path.basename(path)
         t0 = time.perf_counter()
@@ -321,6 +447,7 @@ def main(argv: list[str] | None = None) -> int:
                 seed=args.seed,
                 action_selection=args.action_selection or "",
                 backend=args.backend,
+                goal_seed=ros_goal_seed(goal_seed),
                 comm=args.comm,
                 key_file=args.key_file,
             )
@@ -333,6 +460,7 @@ def main(argv: list[str] | None = None) -> int:
                 policy=(checkpoint, args.action_selection, args.backend),
                 seed=args.seed,
                 recorded=recorded,
+                goal_seed=goal_seed,
             )
         source = args.actions or describe(checkpoint)
         extra = {"runtime": args.runtime, "policy": source, "wall_s": round(time.perf_counter() - t0, 3)}
@@ -340,10 +468,14 @@ def main(argv: list[str] | None = None) -> int:
             extra["comm"] = args.comm
         if selection is not None:
             extra |= {"action_selection": selection.to_dict(), "seed": args.seed, "backend": args.backend}
-        summaries.append(summarize(path, instances, results, args.max_steps, extra))
+        if args.lifelong:
+            extra["goal_seed"] = goal_seeds[0] if len(set(goal_seeds)) == 1 else goal_seeds
+            summaries.append(summarize_lifelong(path, instances, results, args.max_steps, extra))
+        else:
+            summaries.append(summarize(path, instances, results, args.max_steps, extra))
         all_results.append(results)
 
-    print(format_table(summaries))
+    print(format_lifelong_table(summaries) if args.lifelong else format_table(summaries))
     if args.plot:
         from dhc_ros.tools.eval_plot import plot_summaries
 
@@ -355,7 +487,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.trace:
         if len(all_results) > 1:
             base, ext = os.path.splitext(args.trace)
-            for (path, _), results in zip(sets, all_results, strict=True):
+            for (path, _, _), results in zip(sets, all_results, strict=True):
                 write_trace(f"{base}_{os.path.splitext(os.path.basename(path))[0]}{ext}", results)
         else:
             write_trace(args.trace, all_results[0])
