@@ -78,6 +78,27 @@ def test_an_agent_that_speaks_again_keeps_the_episode_going():
     assert res["end"] == END_STEP_LIMIT and res["steps"] == 4 and res["rejoins"] == [1, 0]
 
 
+def test_an_agent_refused_for_its_network_counts_as_no_live_agent():
+    """The last live agent comes back with another network: refused, so nobody is left to wait for."""
+    config = WorldConfig(random_seed=0, max_steps=200, action_timeout=10.0, no_agent_timeout=5.0)
+    world = WorldCore(_instances(2), config)
+    world.start(0.0)
+
+    def ready(agent: int, dim: int) -> values.Ready:
+        return values.Ready(agent, 0, True, key=world.key, fingerprint=dim, message_dim=dim, rounds=2)
+
+    world.on_ready(ready(0, 256), 0.0)
+    world.on_ready(ready(1, 256), 0.0)
+    world.on_action(values.ActionMessage(0, 0, 1, 0), 1.0)  # agent 0 is silent from the start
+    world.poll(10.0)  # agent 0 lost; agent 1 acted and is live
+    assert world.lost == [True, False] and world.world.tick == 1
+    world.on_ready(ready(1, 128), 11.0)  # agent 1 restarted on a network of another size
+    assert world.refused == {1: (128, 128, 2)} and not world.results
+    world.poll(16.5)
+    (res,) = world.results
+    assert (res["end"], res["success"], res["refused"]) == (END_NO_AGENT, False, [1])
+
+
 def test_no_agent_ready_at_the_join_timeout_counts_as_no_live_agent():
     config = WorldConfig(random_seed=0, join_timeout=5.0, action_timeout=1.0, no_agent_timeout=2.5)
     world = WorldCore(_instances(2), config)

@@ -291,7 +291,7 @@ class WorldCore:
                 )
             if self.network is None and self.state != STATE_JOINING:
                 self.network = _network(r)  # nobody was ready for the first tick: the first to come sets it
-            out += self._check_network(r.agent)
+            out += self._check_network(r.agent, now)
         return out + self.poll(now)
 
     def on_malformed(self, topic: str, sender: int | None = None, auth: bool = False) -> None:
@@ -356,13 +356,13 @@ class WorldCore:
         if self.state == STATE_JOINING:
             waiting = [i for i in range(self.num_agents) if not self.lost[i] and not self._is_ready(i)]
             if not waiting:
-                return self._settle_network() + self._begin_tick(now)
+                return self._settle_network(now) + self._begin_tick(now)
             if now - self._phase_start >= self.config.join_timeout:
                 for i in waiting:
                     self._mark_lost(i, now)
                 self._stats.absent_at_start = waiting
                 note = ("log", f"episode {self.episode}: agents {waiting} not ready, starting without them")
-                return [note, *self._settle_network(), *self._begin_tick(now)]
+                return [note, *self._settle_network(now), *self._begin_tick(now)]
             return []
         if self.state == STATE_RUNNING:
             since = self._all_lost_since
@@ -394,7 +394,7 @@ class WorldCore:
         r = self.ready.get(i)
         return r is not None and r.episode == self.episode and r.key == self.key and r.linked and self.linked(i)
 
-    def _settle_network(self) -> list:
+    def _settle_network(self, now: float) -> list:
         """Before the first tick: the most common network among the ready agents (a tie: the one of the
         lowest id) becomes the run's; agents with another are refused."""
         if self.network is None:
@@ -402,9 +402,9 @@ class WorldCore:
             if not ready:
                 return []
             self.network = collections.Counter(ready).most_common(1)[0][0]
-        return [line for i in sorted(self.ready) for line in self._check_network(i)]
+        return [line for i in sorted(self.ready) for line in self._check_network(i, now)]
 
-    def _check_network(self, i: int) -> list:
+    def _check_network(self, i: int, now: float) -> list:
         if self.network is None:
             return []
         net = _network(self.ready[i])
@@ -414,7 +414,8 @@ class WorldCore:
         if self.refused.get(i) == net:
             return []  # said already
         self.refused[i] = net
-        self.lost[i] = True  # nobody waits for it; it gets no sensing, its actions and messages are dropped
+        self._mark_lost(i, now)  # nobody waits for it (and a team of refused agents is no live agent); it gets
+        # no sensing, its actions and messages are dropped
         return [
             (
                 "log",
