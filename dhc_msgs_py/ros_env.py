@@ -56,6 +56,7 @@ CLAIMABLE = range(1, 102)
 LOCK_DIR = "/tmp/dhc_ros_domains"
 PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 RMW_ENV = "RMW_IMPLEMENTATION"
+STATIC_PEERS_ENV = "ROS_STATIC_PEERS"
 PEERS_PREFIX = "fastdds_localhost_v3_"  # + domain + ".xml", in LOCK_DIR
 # RTPS's port mapping (spec 9.6.1.1, Fast DDS's defaults): discovery unicast port of participant p
 # in domain d = PORT_BASE + DOMAIN_GAIN * d + UNICAST_OFFSET + PARTICIPANT_GAIN * p.
@@ -117,8 +118,14 @@ def setup_ros_env(fresh_domain: bool = False, env: dict | None = None, participa
 
 def _set_localhost_peers(env: dict) -> None:
     """Point Fast DDS at the profile listing every participant id of the domain as an initial peer
-    (module docstring), for a LOCALHOST run on Fast DDS; a profile of the user's own is left alone."""
+    (module docstring), for a LOCALHOST run on Fast DDS; a profile of the user's own is left alone.
+    So are runs with ROS_STATIC_PEERS: those peers are other hosts, and the profile's loopback-only
+    locators would hide this participant from them (seen: no agent of a three-namespace run joined)."""
     if env.get(RANGE_ENV, "").upper() != "LOCALHOST" or env.get(RMW_ENV, "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
+        return
+    if env.get(STATIC_PEERS_ENV, "").strip():
+        if os.path.basename(env.get(PROFILES_ENV, "")).startswith(PEERS_PREFIX):
+            del env[PROFILES_ENV]  # inherited from a parent that had no static peers
         return
     current = env.get(PROFILES_ENV, "")
     if current and not os.path.basename(current).startswith(PEERS_PREFIX):

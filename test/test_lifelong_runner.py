@@ -5,11 +5,10 @@ work, and the table and JSON give throughput instead of the one-shot columns."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from test_eval_cli import dhc_eval
 
 from dhc_ros.policy.action_selection import ESCAPE, GREEDY, TeamSelector
 from dhc_ros.policy.loader import load_policy
@@ -72,19 +71,6 @@ def test_replay_reproduces_a_lifelong_run_with_either_selection(shipped, mode, m
     # Arrivals are exactly the ticks an agent ended on the goal it had as the tick began.
     reached = (run.positions[1:] == run.goals[:-1]).all(axis=2).sum(axis=0)
     assert reached.tolist() == run.arrivals
-
-
-def dhc_eval(*args, check=True):
-    proc = subprocess.run(
-        [sys.executable, "-m", "dhc_ros.tools.eval", *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(f"dhc-eval failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
-    return proc
 
 
 def test_dhc_eval_lifelong_table_json_trace_and_replay(tmp_path):

@@ -46,6 +46,15 @@ def test_the_profile_follows_the_domain_and_leaves_other_setups_alone(tmp_path):
     assert ros_env.PARTICIPANT_IDS == 120
 
 
+def test_static_peers_on_other_hosts_keep_fast_dds_defaults():
+    """LOCALHOST plus ROS_STATIC_PEERS reaches other hosts: the loopback-only profile would hide this
+    participant from them, so it is not set, and a profile inherited from a launching parent is dropped."""
+    peers = {"ROS_DOMAIN_ID": "17", "ROS_STATIC_PEERS": "10.203.0.2;10.203.0.3"}
+    assert PROFILES_ENV not in setup_ros_env(env=dict(peers))
+    inherited = setup_ros_env(env={"ROS_DOMAIN_ID": "17"})[PROFILES_ENV]
+    assert PROFILES_ENV not in setup_ros_env(env={**peers, PROFILES_ENV: inherited})
+
+
 def test_participants_past_one_domains_ports_may_take_the_next_domains_which_their_launch_claims():
     # Fast DDS's default of 100 port tries left the 102nd process of a domain without a discovery port.
     builtin = _profile(setup_ros_env(env={"ROS_DOMAIN_ID": "17"})).find("p:participant/p:rtps/p:builtin", NS)
