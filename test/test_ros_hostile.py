@@ -174,7 +174,9 @@ def test_without_a_key_spoofs_are_believed_but_counted(tmp_path, ros_context, re
     assert state["episode_sent"]
     assert ep["steps"] >= 1 and ep["refused"] == []
     assert ep["duplicate_actions"][3] + ep["late_actions"][3] > 0
-    assert sum(ep["foreign_ready"]) >= 1, ep["foreign_ready"]
+    # The world hears the spoof itself and announces its own episode again at once, so the agents'
+    # readiness for the spoof may or may not reach it before they are back.
+    assert ep["foreign_announcements"] >= 1, ep
     assert not np.array_equal(np.array(ep["actions"]), reference.actions)
 
 
@@ -207,7 +209,9 @@ def test_with_the_key_spoofs_and_replays_are_refused_and_counted(tmp_path, ros_c
     assert ep["auth_rejected"][topics.action(3)] > 0
     assert state["replays"] > 0
     assert ep["late_actions"][3] + ep["duplicate_actions"][3] > 0
-    assert all(c >= 2 for c in ep["agent_malformed"]), ep["agent_malformed"]  # both fake announcements, everyone
+    # Every agent dropped the fake announcements: both, unless a busy agent's depth-1 latched queue held
+    # only the later one when its callback ran (KEEP_LAST overwrites are not counted, see the README).
+    assert all(c >= 1 for c in ep["agent_malformed"]) and sum(ep["agent_malformed"]) > 4, ep["agent_malformed"]
     assert sum(ep["foreign_ready"]) == 0 and sum(ep["action_timeouts"]) == 0
 
 

@@ -216,6 +216,10 @@ class EpisodeStats:
         self.escapes = [0] * n  # actions that were escape draws (the agent reports them)
         # readiness for an announcement this world never made (a spoof followed, or a second world)
         self.foreign_ready = [0] * n
+        # announcements of another run the world heard on /dhc/episode (a spoof, or a second world): the
+        # direct sign, since the world answers with its own at once and the agents' readiness for the
+        # other may then never reach it
+        self.foreign_announcements = 0
         self.first_tick: float | None = None  # when tick 0 began (every agent ready, or the join timeout)
         self.absent_at_start: list[int] = []
         self.malformed: dict[str, int] = {}  # topic -> malformed messages the world dropped
@@ -293,6 +297,9 @@ class WorldCore:
                 self.network = _network(r)  # nobody was ready for the first tick: the first to come sets it
             out += self._check_network(r.agent, now)
         return out + self.poll(now)
+
+    def on_foreign_announcement(self) -> None:
+        self._stats.foreign_announcements += 1
 
     def on_malformed(self, topic: str, sender: int | None = None, auth: bool = False) -> None:
         """A message the world dropped: `auth` for one without a valid tag."""
@@ -572,6 +579,7 @@ class WorldCore:
             "malformed_senders": dict(sorted(st.malformed_senders.items())),
             "auth_rejected": dict(sorted(st.auth_rejected.items())),
             "foreign_ready": st.foreign_ready,
+            "foreign_announcements": st.foreign_announcements,
             "refused": sorted(self.refused),
             "relay": relay,
             "messages_received_per_agent_tick": round(sum(st.received) / reports, 3) if reports else None,
@@ -609,6 +617,7 @@ def totals(results: list[dict]) -> dict:
         "foreign_ready",
     ):
         out[key] = int(sum(sum(r[key]) for r in results))
+    out["foreign_announcements"] = sum(r["foreign_announcements"] for r in results)
     for key in ("malformed", "auth_rejected"):
         per_topic: dict[str, int] = {}
         for r in results:

@@ -238,6 +238,7 @@ class WorldNode(Node):
                 f"under {where}; stop it, or give this one another namespace (-r __ns:=/NAME) or ROS_DOMAIN_ID"
             )
             return
+        self.core.on_foreign_announcement()
         if info.run not in self._rivals:  # a world that started with this one, or a forged announcement
             self._rivals.add(info.run)
             self.get_logger().error(
