@@ -38,6 +38,10 @@ class Intake:
 
         return callback
 
+    def subscribe(self, msg_type, topic: str, handler: Callable[[object], None], qos_profile, **kwargs):
+        """The node's subscription to `topic` with `handler` guarded under that same topic name."""
+        return self.node.create_subscription(msg_type, topic, self.guard(topic, handler), qos_profile, **kwargs)
+
     def drop(self, topic: str, msg, err: Exception) -> None:
         sender = err.sender if isinstance(err, MessageError) else None
         if sender is None:

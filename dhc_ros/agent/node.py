@@ -90,10 +90,10 @@ class PeerFeed:
         self.owner = owner  # the node the subscription belongs to, until no agent listens
         self.listeners: list[AgentNode] = []
         self.recent: collections.deque = collections.deque(maxlen=2)
-        self.subscription = owner.create_subscription(
+        self.subscription = owner.intake.subscribe(
             Float32MultiArray,
             topics.comm(sender),
-            owner.intake.guard(topics.comm(sender), partial(owner._on_peer_comm, sender)),
+            partial(owner._on_peer_comm, sender),
             qos.COMM_DIRECT,
             event_callbacks=QUIET_SUB,
             raw=owner.raw,
@@ -143,22 +143,18 @@ class AgentNode(Node):
         self.pub_ready = self.create_publisher(Int32MultiArray, topics.READY, qos.LATCHED)
         # Every callback guarded: a message it cannot use is counted (reported with the next action) and dropped.
         self.intake = Intake(self, lambda _topic, _sender, _err: self.core.count_malformed())
-        guard = self.intake.guard
+        subscribe = self.intake.subscribe
         # Everyone's readiness, for another process claiming this id (latched: one already running answers).
-        self.sub_ready = self.create_subscription(
-            Int32MultiArray, topics.READY, guard(topics.READY, self._on_other_ready), qos.LATCHED_MANY_WRITERS
-        )
+        self.sub_ready = subscribe(Int32MultiArray, topics.READY, self._on_other_ready, qos.LATCHED_MANY_WRITERS)
         self._claim_until = time.monotonic() + qos.CLAIM_S
         self._acted = False  # has published an action: a process of this id that comes later must refuse
         self._twins: set[int] = set()
-        self.sub_map = self.create_subscription(OccupancyGrid, topics.MAP, guard(topics.MAP, self._on_map), qos.LATCHED)
-        self.sub_episode = self.create_subscription(
-            Int32MultiArray, topics.EPISODE, guard(topics.EPISODE, self._on_episode), qos.LATCHED
-        )
-        self.sub_sensing = self.create_subscription(
+        self.sub_map = subscribe(OccupancyGrid, topics.MAP, self._on_map, qos.LATCHED)
+        self.sub_episode = subscribe(Int32MultiArray, topics.EPISODE, self._on_episode, qos.LATCHED)
+        self.sub_sensing = subscribe(
             Int32MultiArray,
             topics.sensing(i),
-            guard(topics.sensing(i), self._on_sensing),
+            self._on_sensing,
             qos.TICK,
             event_callbacks=QUIET_SUB,
             raw=self.raw,
@@ -168,10 +164,10 @@ class AgentNode(Node):
         self.sub_inbox = (
             None
             if self.direct
-            else self.create_subscription(
+            else subscribe(
                 Float32MultiArray,
                 topics.inbox(i),
-                guard(topics.inbox(i), self._on_inbox),
+                self._on_inbox,
                 qos.INBOX,
                 event_callbacks=QUIET_SUB,
                 raw=self.raw,
@@ -335,10 +331,7 @@ class AgentNode(Node):
         The agents hosted in one process share one subscription per sender (`PeerFeed`)."""
         now = time.monotonic()
         for j in [j for j in self.followed if j not in sensed]:
-            self.followed.discard(j)
-            feed = _feeds.get(self._feed_key(j))
-            if feed is not None:
-                feed.leave(self)
+            self._unfollow(j)
         for j in sensed:
             key = self._feed_key(j)
             feed = _feeds.get(key)
@@ -347,6 +340,12 @@ class AgentNode(Node):
             if self not in feed.listeners:
                 self.followed.add(j)
                 self._publish(self.core.on_comms(feed.join(self), now))
+
+    def _unfollow(self, j: int) -> None:
+        self.followed.discard(j)
+        feed = _feeds.get(self._feed_key(j))
+        if feed is not None:
+            feed.leave(self)
 
     def _feed_key(self, j: int) -> tuple:
         return (id(self.context), self.get_namespace(), j)
@@ -373,10 +372,7 @@ class AgentNode(Node):
 
     def destroy_node(self) -> None:
         for j in list(self.followed):
-            feed = _feeds.get(self._feed_key(j))
-            if feed is not None:
-                feed.leave(self)
-        self.followed.clear()
+            self._unfollow(j)
         for key in [k for k, feed in _feeds.items() if feed.owner is self]:
             del _feeds[key]  # its subscription goes with this node; a listener left makes a new one
         super().destroy_node()

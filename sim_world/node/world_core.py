@@ -421,8 +421,9 @@ class WorldCore:
         if self.refused.get(i) == net:
             return []  # said already
         self.refused[i] = net
-        self._mark_lost(i, now)  # nobody waits for it (and a team of refused agents is no live agent); it gets
-        # no sensing, its actions and messages are dropped
+        # Nobody waits for it, and a team of refused agents has no live agent; it gets no sensing, and
+        # its actions and messages are dropped.
+        self._mark_lost(i, now)
         return [
             (
                 "log",

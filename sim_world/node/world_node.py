@@ -100,10 +100,10 @@ class WorldNode(Node):
         # Every callback guarded: a message it cannot use is counted per topic and sender, and dropped.
         self.intake = Intake(self, self._on_drop)
         self.sub_action = [
-            self.create_subscription(
+            self.intake.subscribe(
                 Int32MultiArray,
                 topics.action(i),
-                self.intake.guard(topics.action(i), partial(self._on_action, i)),
+                partial(self._on_action, i),
                 qos.TICK,
                 event_callbacks=QUIET_SUB,
                 raw=self.raw,
@@ -111,23 +111,19 @@ class WorldNode(Node):
             for i in range(n)
         ]
         self.sub_comm = [
-            self.create_subscription(
+            self.intake.subscribe(
                 Float32MultiArray,
                 topics.comm(i),
-                self.intake.guard(topics.comm(i), partial(self._on_comm, i)),
+                partial(self._on_comm, i),
                 qos.TICK,
                 event_callbacks=QUIET_SUB,
                 raw=self.raw,
             )
             for i in range(n if relaying else 0)
         ]
-        self.sub_ready = self.create_subscription(
-            Int32MultiArray, topics.READY, self.intake.guard(topics.READY, self._on_ready), qos.LATCHED_MANY_WRITERS
-        )
+        self.sub_ready = self.intake.subscribe(Int32MultiArray, topics.READY, self._on_ready, qos.LATCHED_MANY_WRITERS)
         # Other worlds' announcements: latched, so a world already running answers at discovery.
-        self.sub_episode = self.create_subscription(
-            Int32MultiArray, topics.EPISODE, self.intake.guard(topics.EPISODE, self._on_episode), qos.LATCHED
-        )
+        self.sub_episode = self.intake.subscribe(Int32MultiArray, topics.EPISODE, self._on_episode, qos.LATCHED)
         self.refused = ""  # why this world must not run (another holds its place, ...): main() exits 2
         self._rivals: set[int] = set()
         self._reannounced = 0.0  # at most once a second: two live worlds would answer each other forever
