@@ -24,9 +24,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 # Seconds a world or an agent listens on a latched topic before it takes its place (a world
 # announces, an agent says it is ready): another world's announcement, or another process's
-# readiness under the same agent id, reaches a newcomer within this after discovery (on one
-# host, well under a second; across hosts discovery takes about as long).
-CLAIM_S = 1.5
+# readiness under the same agent id, must reach a newcomer within this. On a quiet host 1.5 s was
+# too short (a second world started beside the first in 3 of 3 runs: discovery with the unicast
+# peer list, then the writer's heartbeat to a late reader); 4 s held.
+CLAIM_S = 4.0
 
 LATCHED = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
