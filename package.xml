@@ -19,6 +19,7 @@
   <exec_depend>rmw_fastrtps_cpp</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-threadpoolctl</exec_depend>
+  <exec_depend>python3-onnxruntime-pip</exec_depend>         <!-- pip: onnxruntime (the agents' backend) -->
   <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
@@ -34,6 +35,7 @@
   <test_depend>python3-pytest-timeout</test_depend>
   <test_depend>python3-hypothesis</test_depend>
   <test_depend>python3-rosbags-pip</test_depend>             <!-- pip: rosbags -->
+  <test_depend>python3-onnx-pip</test_depend>                <!-- pip: onnx -->
 
   <export>
     <build_type>ament_python</build_type>

@@ -14,6 +14,7 @@ RUNTIME = [
     "torch==2.13.0",
     "numpy==2.4.6",
     "threadpoolctl==3.8.0",
+    "onnxruntime==1.30.0",
     "ros-jazzy-rclpy==7.1.6",
     "ros-jazzy-common-interfaces==5.3.6",
     "ros-jazzy-rmw-fastrtps-cpp==8.4.3",
@@ -27,7 +28,7 @@ RUNTIME = [
     "mcap==1.6.0",
     "mcap-ros2-support==0.6.0",
 ]
-TEST = ["pytest==9.2.0", "pytest-timeout==2.4.0", "rosbags==0.11.9", "hypothesis==6.173.2"]
+TEST = ["pytest==9.2.0", "pytest-timeout==2.4.0", "rosbags==0.11.9", "hypothesis==6.173.2", "onnx==1.23.1"]
 
 setup(
     name=PACKAGE,

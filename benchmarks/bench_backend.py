@@ -1,13 +1,14 @@
-"""Torch or plain numpy for the agents' inference: per-agent call times and the memory of an agent process.
+"""Torch, ONNX Runtime or plain numpy for the agents' inference: per-agent call times and the memory
+of an agent process.
 
-For the shipped model (models/dhc_default.pt) and a random paper-size network, both backends in
-the same run on the same inputs, one thread each:
+For the shipped model (models/dhc_default.pt) and a random paper-size network, the three backends
+in the same run on the same inputs, one thread each:
 - per-agent `encode`, one `comm_round` with 2 neighbours, `q_values`, and a whole tick (encode,
   the rounds with 2 neighbours, Q); median of `--calls` calls, the backends interleaved call by call
-  so that load from other processes falls on both alike; the outputs are checked to agree first;
+  so that load from other processes falls on all alike; the outputs are checked to agree first;
 - in a fresh subprocess per backend and network: RSS, PSS and private memory (/proc/self/smaps_rollup)
-  of a process that loads the policy (torch: the checkpoint; numpy: its exported .npz) and runs one
-  tick, whether torch was imported, and the wall time of the whole process.
+  of a process that loads the policy (torch: the checkpoint; onnx and numpy: its exported .npz) and
+  runs one tick, whether torch was imported, and the wall time of the whole process.
 Prints the command line, the machine and markdown tables.
 
     .venv/bin/python benchmarks/bench_backend.py [--calls 300]
@@ -42,9 +43,9 @@ AGENT_PROCESS = textwrap.dedent(
         torch.set_num_threads(1)
         from dhc_ros.policy.loader import load_policy
         policy = load_policy(path)
-    elif backend == "numpy":
-        from dhc_ros.policy.numpy_net import load_npz
-        policy = load_npz(path)
+    elif backend in ("onnx", "numpy"):
+        from dhc_ros.policy.loader import load_policy
+        policy = load_policy(path, backend=backend)
     else:  # the floor: the interpreter, numpy and the world's sensing, no policy
         import sim_world.sensing
         policy = None
@@ -104,10 +105,12 @@ def make_inputs(policy, seed: int = 0):
     return obs[0], hidden[0], hidden[1:3]
 
 
-def time_calls(torch_policy, numpy_policy, calls: int) -> list[tuple[str, float, float]]:
+def time_calls(torch_policy, others: list, calls: int) -> list[tuple[str, list[float]]]:
+    """(call, [ms of torch, ms of each of `others`]) rows."""
     obs, hidden, nbrs = make_inputs(torch_policy)
     rounds = torch_policy.config.comm_rounds
-    for pol in (torch_policy, numpy_policy):  # agree before timing
+    policies = [torch_policy, *others]
+    for pol in policies:  # agree before timing
         assert np.abs(pol.encode(obs, hidden) - torch_policy.encode(obs, hidden)).max() < 1e-5
 
     def tick(pol):
@@ -120,7 +123,8 @@ def time_calls(torch_policy, numpy_policy, calls: int) -> list[tuple[str, float,
         return run
 
     e = torch_policy.encode(obs, hidden)
-    np.testing.assert_allclose(tick(numpy_policy)(), tick(torch_policy)(), atol=1e-5, rtol=0)
+    for pol in others:
+        np.testing.assert_allclose(tick(pol)(), tick(torch_policy)(), atol=1e-5, rtol=0)
     rows = []
     for label, make in (
         ("encode", lambda p: lambda: p.encode(obs, hidden)),
@@ -128,8 +132,8 @@ def time_calls(torch_policy, numpy_policy, calls: int) -> list[tuple[str, float,
         ("Q head", lambda p: lambda: p.q_values(e)),
         (f"whole tick (encode + {rounds} rounds + Q)", tick),
     ):
-        med = interleaved({"torch": make(torch_policy), "numpy": make(numpy_policy)}, calls)
-        rows.append((label, med["torch"], med["numpy"]))
+        med = interleaved({i: make(p) for i, p in enumerate(policies)}, calls)
+        rows.append((label, [med[i] for i in range(len(policies))]))
     return rows
 
 
@@ -164,12 +168,14 @@ def main() -> int:
     from dhc_ros.policy.inference import DHCPolicy
     from dhc_ros.policy.loader import default_checkpoint, load_policy
     from dhc_ros.policy.numpy_net import NumpyPolicy, write_npz
+    from dhc_ros.policy.onnx_net import OnnxPolicy
     from dhc_ros.tools.export import export_npz
 
     print(f"command: {' '.join([os.path.relpath(sys.executable, ROOT), *sys.argv])}")
     print(
         f"machine: {cpu_model()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start; "
         f"python {platform.python_version()}, numpy {np.__version__}, torch {torch.__version__}, "
+        f"onnxruntime {__import__('onnxruntime').__version__}, "
         f"torch threads {torch.get_num_threads()}, {' '.join(f'{k}={v}' for k, v in THREAD_ENV.items())}"
     )
     with tempfile.TemporaryDirectory() as tmp:
@@ -184,13 +190,15 @@ def main() -> int:
             ("paper-size", paper, paper_npz, "untrained:0"),
         ]
         print(f"\n## per-agent calls, median of {args.calls} (ms, one thread)\n")
-        print("| network | call | torch | numpy | torch / numpy |")
-        print("|---|---|---:|---:|---:|")
+        print("| network | call | torch | onnx | numpy | torch / onnx | torch / numpy |")
+        print("|---|---|---:|---:|---:|---:|---:|")
         for name, ref, _, _ in nets:
             c = ref.config
             label = f"{name} (cnn {c.cnn_channels}, hidden {c.hidden_dim})"
-            for call, t_ms, n_ms in time_calls(ref, NumpyPolicy.from_torch_policy(ref), args.calls):
-                print(f"| {label} | {call} | {t_ms:.3f} | {n_ms:.3f} | {t_ms / n_ms:.2f} |")
+            fast = [OnnxPolicy.from_torch_policy(ref), NumpyPolicy.from_torch_policy(ref)]
+            for call, (t_ms, o_ms, n_ms) in time_calls(ref, fast, args.calls):
+                times = f"{t_ms:.3f} | {o_ms:.3f} | {n_ms:.3f} | {t_ms / o_ms:.2f} | {t_ms / n_ms:.2f}"
+                print(f"| {label} | {call} | {times} |")
         print("\n## one agent process: load the policy, run one tick (fresh subprocess each)\n")
         print("| network | backend | RSS MiB | PSS MiB | private MiB | torch imported | load s | process wall s |")
         print("|---|---|---:|---:|---:|---|---:|---:|")
@@ -200,7 +208,7 @@ def main() -> int:
             f"{private / 1024:.1f} | {torch_loaded} | {loaded:.2f} | {wall:.2f} |"
         )
         for name, _, npz, spec in nets:
-            for backend, path in (("torch", spec), ("numpy", npz)):
+            for backend, path in (("torch", spec), ("onnx", npz), ("numpy", npz)):
                 rss, pss, private, torch_loaded, loaded, wall = agent_process(backend, path)
                 print(
                     f"| {name} | {backend} | {rss / 1024:.1f} | {pss / 1024:.1f} | {private / 1024:.1f} | "

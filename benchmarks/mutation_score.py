@@ -55,7 +55,7 @@ TESTS = [
     "test_runner.py",
     "test_ros_core_sim.py",
     "test_action_selection.py",
-    "test_numpy_backend.py",
+    "test_torch_free_backends.py",
 ]
 
 # module name -> source files, per layout ("old": the tree of commit 462f747).

@@ -34,7 +34,7 @@ def test_checkpoint_parameter_swap(tmp_path, ros_context):
     truncated.write_bytes(good.read_bytes()[:1000])
     n = 3
     # Episode 0 runs its 30 ticks (the shipped model does not solve it), time enough for the swap to land in it.
-    # The agents (numpy backend) import torch to read the .pt while their executor waits: on a busy host that
+    # The agents (onnx backend) import torch to read the .pt while their executor waits: on a busy host that
     # can take longer than the default action timeout, which would make the world move on without them.
     world = WorldConfig(
         random_seed=8,

@@ -48,7 +48,7 @@ from dhc_ros.policy.action_selection import MODES, AgentSelector
 from dhc_ros.policy.loader import AUTO, BACKENDS
 from sim_world.sensing import assemble, heuristic_maps, select_neighbours
 
-if TYPE_CHECKING:  # either backend: torch's DHCPolicy or numpy_net's NumpyPolicy, same per-agent API
+if TYPE_CHECKING:  # any backend: torch's DHCPolicy, OnnxPolicy or NumpyPolicy, the same per-agent API
     from dhc_ros.policy.inference import DHCPolicy
 
 
@@ -73,8 +73,8 @@ class AgentConfig:
     backend: str = dataclasses.field(
         default=AUTO,
         metadata={
-            "help": "auto | torch | numpy: who computes the network (auto: numpy for .npz files and the shipped "
-            "model, so the agent never imports torch; torch for other .pt files)"
+            "help": "auto | torch | onnx | numpy: who computes the network (auto: onnx, ONNX Runtime, for .npz "
+            "files and the shipped model, so the agent never imports torch; torch for other .pt files)"
         },
     )
 

@@ -1,9 +1,10 @@
 """The one policy loader of every runtime, without torch at its top level.
 
 A checkpoint value names the file (either torch format, or a numpy policy `.npz`), '' the shipped
-model, or `untrained[:SEED]` random weights; a backend names who computes: torch, or numpy for an
-agent that must fit on a robot. torch is imported only when a `.pt` file or random weights are
-asked for, so an agent running the numpy backend on an `.npz` never loads it.
+model, or `untrained[:SEED]` random weights; a backend names who computes: torch, or for an agent
+that must fit on a robot ONNX Runtime (`onnx`) or plain numpy, both over an `.npz`'s weights.
+torch is imported only when a `.pt` file or random weights are asked for, so an agent running a
+torch-free backend on an `.npz` never loads it.
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ from dhc_ros.policy.contract import CheckpointError, NetConfig
 
 SHIPPED = "dhc_default.pt"
 SHIPPED_NUMPY = "dhc_default.npz"  # its export for the numpy backend (dhc-export)
-AUTO, TORCH, NUMPY = "auto", "torch", "numpy"
-BACKENDS = (AUTO, TORCH, NUMPY)
+AUTO, TORCH, ONNX, NUMPY = "auto", "torch", "onnx", "numpy"
+BACKENDS = (AUTO, TORCH, ONNX, NUMPY)
 
 # The checkpoint value that asks for a randomly initialised network (`untrained:SEED` for
 # another seed than 0): for tests and benchmarks, never a default.
@@ -46,31 +47,40 @@ def load_policy(spec: str = "", expect: NetConfig | None = None, backend: str = 
     """The one way every runtime gets a policy from a checkpoint value.
 
     `spec` is a checkpoint path (either torch format, or a numpy policy `.npz` from `dhc-export`),
-    '' for the shipped model, or `untrained` / `untrained:SEED`. `backend`: `numpy` computes
-    without torch (a `.pt` is converted in this process, which then holds torch; an `.npz`
-    never imports it), `torch` runs the training framework, `auto` takes numpy for `.npz` files
-    and the shipped model (its export, checked against `dhc_default.pt` where that is present)
-    and torch for other `.pt` files. `expect` refuses a network of another architecture (a running
-    agent's neighbours must understand its messages). Raises `CheckpointError` naming the file."""
+    '' for the shipped model, or `untrained` / `untrained:SEED`. `backend`: `onnx` (ONNX Runtime)
+    and `numpy` compute without torch (a `.pt` is converted in this process, which then holds
+    torch; an `.npz` never imports it), `torch` runs the training framework, `auto` takes onnx for
+    `.npz` files and the shipped model (its export, checked against `dhc_default.pt` where that is
+    present) and torch for other `.pt` files. `expect` refuses a network of another architecture
+    (a running agent's neighbours must understand its messages). Raises `CheckpointError` naming
+    the file."""
     if backend not in BACKENDS:
         raise CheckpointError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if is_untrained(spec):
         policy = _torch_policy(spec, expect)
     elif spec.endswith(".npz") or (not spec and backend != TORCH):
         if backend == TORCH:
-            raise CheckpointError(f"{spec}: a numpy policy file runs on the numpy backend (backend auto or numpy)")
+            raise CheckpointError(f"{spec}: a numpy policy file runs on a torch-free backend (auto, onnx or numpy)")
         from dhc_ros.policy.numpy_net import load_npz
 
         path = spec or shipped_file(SHIPPED_NUMPY)
         source = _shipped_source() if not spec else None
-        return load_npz(path, source=source, expect=expect)
+        return load_npz(path, source=source, expect=expect, policy_class=_torch_free_class(backend))
     else:
         policy = _torch_policy(spec, expect)
+    if backend in (ONNX, NUMPY):
+        return _torch_free_class(backend).from_torch_policy(policy)
+    return policy
+
+
+def _torch_free_class(backend: str):
     if backend == NUMPY:
         from dhc_ros.policy.numpy_net import NumpyPolicy
 
-        return NumpyPolicy.from_torch_policy(policy)
-    return policy
+        return NumpyPolicy
+    from dhc_ros.policy.onnx_net import OnnxPolicy
+
+    return OnnxPolicy
 
 
 def _shipped_source() -> str | None:

@@ -173,7 +173,29 @@ def _conv3x3(x: np.ndarray, w: np.ndarray, b: np.ndarray, pad: bool) -> np.ndarr
     return (cols @ w + b).reshape(n, ho, wo, -1)
 
 
-class NumpyPolicy:
+class FromWeights:
+    """How a torch-free backend is made from checked weights, shared by NumpyPolicy and onnx_net.OnnxPolicy:
+    a subclass's constructor takes `(config: NetConfig, state: checked float32 arrays, metadata)`."""
+
+    config: NetConfig
+
+    @classmethod
+    def from_state(cls, config: Any, state: dict[str, np.ndarray], metadata: dict | None = None):
+        """From a NetConfig-like dict (or object with `to_dict`) and a state_dict of numpy arrays;
+        raises CheckpointError on a bad architecture, bad weights or a malformed action selection."""
+        return _build(config, state, metadata, "state", cls)
+
+    @classmethod
+    def from_torch_policy(cls, policy: Any):
+        """The same network as a `DHCPolicy` (for tests and benchmarks; reads its tensors, imports nothing)."""
+        state = {k: v.detach().cpu().numpy() for k, v in policy.net.state_dict().items()}
+        return cls.from_state(policy.config.to_dict(), state, policy.metadata)
+
+    def initial_hidden(self, num_agents: int) -> np.ndarray:
+        return np.zeros((num_agents, self.config.hidden_dim), dtype=np.float32)
+
+
+class NumpyPolicy(FromWeights):
     """The DHC network in float32 numpy, with the spec's neighbour rule and the checkpoint's action selection."""
 
     backend = "numpy"
@@ -206,21 +228,6 @@ class NumpyPolicy:
         self._w_head = _f32(np.concatenate([state["adv.weight"], state["state.weight"]]).T)  # (D, 5 + 1)
         self._b_head = _f32(np.concatenate([state["adv.bias"], state["state.bias"]]))
         self._scale = np.float32(math.sqrt(c.head_dim))
-
-    @classmethod
-    def from_state(cls, config: Any, state: dict[str, np.ndarray], metadata: dict | None = None) -> NumpyPolicy:
-        """From a NetConfig-like dict (or object with `to_dict`) and a state_dict of numpy arrays;
-        raises CheckpointError on a bad architecture, bad weights or a malformed action selection."""
-        return _build(config, state, metadata, "state")
-
-    @classmethod
-    def from_torch_policy(cls, policy: Any) -> NumpyPolicy:
-        """The same network as a `DHCPolicy` (for tests and benchmarks; reads its tensors, imports nothing)."""
-        state = {k: v.detach().cpu().numpy() for k, v in policy.net.state_dict().items()}
-        return cls.from_state(policy.config.to_dict(), state, policy.metadata)
-
-    def initial_hidden(self, num_agents: int) -> np.ndarray:
-        return np.zeros((num_agents, self.config.hidden_dim), dtype=np.float32)
 
     # ------------------------------------------------------------------ the parts, over leading batch rows
 
@@ -324,7 +331,9 @@ class NumpyPolicy:
         return value + adv - adv.mean(-1, keepdims=True)
 
 
-def _build(config: Any, state: dict, metadata: dict | None, label: str) -> NumpyPolicy:
+def _build(config: Any, state: dict, metadata: dict | None, label: str, policy_class=None):
+    """The checked weights in a `policy_class(config, state, metadata)`: NumpyPolicy, or another
+    backend over the same weights (onnx_net.OnnxPolicy)."""
     try:
         arch = NetConfig.from_dict(config)
     except (TypeError, ValueError) as err:
@@ -333,7 +342,7 @@ def _build(config: Any, state: dict, metadata: dict | None, label: str) -> Numpy
         raise CheckpointError(f"{label}: weights must be a dict of arrays, got {type(state).__name__}")
     weights = check_state(arch, state, label)
     try:
-        return NumpyPolicy(arch, weights, metadata)
+        return (policy_class or NumpyPolicy)(arch, weights, metadata)
     except ValueError as err:  # a malformed `action_selection` in the metadata
         raise CheckpointError(f"{label}: metadata: {err}") from None
 
@@ -405,12 +414,13 @@ def read_npz(path: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
     return meta, arrays
 
 
-def load_npz(path: str | os.PathLike, source: str | os.PathLike | None = None, expect: Any = None) -> NumpyPolicy:
+def load_npz(path: str | os.PathLike, source: str | os.PathLike | None = None, expect: Any = None, policy_class=None):
     """Load and fully check a numpy policy file, without torch.
 
     `source` (optional): the checkpoint the file must have been exported from; its SHA-256 must
     equal the recorded one. `expect` (optional, NetConfig-like): refuse another architecture,
-    e.g. to keep a running agent from switching to a network its neighbours cannot understand."""
+    e.g. to keep a running agent from switching to a network its neighbours cannot understand.
+    `policy_class`: who computes with the weights (default NumpyPolicy; onnx_net.OnnxPolicy)."""
     path = os.fspath(path)
     meta, arrays = read_npz(path)
     if source is not None:
@@ -420,7 +430,7 @@ def load_npz(path: str | os.PathLike, source: str | os.PathLike | None = None, e
             raise CheckpointError(
                 f"{path}: exported from a checkpoint with SHA-256 {recorded}, but {os.fspath(source)} has {actual}"
             )
-    policy = _build(meta["config"], arrays, meta["metadata"], path)
+    policy = _build(meta["config"], arrays, meta["metadata"], path, policy_class)
     if expect is not None:
         want = NetConfig.from_dict(expect)
         if want != policy.config:

@@ -260,8 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--backend",
         choices=BACKENDS,
         default=AUTO,
-        help="who computes the network: numpy for the shipped model and .npz files, torch for .pt (auto), "
-        "or one of them for every file; --runtime ros gives the agents the same",
+        help="who computes the network: onnx (ONNX Runtime) for the shipped model and .npz files, torch for "
+        ".pt (auto), or one of torch, onnx, numpy for every file; --runtime ros gives the agents the same",
     )
     p.add_argument("--instances", nargs="+", default=[], metavar="FILE.npz", help="test set(s) in the .npz layout")
     p.add_argument("--map", metavar="FILE.map", help="a MovingAI map (with --scen)")

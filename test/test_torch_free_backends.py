@@ -1,6 +1,7 @@
-"""The numpy backend (dhc_ros.policy.numpy_net) equals the torch one: call by call to float32
-rounding, action for action over whole per-agent episodes; its file format round-trips and refuses
-broken files by name; and an agent process running it never imports torch."""
+"""The torch-free backends, ONNX Runtime (dhc_ros.policy.onnx_net) and numpy (numpy_net), equal the
+torch one: call by call to float32 rounding, action for action over whole per-agent episodes; the
+ONNX graphs they build are valid ONNX; the weights file round-trips and refuses broken files by
+name; and an agent process running either never imports torch."""
 
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ from dhc_ros.policy.numpy_net import (
     source_sha256,
     state_shapes,
 )
+from dhc_ros.policy.onnx_net import OnnxPolicy, encode_graph, head_graph, round_graph
 from dhc_ros.tools.export import export_npz
 from sim_world.instances import random_instance
 from sim_world.sensing import select_neighbours, sensed_agents
@@ -41,13 +43,19 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
+TORCH_FREE = {"onnx": OnnxPolicy, "numpy": NumpyPolicy}
+
+
 @pytest.fixture(scope="module")
-def pairs():
-    """{name: (torch policy, numpy policy over the same weights)} for the shipped model and a random paper-size net."""
-    out = {}
-    for name, policy in (("shipped", load_policy("", backend="torch")), ("paper", DHCPolicy.untrained(seed=3))):
-        out[name] = (policy, NumpyPolicy.from_torch_policy(policy))
-    return out
+def refs():
+    """The torch policies: the shipped model and a random paper-size net."""
+    return {"shipped": load_policy("", backend="torch"), "paper": DHCPolicy.untrained(seed=3)}
+
+
+@pytest.fixture(scope="module", params=sorted(TORCH_FREE))
+def pairs(request, refs):
+    """{name: (torch policy, a torch-free policy over the same weights)}, once per torch-free backend."""
+    return {name: (ref, TORCH_FREE[request.param].from_torch_policy(ref)) for name, ref in refs.items()}
 
 
 @pytest.fixture(scope="module")
@@ -161,6 +169,27 @@ def test_many_agent_calls_equal_the_per_agent_ones(pairs, name):
         np.testing.assert_array_equal(policy.comm_round_many(owns[:2], [owns[:0], owns[:0]]), owns[:2])
 
 
+@pytest.mark.parametrize("config", [NetConfig(cnn_channels=64), SMALL_CONFIG], ids=["shipped-size", "small"])
+def test_the_onnx_graphs_are_valid_onnx(config):
+    """onnx_net writes its graphs' protobuf itself: the onnx package must read them back as a valid
+    model (its checker with shape inference), every weight once as an initializer of its shape."""
+    onnx = pytest.importorskip("onnx")
+    state = {k: v.numpy() for k, v in DHCNet(config).state_dict().items()}
+    weights = {k: v.shape for k, v in state.items()}
+    seen = {}
+    graphs = ((encode_graph, ["obs", "hidden"]), (round_graph, ["own", "keys", "allowed", "has"]), (head_graph, ["e"]))
+    for build, inputs in graphs:
+        model = onnx.load_from_string(build(config, state))
+        onnx.checker.check_model(model, full_check=True)
+        assert [i.name for i in model.graph.input] == inputs
+        assert model.opset_import[0].version == 17 and model.ir_version == 9
+        for init in model.graph.initializer:
+            seen[tuple(init.dims)] = seen.get(tuple(init.dims), 0) + 1
+    # every weight array of the state appears (the attention's W_Q/W_K/W_V are transposed for MatMul)
+    for key, shape in weights.items():
+        assert seen.get(tuple(shape), 0) + seen.get(tuple(shape[::-1]), 0) > 0, key
+
+
 # --------------------------------------------------------------------------- whole episodes, per agent
 
 
@@ -210,13 +239,13 @@ def test_episodes_act_identically(pairs, capsys, record_property, case):
     record_property("max_abs_dq", dq)
     with capsys.disabled():
         print(
-            f"\n[numpy backend] {name} {agents} agents seed {seed}: {ticks} ticks identical, "
+            f"\n[{fast.backend} backend] {name} {agents} agents seed {seed}: {ticks} ticks identical, "
             f"max |dQ| {dq:.2e}, smallest top-2 gap {gap:.2e}"
         )
 
 
-def test_agent_core_runs_the_numpy_backend(pairs):
-    # The agent core, unchanged, over the in-memory bus of test_ros_core_sim with the numpy policy,
+def test_agent_core_runs_a_torch_free_backend(pairs):
+    # The agent core, unchanged, over the in-memory bus of test_ros_core_sim with a torch-free policy,
     # equals the centralized runner with the torch one (crowded: capped neighbours, collisions, escapes).
     from test_ros_core_sim import MemoryBus
 
@@ -228,7 +257,7 @@ def test_agent_core_runs_the_numpy_backend(pairs):
     selection = SelectionConfig(mode="escape", probability=0.5)  # greedy is the episodes test above
     ref = DHCPolicy(pairs["shipped"][0].net, pairs["shipped"][0].metadata)
     ref.selection = selection
-    fast = NumpyPolicy.from_torch_policy(ref)
+    fast = type(pairs["shipped"][1]).from_torch_policy(ref)
     fast.selection = selection
     rng = np.random.default_rng(5)
     instances = [random_instance(rng, 9, 10, 0.2, f"t{i}") for i in range(2)]
@@ -252,12 +281,15 @@ def test_export_load_round_trip(exported):
     ref = load_policy("", backend="torch")
     loaded = load_npz(path, source=default_checkpoint(), expect=ref.config.to_dict())
     direct = NumpyPolicy.from_torch_policy(ref)
+    on_onnx = load_npz(path, source=default_checkpoint(), policy_class=OnnxPolicy)
+    assert isinstance(on_onnx, OnnxPolicy) and on_onnx.metadata == ref.metadata
     assert loaded.config.to_dict() == ref.config.to_dict()
     assert loaded.metadata == ref.metadata and loaded.selection == ref.selection
     rng = np.random.default_rng(0)
     obs, hidden = random_inputs(rng, ref.config)
     e = loaded.encode(obs, hidden)
     np.testing.assert_array_equal(e, direct.encode(obs, hidden))  # the same float32 weights, bit for bit
+    np.testing.assert_array_equal(on_onnx.encode(obs, hidden), OnnxPolicy.from_torch_policy(ref).encode(obs, hidden))
     np.testing.assert_allclose(loaded.q_values(e), ref.q_values(ref.encode(obs, hidden)), atol=ATOL, rtol=0)
     with np.load(path, allow_pickle=False) as z:
         header = json.loads(str(z[META_KEY]))
@@ -356,12 +388,13 @@ AGENT_SCRIPT = textwrap.dedent(
     """
     import json, sys
     import numpy as np
-    from dhc_ros.policy.numpy_net import load_npz
+    from dhc_ros.policy.loader import load_policy
     from sim_world.instances import random_instance
     from sim_world.sensing import select_neighbours, sensed_agents
     from sim_world.world import World
 
-    policy = load_npz(sys.argv[1], source=sys.argv[2])
+    policy = load_policy(sys.argv[1], backend=sys.argv[2])
+    assert policy.backend == sys.argv[2]
     c = policy.config
     world = World(random_instance(5, 10, 6, 0.2))
     obs = world.observe(c.fov_radius)
@@ -373,16 +406,17 @@ AGENT_SCRIPT = textwrap.dedent(
         msgs = [policy.comm_round(msgs[i], np.stack([msgs[j] for j in n]).reshape(-1, c.hidden_dim))
                 for i, n in enumerate(nbrs)]
     q = [policy.q_values(m).tolist() for m in msgs]
-    print(json.dumps({"torch": "torch" in sys.modules, "q": q}))
+    print(json.dumps({"torch": "torch" in sys.modules, "onnx": "onnx" in sys.modules, "q": q}))
     """
 )
 
 
-def test_agent_process_never_imports_torch(exported):
+@pytest.mark.parametrize("backend", sorted(TORCH_FREE))
+def test_agent_process_never_imports_torch(exported, backend):
     path, _ = exported
     env = {**os.environ, "PYTHONPATH": ROOT, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
     done = subprocess.run(
-        [sys.executable, "-c", AGENT_SCRIPT, path, default_checkpoint()],
+        [sys.executable, "-c", AGENT_SCRIPT, path, backend],
         capture_output=True,
         text=True,
         env=env,
@@ -392,7 +426,8 @@ def test_agent_process_never_imports_torch(exported):
     )
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout.strip().splitlines()[-1])
-    assert result["torch"] is False, "the numpy backend pulled torch into the agent process"
+    assert result["torch"] is False, f"the {backend} backend pulled torch into the agent process"
+    assert result["onnx"] is False, "the onnx package (graph checks only) was imported by an agent"
     ref = load_policy("", backend="torch")
     world = World(random_instance(5, 10, 6, 0.2))
     out = ref.step(world.observe(ref.config.fov_radius), world.positions, ref.initial_hidden(world.num_agents))
@@ -400,7 +435,8 @@ def test_agent_process_never_imports_torch(exported):
 
 
 def test_a_real_agent_node_on_the_shipped_model_runs_without_torch():
-    """`dhc-agent` as users start it: the default checkpoint, backend auto -> the numpy export, no torch mapped."""
+    """`dhc-agent` as users start it: the default checkpoint, backend auto -> onnx over the shipped
+    model's export, no torch mapped."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "dhc_ros.agent.node", "--ros-args", "-p", "agent_id:=0"],
         stdout=subprocess.PIPE,
@@ -417,7 +453,7 @@ def test_a_real_agent_node_on_the_shipped_model_runs_without_torch():
             if "agent 0 up" in line:
                 break
         assert lines and "agent 0 up" in lines[-1], "".join(lines)
-        assert "numpy backend" in lines[-1], lines[-1]
+        assert "onnx backend" in lines[-1], lines[-1]
         with open(f"/proc/{proc.pid}/maps") as f:
             mapped = f.read()
         assert "libtorch" not in mapped and "torch/_C" not in mapped, "torch is loaded in the agent process"
