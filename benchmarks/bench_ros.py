@@ -75,7 +75,7 @@ PHASES = ("world", "sensing", "encode", "round1", "round2", "action")
 MIB = 2**20
 # Memory one agent process needs (torch + the network + rclpy), for the check before a run.
 AGENT_PROCESS_MIB = 200  # torch backend: PSS measured ~180 MiB (RSS ~290: torch's libraries are shared)
-NUMPY_AGENT_PROCESS_MIB = 80  # numpy backend: no torch in the process
+TORCH_FREE_AGENT_PROCESS_MIB = 80  # onnx and numpy backends: no torch in the process
 MODES = {"processes": False, "single": True}
 SNAPSHOT_EVERY = 0.1  # s between CPU snapshots (each reads /proc of every process of the run)
 
@@ -592,7 +592,7 @@ def load_text() -> str:
 
 
 def memory_needed(n: int, single: bool, backend: str) -> int:
-    per_process = AGENT_PROCESS_MIB if backend == "torch" else NUMPY_AGENT_PROCESS_MIB
+    per_process = AGENT_PROCESS_MIB if backend == "torch" else TORCH_FREE_AGENT_PROCESS_MIB
     return (1024 + (20 * n if single else per_process * n)) * MIB
 
 
@@ -605,7 +605,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--big", action="store_true", help="also 128 agents on a random 80x80 map (if memory allows)")
     p.add_argument("--modes", choices=["both", *MODES], default="both", help="hosting modes to run")
     p.add_argument(
-        "--backends", nargs="+", choices=["torch", "numpy"], default=["torch", "numpy"], help="agents' backends to run"
+        "--backends",
+        nargs="+",
+        choices=["torch", "onnx", "numpy"],
+        default=["torch", "onnx", "numpy"],
+        help="agents' backends to run",
     )
     p.add_argument(
         "--comm",

@@ -247,7 +247,7 @@ def test_results_survive_every_end_of_the_launch(tmp_path, how, code):
     cmd = [*LAUNCH, "--random-seed", "1", "--agents", "3", "--size", "10", "--count", "200", "--max-steps", "6"]
     cmd += ["--tick-rate", "4", "--result-path", result, "--log-dir", str(tmp_path / "logs")]
     if how == "--timeout":
-        cmd += ["--timeout", "60"]
+        cmd += ["--timeout", "30"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         _wait_for(lambda: _episodes(result) >= 1, "a finished episode")
@@ -304,9 +304,10 @@ def test_world_and_agent_exit_with_128_plus_the_signal(tmp_path, sig):
 
 
 def test_a_second_world_and_a_second_agent_of_one_id_are_refused(tmp_path):
-    # Long enough (75 s at 4 ticks/s) for both newcomers to start and refuse on a busy host.
+    # Short episodes, 200 of them (about 1.5 s each): the run lasts as long as the newcomers need
+    # to start and refuse on a busy host, and is then stopped; the episodes it finished are checked.
     world = WorldConfig(
-        random_seed=4, agents=3, size=10, max_steps=300, tick_rate=4.0, result_path=str(tmp_path / "r.jsonl")
+        random_seed=4, agents=3, size=10, count=200, max_steps=6, tick_rate=4.0, result_path=str(tmp_path / "r.jsonl")
     )
     launch = Launch(world, UNTRAINED, single_process=False, log_dir=str(tmp_path), echo=False)
     newcomers = {}
@@ -326,22 +327,24 @@ def test_a_second_world_and_a_second_agent_of_one_id_are_refused(tmp_path):
             cmd = [PY, "-m", module, "--ros-args", *(arg for p in ros_params for arg in ("-p", p))]
             newcomers[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         outs = {name: p.communicate(timeout=150) for name, p in newcomers.items()}
-        assert launch.world.poll() is None, "precondition: the first world was still running"
-        assert launch.wait(timeout=250) == 0
+        assert launch.world.poll() is None, "the first world was still running"
+        then = _episodes(world.result_path)
+        _wait_for(lambda: _episodes(world.result_path) > then, "an episode after the refusals")
     finally:
         launch.stop()
         for p in newcomers.values():
             if p.poll() is None:
                 p.kill()
     assert newcomers["world"].returncode == 2, outs["world"]
-    assert f"another world (run {run_id}, episode 0, 3 agents) already runs under /" in outs["world"][1]
+    assert re.search(rf"another world \(run {run_id}, episode \d+, 3 agents\) already runs under /", outs["world"][1])
     assert newcomers["agent"].returncode == 2, outs["agent"]
     holder = launch.agents["agent_1"].pid
     assert f"another process (pid {holder}) already runs agent 1" in outs["agent"][1]
-    (ep,) = read_results(world.result_path)["episodes"]  # the refused world left the file it was given alone
-    assert ep["run"] == run_id and ep["end"] in (END_SOLVED, END_STEP_LIMIT)
-    assert sum(ep["duplicate_actions"]) == sum(ep["action_timeouts"]) == sum(ep["late_actions"]) == 0
-    assert ep["absent_at_start"] == [] and sum(ep["rejoins"]) == 0
+    episodes = read_results(world.result_path)["episodes"]  # the refused world left the file it was given alone
+    for ep in episodes:  # and the run beside it went on undisturbed
+        assert ep["run"] == run_id and ep["end"] in (END_SOLVED, END_STEP_LIMIT)
+        assert sum(ep["duplicate_actions"]) == sum(ep["action_timeouts"]) == sum(ep["late_actions"]) == 0
+        assert ep["absent_at_start"] == [] and sum(ep["rejoins"]) == 0
 
 
 def test_an_instance_solved_at_start_counts_zero_steps_under_ros_and_dhc_eval(tmp_path):
