@@ -4,8 +4,11 @@ of an agent process.
 For the shipped model (models/dhc_default.pt) and a random paper-size network, the three backends
 in the same run on the same inputs, one thread each:
 - per-agent `encode`, one `comm_round` with 2 neighbours, `q_values`, and a whole tick (encode,
-  the rounds with 2 neighbours, Q); median of `--calls` calls, the backends interleaved call by call
-  so that load from other processes falls on all alike; the outputs are checked to agree first;
+  the rounds with 2 neighbours, Q); median of `--calls` calls, the backends taking turns so that
+  load from other processes falls on all alike; the outputs are checked to agree first. Two ways:
+  warm, a backend's calls in blocks of `--block` (the first of each block not counted), as on a
+  robot where one agent has the core to itself; and cold, call by call, each call after the other
+  backends' have pushed its weights out of the caches, as when many agent processes share a core;
 - in a fresh subprocess per backend and network: RSS, PSS and private memory (/proc/self/smaps_rollup)
   of a process that loads the policy (torch: the checkpoint; onnx and numpy: its exported .npz) and
   runs one tick, whether torch was imported, and the wall time of the whole process.
@@ -80,16 +83,20 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def interleaved(fns: dict, calls: int) -> dict[str, float]:
-    """Median ms per call of each function, the functions called in turn."""
+def interleaved(fns: dict, calls: int, block: int = 1) -> dict[str, float]:
+    """Median ms per call of each function, the functions taking turns with `block` calls each;
+    with block > 1 the first call of each turn warms the caches and is not counted."""
     times: dict[str, list[float]] = {k: [] for k in fns}
     for fn in fns.values():  # warm up
         fn()
-    for _ in range(calls):
+    skip = 1 if block > 1 else 0
+    for _ in range(-(-calls // (block - skip))):
         for name, fn in fns.items():
-            t = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t)
+            for i in range(block):
+                t = time.perf_counter()
+                fn()
+                if i >= skip:
+                    times[name].append(time.perf_counter() - t)
     return {k: 1e3 * statistics.median(v) for k, v in times.items()}
 
 
@@ -105,7 +112,7 @@ def make_inputs(policy, seed: int = 0):
     return obs[0], hidden[0], hidden[1:3]
 
 
-def time_calls(torch_policy, others: list, calls: int) -> list[tuple[str, list[float]]]:
+def time_calls(torch_policy, others: list, calls: int, block: int) -> list[tuple[str, list[float]]]:
     """(call, [ms of torch, ms of each of `others`]) rows."""
     obs, hidden, nbrs = make_inputs(torch_policy)
     rounds = torch_policy.config.comm_rounds
@@ -132,7 +139,7 @@ def time_calls(torch_policy, others: list, calls: int) -> list[tuple[str, list[f
         ("Q head", lambda p: lambda: p.q_values(e)),
         (f"whole tick (encode + {rounds} rounds + Q)", tick),
     ):
-        med = interleaved({i: make(p) for i, p in enumerate(policies)}, calls)
+        med = interleaved({i: make(p) for i, p in enumerate(policies)}, calls, block)
         rows.append((label, [med[i] for i in range(len(policies))]))
     return rows
 
@@ -160,6 +167,7 @@ def main() -> int:
         os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **THREAD_ENV})
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--calls", type=int, default=300, help="timed calls per backend and measurement")
+    parser.add_argument("--block", type=int, default=25, help="calls per turn of the warm measurement")
     args = parser.parse_args()
 
     import torch
@@ -190,15 +198,16 @@ def main() -> int:
             ("paper-size", paper, paper_npz, "untrained:0"),
         ]
         print(f"\n## per-agent calls, median of {args.calls} (ms, one thread)\n")
-        print("| network | call | torch | onnx | numpy | torch / onnx | torch / numpy |")
-        print("|---|---|---:|---:|---:|---:|---:|")
+        print("| network | call | caches | torch | onnx | numpy | torch / onnx | torch / numpy |")
+        print("|---|---|---|---:|---:|---:|---:|---:|")
         for name, ref, _, _ in nets:
             c = ref.config
             label = f"{name} (cnn {c.cnn_channels}, hidden {c.hidden_dim})"
             fast = [OnnxPolicy.from_torch_policy(ref), NumpyPolicy.from_torch_policy(ref)]
-            for call, (t_ms, o_ms, n_ms) in time_calls(ref, fast, args.calls):
-                times = f"{t_ms:.3f} | {o_ms:.3f} | {n_ms:.3f} | {t_ms / o_ms:.2f} | {t_ms / n_ms:.2f}"
-                print(f"| {label} | {call} | {times} |")
+            for caches, block in ((f"warm (blocks of {args.block})", args.block), ("cold (call by call)", 1)):
+                for call, (t_ms, o_ms, n_ms) in time_calls(ref, fast, args.calls, block):
+                    times = f"{t_ms:.3f} | {o_ms:.3f} | {n_ms:.3f} | {t_ms / o_ms:.2f} | {t_ms / n_ms:.2f}"
+                    print(f"| {label} | {call} | {caches} | {times} |")
         print("\n## one agent process: load the policy, run one tick (fresh subprocess each)\n")
         print("| network | backend | RSS MiB | PSS MiB | private MiB | torch imported | load s | process wall s |")
         print("|---|---|---:|---:|---:|---|---:|---:|")

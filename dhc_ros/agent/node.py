@@ -24,6 +24,8 @@ seen later is logged as an error and left to refuse. Exits 130 on SIGINT, 143 on
 from __future__ import annotations
 
 import collections
+import contextlib
+import ctypes
 import os
 import sys
 import time
@@ -75,7 +77,16 @@ def cached_policy(spec: str, backend: str):
         _policy_cache[spec, backend] = load_policy(spec, backend=backend)
         if "torch" in sys.modules:  # a .pt file or random weights: many agents share two cores, and
             sys.modules["torch"].set_num_threads(1)  # intra-op threads would only fight each other
+        _return_freed_heap()
     return _policy_cache[spec, backend]
+
+
+def _return_freed_heap() -> None:
+    """Give the loading's freed temporaries (the file's arrays, the ONNX graph bytes and their
+    parse) back to the system: glibc keeps freed heap for reuse, about 5 MiB of each agent
+    process that nothing will use again (measured, onnx and numpy backends)."""
+    with contextlib.suppress(OSError, AttributeError):  # not glibc: nothing to do
+        ctypes.CDLL(None).malloc_trim(0)
 
 
 class PeerFeed:
