@@ -343,6 +343,9 @@ def run_ros(  # noqa: PLR0913, PLR0915, PLR0917
         if not keep:
             shutil.rmtree(tmp, ignore_errors=True)
     out = analyse(case, world_lines.rows, agents_rows, snaps, args.warmup, launch, mem, single)
+    begins = [row["begin"] for row in world_lines.rows if row.get("e") == 0 and "begin" in row]
+    # From the launch (world first, then the agents) until the world begins tick 0: every agent up and linked.
+    out["startup_s"] = min(begins) - started if begins else None
     out["result"] = {k: v for k, v in result.items() if k not in ("positions", "actions")}
     out["actions"] = np.asarray(result["actions"], dtype=np.int64).reshape(-1, case.agents)
     out["domain"] = launch.env.get("ROS_DOMAIN_ID")
@@ -469,6 +472,7 @@ def row_timing(case: Case, mode: str, comm: str, r: dict, floor: dict) -> str:
         mode,
         comm,
         str(r["ticks_measured"]),
+        "n/a" if r.get("startup_s") is None else f"{r['startup_s']:.1f}",
         tps,
         ms_pair(r["tick_s"]),
         *(ms_pair(r["phases_s"][p]) for p in PHASES),
@@ -536,9 +540,9 @@ def _calls_text(r: dict) -> str:
 
 
 TIMING_HEADER = (
-    "| agents (map) | hosting | comm | ticks | ticks/s | tick p50 / p99 ms | world | sensing | encode | round 1 "
-    "| round 2 | action | centralized step p50 ms | ROS / centralized |\n"
-    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    "| agents (map) | hosting | comm | ticks | start-up s | ticks/s | tick p50 / p99 ms | world | sensing | encode "
+    "| round 1 | round 2 | action | centralized step p50 ms | ROS / centralized |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 )
 RESOURCE_HEADER = (
     "| agents (map) | hosting | comm | msgs received / agent / tick | comm msgs / agent / round "
@@ -549,7 +553,8 @@ RESOURCE_HEADER = (
 )
 
 NOTES = """\
-Columns. ticks/s: measured ticks / wall time from the resolve of tick warmup-1 to the resolve of the last
+Columns. start-up: from the launch (the world first, then the agents) until the world begins tick 0, every
+agent up and linked. ticks/s: measured ticks / wall time from the resolve of tick warmup-1 to the resolve of the last
 tick. tick: from the world resolving tick t-1 to it having every action of tick t (= the world's own
 tick time); the six phases split it at milestones, each reached when the LAST agent (or the world) gets
 there, so per tick they add up to the tick (their p50s need not): world = World.step + collision rules +
