@@ -341,6 +341,7 @@ def test_a_second_world_and_a_second_agent_of_one_id_are_refused(tmp_path):
     holder = launch.agents["agent_1"].pid
     assert f"another process (pid {holder}) already runs agent 1" in outs["agent"][1]
     episodes = read_results(world.result_path)["episodes"]  # the refused world left the file it was given alone
+    assert episodes
     for ep in episodes:  # and the run beside it went on undisturbed
         assert ep["run"] == run_id and ep["end"] in (END_SOLVED, END_STEP_LIMIT)
         assert sum(ep["duplicate_actions"]) == sum(ep["action_timeouts"]) == sum(ep["late_actions"]) == 0

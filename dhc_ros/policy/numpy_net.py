@@ -6,7 +6,8 @@
 "Network"). The test suite checks both backends agree to float32 rounding, call by call and
 action for action over whole episodes.
 
-Weights travel in a torch-free file, the "numpy policy" `.npz`:
+Weights travel in a torch-free file, the "numpy policy" `.npz`, which both torch-free backends read
+(this one and `onnx_net.OnnxPolicy`, through `load_npz(..., policy_class=)`):
     one array per state_dict key (float32, the checkpoint's shapes), and `__meta__`, a 0-d string
     array holding JSON {"format": FORMAT, "config": architecture fields, "metadata": the
     checkpoint's metadata, "source": {"file": name, "sha256": hex of the checkpoint file}}.
