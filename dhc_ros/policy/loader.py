@@ -15,7 +15,7 @@ import sys
 from dhc_ros.policy.contract import CheckpointError, NetConfig
 
 SHIPPED = "dhc_default.pt"
-SHIPPED_NUMPY = "dhc_default.npz"  # its export for the numpy backend (dhc-export)
+SHIPPED_NUMPY = "dhc_default.npz"  # its export for the torch-free backends (dhc-export)
 AUTO, TORCH, ONNX, NUMPY = "auto", "torch", "onnx", "numpy"
 BACKENDS = (AUTO, TORCH, ONNX, NUMPY)
 
