@@ -43,17 +43,27 @@ def run_one(instance) -> dict:
     world = World(instance, STEP_LIMIT)
     hidden = [p.initial_hidden(world.num_agents) for p in _policies]
     differ, max_dq, min_gap = [0] * len(fast), [0.0] * len(fast), np.inf
+    where: list[list[tuple]] = [[] for _ in fast]  # (tick, agent, torch's top-2 gap there) of each difference
     while not world.finished:
         obs = world.observe(ref.config.fov_radius)
         out = [p.step(obs, world.positions, h) for p, h in zip(_policies, hidden, strict=True)]
         hidden = [o.hidden for o in out]
+        top2 = np.sort(out[-1].q_values, axis=-1)[:, -2:]
         for i, o in enumerate(out[:-1]):
             differ[i] += int((o.actions != out[-1].actions).sum())
+            for agent in np.flatnonzero(o.actions != out[-1].actions):
+                where[i].append((world.tick, int(agent), float(top2[agent, 1] - top2[agent, 0])))
             max_dq[i] = max(max_dq[i], float(np.abs(o.q_values - out[-1].q_values).max()))
-        top2 = np.sort(out[-1].q_values, axis=-1)[:, -2:]
         min_gap = min(min_gap, float((top2[:, 1] - top2[:, 0]).min()))
         world.step(out[0].actions)
-    return {"success": world.solved, "steps": world.tick, "differ": differ, "max_dq": max_dq, "min_gap": min_gap}
+    return {
+        "success": world.solved,
+        "steps": world.tick,
+        "differ": differ,
+        "where": where,
+        "max_dq": max_dq,
+        "min_gap": min_gap,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,6 +101,14 @@ def main(argv: list[str] | None = None) -> int:
                     f"{max(r['max_dq'][i] for r in rows):.2e} | {gap:.2e} |",
                     flush=True,
                 )
+            for i, backend in enumerate(args.backends):  # where an action differs, and torch's margin there
+                for k, r in enumerate(rows):
+                    for tick, agent, margin in r["where"][i]:
+                        print(
+                            f"  {os.path.basename(path)}[{k}] {backend}: tick {tick} agent {agent}, "
+                            f"torch's top-2 Q gap there {margin:.2e}",
+                            flush=True,
+                        )
     print(f"\n{time.perf_counter() - start:.0f} s, {args.workers} worker(s); command: {' '.join(sys.argv)}")
     return 0
 
