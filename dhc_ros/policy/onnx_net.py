@@ -12,9 +12,10 @@ package: that package costs an agent process about 18 MiB and a second of start-
 wire format of the few message types a graph needs is short. The test suite parses the bytes
 with `onnx` and runs its checker on them.
 
-Why ONNX Runtime rather than numpy alone: its convolutions are several times faster for one
-agent's 9x9 window (the README's "Measured figures"); numpy stays as the backend with no
-dependency beyond numpy.
+Why ONNX Runtime beside numpy: its encoder runs one agent's 9x9 window 1.8 to 2.5 times faster
+than numpy's im2col convolutions, and a whole tick 3.9 times faster than torch (the README's
+"Measured figures"); numpy stays as the backend with no dependency beyond numpy, and the leaner
+process.
 """
 
 from __future__ import annotations
