@@ -195,6 +195,12 @@ class FromWeights:
     def initial_hidden(self, num_agents: int) -> np.ndarray:
         return np.zeros((num_agents, self.config.hidden_dim), dtype=np.float32)
 
+    def _check_obs(self, obs: np.ndarray) -> None:
+        """Refuse observations `(n, C, k, k)` of another shape than the network's, naming both."""
+        c = self.config
+        if obs.shape[1:] != (c.obs_channels, c.window, c.window):
+            raise ValueError(f"observation must be ({c.obs_channels}, {c.window}, {c.window}), got {obs.shape[1:]}")
+
 
 class NumpyPolicy(FromWeights):
     """The DHC network in float32 numpy, with the spec's neighbour rule and the checkpoint's action selection."""
@@ -235,8 +241,7 @@ class NumpyPolicy(FromWeights):
     def _encode(self, obs: np.ndarray, hidden: np.ndarray) -> np.ndarray:
         """`obs (n, C, k, k)`, `hidden (n, D)` -> `e (n, D)`."""
         c = self.config
-        if obs.shape[1:] != (c.obs_channels, c.window, c.window):
-            raise ValueError(f"observation must be ({c.obs_channels}, {c.window}, {c.window}), got {obs.shape[1:]}")
+        self._check_obs(obs)
         x = np.ascontiguousarray(obs.transpose(0, 2, 3, 1), dtype=np.float32)  # channels last
         w, b = self._convs[0]
         x = np.maximum(_conv3x3(x, w, b, pad=False), 0)

@@ -264,9 +264,7 @@ class OnnxPolicy(FromWeights):
     def encode_many(self, obs: np.ndarray, hidden: np.ndarray) -> np.ndarray:
         """`encode` of n agents in one call: `obs (n, 6, k, k)`, `hidden (n, D)` -> `(n, D)`."""
         obs = _f32(obs)
-        c = self.config
-        if obs.shape[1:] != (c.obs_channels, c.window, c.window):
-            raise ValueError(f"observation must be ({c.obs_channels}, {c.window}, {c.window}), got {obs.shape[1:]}")
+        self._check_obs(obs)
         return self._encode.run(None, {"obs": obs, "hidden": _f32(hidden)})[0]
 
     def comm_round(self, own: np.ndarray, neighbour_messages: np.ndarray) -> np.ndarray:
